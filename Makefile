@@ -1,0 +1,20 @@
+# quadtk — the two commands of the README:
+#   make fit    set up (once) and fit superquadrics to the built-in default scene
+#   make test   set up (once) and run the test suite
+VENV ?= .venv
+export TI_SKIP_VERSION_CHECK := ON
+export QUADTK_THREADS ?= 2
+
+.PHONY: setup fit test bench
+
+setup:
+	@bash scripts/setup.sh
+
+fit: setup
+	$(VENV)/bin/quadtk fit $(ARGS)
+
+test: setup
+	$(VENV)/bin/python -m pytest -q $(ARGS)
+
+bench: setup
+	$(VENV)/bin/python benchmarks/bench_mixture.py $(ARGS)

@@ -1,0 +1,20 @@
+"""Shared building blocks: the grid spec, the class table and the superquadric container."""
+
+from .classes import CLASS_NAMES, EMPTY, NOISE, NUM_CLASSES, NUM_SEMANTIC, PALETTE
+from .grid import GridSpec
+from .superquadrics import (
+    ParamRanges,
+    RawParams,
+    Superquadrics,
+    activate,
+    deactivate,
+    matrix_to_quat,
+    quat_to_matrix,
+    world_to_local,
+)
+
+__all__ = [
+    "CLASS_NAMES", "EMPTY", "NOISE", "NUM_CLASSES", "NUM_SEMANTIC", "PALETTE", "GridSpec",
+    "ParamRanges", "RawParams", "Superquadrics", "activate", "deactivate", "matrix_to_quat",
+    "quat_to_matrix", "world_to_local",
+]
