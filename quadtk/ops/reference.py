@@ -1,0 +1,110 @@
+"""The pure-PyTorch twin of the mixture op: the specification, and the fallback backend.
+
+Same inputs and outputs as the Taichi backend (:mod:`quadtk.ops.taichi_backend`), computed
+with ordinary differentiable torch ops over the primitive-voxel pairs of each primitive's
+support (or over every pair with ``dense=True``, used by tests to check the support bound).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .support import SupportPlan
+
+# Numerical constants shared with the Taichi kernels.
+T_FLOOR = 1e-6  # |t| is floored here before its logarithm (metres)
+Q_CAP = 1.0 - 1e-4  # q is capped below 1 inside log(1 - q)
+EXP_MAX = 60.0  # exponents are capped here (outside any support; keeps exp finite in float32)
+_CHUNK_PAIRS = 1 << 22
+
+
+def pair_occupancy(d, rot, log_scales, eps1, eps2, threshold: float) -> torch.Tensor:
+    """Cut occupancy ``q_cut`` of primitive-voxel pairs (DESIGN.md §3, log domain).
+
+    Args:
+        d: ``(K, 3)`` voxel centre minus primitive mean; rot: ``(K, 3, 3)`` world-to-local;
+        log_scales: ``(K, 3)``; eps1, eps2: ``(K,)``; threshold: ``tau``.
+    Returns:
+        ``(K,)`` ``max(q - tau, 0) / (1 - tau)`` with ``q = exp(-f/2)``.
+    """
+    t = torch.einsum("kij,kj->ki", rot, d)
+    u = torch.log(t.abs().clamp_min(T_FLOOR)) - log_scales
+    k2 = 2.0 / eps2
+    lse = torch.logaddexp(k2 * u[:, 0], k2 * u[:, 1])
+    g = torch.exp((eps2 / eps1 * lse).clamp_max(EXP_MAX))
+    h = torch.exp((2.0 / eps1 * u[:, 2]).clamp_max(EXP_MAX))
+    q = torch.exp(-0.5 * (g + h))
+    return ((q - threshold) / (1.0 - threshold)).clamp_min(0.0)
+
+
+def _candidates(plan: SupportPlan, dense: bool):
+    """Yield ``(flat primitive index, flat voxel index)`` int64 candidate pairs in chunks."""
+    X, Y, Z = plan.grid.shape
+    B, P = plan.ranges.shape[:2]
+    dev = plan.ranges.device
+    if dense:
+        r = torch.tensor([0, X - 1, 0, Y - 1, 0, Z - 1], device=dev).expand(B, P, 6).reshape(-1, 6)
+    else:
+        r = plan.ranges.reshape(-1, 6).long()
+    n = (r[:, 1::2] - r[:, 0::2] + 1).clamp_min(0)
+    counts = n.prod(-1)
+    start = 0
+    while start < B * P:
+        stop, acc = start, 0
+        while stop < B * P and (acc == 0 or acc + int(counts[stop]) <= _CHUNK_PAIRS):
+            acc += int(counts[stop])
+            stop += 1
+        c = counts[start:stop]
+        if acc:
+            owner = torch.repeat_interleave(torch.arange(start, stop, device=dev), c)
+            local = torch.arange(acc, device=dev) - (torch.cumsum(c, 0) - c).repeat_interleave(c)
+            nn, lo = n[owner], r[owner][:, 0::2]
+            iz = lo[:, 2] + local % nn[:, 2]
+            iy = lo[:, 1] + (local // nn[:, 2]) % nn[:, 1]
+            ix = lo[:, 0] + local // (nn[:, 2] * nn[:, 1])
+            b = owner // P
+            yield owner, b * (X * Y * Z) + (ix * Y + iy) * Z + iz
+        start = stop
+
+
+def accumulate(means, rot, log_scales, eps1, eps2, opacity, semantics, plan: SupportPlan, dense: bool = False):
+    """Per-voxel sums of the mixture, differentiable with torch autograd.
+
+    Args:
+        means ``(B, P, 3)``, rot ``(B, P, 3, 3)`` (world to local), log_scales ``(B, P, 3)``,
+        eps1, eps2, opacity ``(B, P)``, semantics ``(B, P, C)`` or ``None``; plan: the support.
+        dense: evaluate every primitive-voxel pair instead of the support (for tests).
+    Returns:
+        ``log_free`` ``(B, N)`` = sum_i log(1 - min(q_i, Q_CAP)), ``weight`` ``(B, N)`` =
+        sum_i a_i q_i and ``votes`` ``(B, N, C)`` = sum_i a_i q_i c_i (``None`` without
+        semantics), N = X*Y*Z in ``[x, y, z]`` order.
+    """
+    grid = plan.grid
+    B, P = means.shape[:2]
+    N = grid.num_voxels
+    kw = dict(dtype=means.dtype, device=means.device)
+    centres = grid.centers(**kw).reshape(-1, 3)
+    flat = lambda t: t.reshape(B * P, *t.shape[2:])  # noqa: E731
+    m, R, ls, e1, e2 = flat(means), flat(rot), flat(log_scales), flat(eps1), flat(eps2)
+
+    keep_p, keep_v = [], []
+    with torch.no_grad():
+        for pi, vi in _candidates(plan, dense):
+            d = centres[vi % N] - m[pi]
+            q = pair_occupancy(d, R[pi], ls[pi], e1[pi], e2[pi], plan.threshold)
+            mask = q > 0
+            keep_p.append(pi[mask])
+            keep_v.append(vi[mask])
+    pi = torch.cat(keep_p) if keep_p else torch.zeros(0, dtype=torch.long, device=means.device)
+    vi = torch.cat(keep_v) if keep_v else torch.zeros(0, dtype=torch.long, device=means.device)
+
+    q = pair_occupancy(centres[vi % N] - m[pi], R[pi], ls[pi], e1[pi], e2[pi], plan.threshold)
+    aq = flat(opacity)[pi] * q
+    log_free = torch.zeros(B * N, **kw).index_add(0, vi, torch.log1p(-q.clamp_max(Q_CAP)))
+    weight = torch.zeros(B * N, **kw).index_add(0, vi, aq)
+    votes = None
+    if semantics is not None:
+        C = semantics.shape[-1]
+        votes = torch.zeros(B * N, C, **kw).index_add(0, vi, aq[:, None] * flat(semantics)[pi])
+        votes = votes.reshape(B, N, C)
+    return log_free.reshape(B, N), weight.reshape(B, N), votes

@@ -1,0 +1,122 @@
+"""The one place where Taichi is initialised (lazily, on the first kernel call).
+
+Settings come from :func:`configure` or the environment:
+
+- ``QUADTK_THREADS``: CPU threads for Taichi (and torch, when quadtk sets them); default all.
+- ``QUADTK_FAST_MATH``: ``1`` to let Taichi use fast-math (default ``0``: IEEE semantics).
+- ``QUADTK_CACHE``: folder of Taichi's offline kernel cache; default ``~/.cache/quadtk/taichi``.
+
+Taichi runs one architecture per process: the first call picks ``ti.cpu`` or ``ti.cuda`` from
+the device of the tensors, and the architecture obtained is checked (``ti.gpu`` would fall back
+to the CPU silently).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
+
+
+@dataclass
+class _Settings:
+    threads: int | None = None
+    fast_math: bool | None = None
+    cache_dir: str | None = None
+
+
+_settings = _Settings()
+_arch: str | None = None  # "cpu" or "cuda" once initialised
+
+
+def default_threads() -> int:
+    env = os.environ.get("QUADTK_THREADS")
+    if env:
+        try:
+            return max(1, int(env))
+        except ValueError:
+            raise ValueError(f"QUADTK_THREADS must be an integer, got {env!r}") from None
+    return os.cpu_count() or 1
+
+
+def configure(threads: int | None = None, fast_math: bool | None = None, cache_dir: str | None = None) -> None:
+    """Set Taichi options; must be called before the first kernel runs."""
+    if _arch is not None:
+        raise RuntimeError("Taichi is already initialised; call quadtk.ops.configure() before the first kernel")
+    if threads is not None:
+        _settings.threads = int(threads)
+    if fast_math is not None:
+        _settings.fast_math = bool(fast_math)
+    if cache_dir is not None:
+        _settings.cache_dir = str(cache_dir)
+
+
+def set_torch_threads(threads: int | None = None) -> int:
+    """Give torch the same thread count as Taichi; returns it."""
+    import torch
+
+    n = threads or _settings.threads or default_threads()
+    torch.set_num_threads(n)
+    return n
+
+
+def cache_dir() -> Path:
+    d = _settings.cache_dir or os.environ.get("QUADTK_CACHE") or Path.home() / ".cache" / "quadtk" / "taichi"
+    return Path(d)
+
+
+def available() -> bool:
+    """True when taichi can be imported."""
+    try:
+        import taichi  # noqa: F401
+    except Exception:  # pragma: no cover - depends on the install
+        return False
+    return True
+
+
+def initialized_arch() -> str | None:
+    return _arch
+
+
+def ensure(device_type: str):
+    """Initialise Taichi for ``device_type`` ("cpu" or "cuda") once; returns the taichi module."""
+    global _arch
+    import taichi as ti
+
+    if _arch is not None:
+        if _arch != device_type:
+            raise RuntimeError(
+                f"Taichi is running on {_arch} in this process; tensors on {device_type} need a new process "
+                f"(or backend='torch')"
+            )
+        return ti
+    if device_type not in ("cpu", "cuda"):
+        raise RuntimeError(f"the Taichi backend supports cpu and cuda tensors, not {device_type}")
+    fast = _settings.fast_math
+    if fast is None:
+        fast = os.environ.get("QUADTK_FAST_MATH", "0") not in ("0", "", "false", "off")
+    threads = _settings.threads or default_threads()
+    path = cache_dir()
+    path.mkdir(parents=True, exist_ok=True)
+    kwargs = dict(
+        default_fp=ti.f32,
+        default_ip=ti.i32,
+        fast_math=fast,
+        offline_cache=True,
+        offline_cache_file_path=str(path),
+        log_level=ti.WARN,
+    )
+    if device_type == "cuda":
+        ti.init(arch=ti.cuda, device_memory_GB=0.5, **kwargs)
+    else:
+        ti.init(arch=ti.cpu, cpu_max_num_threads=threads, **kwargs)
+    got = ti.lang.impl.current_cfg().arch
+    want = ti.cuda if device_type == "cuda" else ti.x64 if ti.lang.impl.current_cfg().arch == ti.x64 else ti.cpu
+    if device_type == "cuda" and got != ti.cuda:
+        raise RuntimeError(f"asked Taichi for CUDA but got {got}; is the CUDA driver visible?")
+    if device_type == "cpu" and got not in (ti.x64, ti.arm64, want):
+        raise RuntimeError(f"asked Taichi for the CPU but got {got}")
+    _arch = device_type
+    return ti
