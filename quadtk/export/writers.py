@@ -1,0 +1,371 @@
+"""Atomic file writers: meshes (.ply/.obj/.glb/.gltf), point clouds (.ply) and primitives (.json).
+
+Every writer writes to a temporary file in the destination folder (same extension, so Open3D
+picks the right format) and moves it into place with ``os.replace``: a reader never sees a
+half-written file. An existing destination is refused (``FileExistsError``) unless
+``overwrite=True``.
+
+Formats: merged meshes go through ``open3d.io.write_triangle_mesh`` for .ply and .obj. glTF
+(.glb/.gltf) is written by :func:`_write_gltf` here because Open3D 0.20's own .glb output
+cannot be read back (its BIN data is stored as a data URI that Assimp rejects, and the index
+accessor's ``max`` is wrong). Per-primitive files keep each primitive's index and class: PLY
+as integer vertex properties ``primitive`` and ``class_id``, OBJ as named objects
+(``o prim00012_car``), glTF as one named node per primitive with ``extras``.
+"""
+
+from __future__ import annotations
+
+import base64
+import contextlib
+import json
+import os
+import struct
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from ..core.classes import CLASS_NAMES
+from .mesh import Mesh, PrimitiveMesh, superquadrics_to_arrays
+
+MESH_FORMATS = ("ply", "obj", "glb", "gltf")
+JSON_FORMAT = "quadtk.superquadrics"
+JSON_VERSION = 1
+
+__all__ = [
+    "MESH_FORMATS", "write_mesh", "write_primitive_meshes", "write_point_cloud",
+    "write_primitives_json", "read_primitives_json", "atomic_path",
+]
+
+
+# ---------------------------------------------------------------------------------------
+# Atomic writing
+# ---------------------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def atomic_path(path, overwrite: bool = False):
+    """Yield a temporary path next to ``path`` (same suffix); on success move it onto ``path``.
+
+    Raises ``FileExistsError`` if ``path`` exists and ``overwrite`` is false, and
+    ``FileNotFoundError`` if its folder does not exist. The temporary file is removed on error.
+    """
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} exists (use overwrite=True / --force to replace it)")
+    folder = path.parent if str(path.parent) else Path(".")
+    if not folder.is_dir():
+        raise FileNotFoundError(f"folder {folder} does not exist")
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.stem}.", suffix=path.suffix)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def _format_of(path, fmt: str | None) -> str:
+    f = (fmt or Path(path).suffix.lstrip(".")).lower()
+    if f not in MESH_FORMATS:
+        raise ValueError(f"unsupported mesh format {f!r}; choose one of {', '.join(MESH_FORMATS)}")
+    return f
+
+
+# ---------------------------------------------------------------------------------------
+# Meshes
+# ---------------------------------------------------------------------------------------
+
+
+def write_mesh(mesh: Mesh, path, overwrite: bool = False, fmt: str | None = None) -> Path:
+    """Write a :class:`Mesh` (vertices, triangles, vertex colours) to ``path``.
+
+    The format comes from ``fmt`` or the suffix (.ply, .obj, .glb, .gltf). A mesh with
+    ``vertex_attrs`` written as PLY keeps them as integer vertex properties.
+
+    Returns:
+        The written path.
+    """
+    f = _format_of(path, fmt)
+    with atomic_path(path, overwrite) as tmp:
+        if f in ("glb", "gltf"):
+            _write_gltf([("scene", mesh, None)], tmp, binary=(f == "glb"))
+        elif f == "ply" and mesh.vertex_attrs:
+            _write_ply(mesh, tmp)
+        else:
+            _write_open3d(mesh, tmp)
+    return Path(path)
+
+
+def write_primitive_meshes(prims: list[PrimitiveMesh], path, overwrite: bool = False, fmt: str | None = None) -> Path:
+    """Write one mesh per primitive, keeping each one's index and class (see module doc)."""
+    f = _format_of(path, fmt)
+    with atomic_path(path, overwrite) as tmp:
+        if f in ("glb", "gltf"):
+            parts = [
+                (p.name, p.mesh, {"index": p.index, "class_id": p.class_id, "class_name": p.class_name})
+                for p in prims
+            ]
+            _write_gltf(parts, tmp, binary=(f == "glb"))
+        elif f == "obj":
+            _write_obj_groups(prims, tmp)
+        else:
+            merged = Mesh.concatenate(
+                [
+                    Mesh(
+                        p.mesh.vertices, p.mesh.triangles, p.mesh.colors,
+                        {
+                            "primitive": np.full(p.mesh.num_vertices, p.index, np.int64),
+                            "class_id": np.full(p.mesh.num_vertices, p.class_id, np.int64),
+                        },
+                    )
+                    for p in prims
+                ]
+            )
+            if not prims:
+                merged.vertex_attrs = {"primitive": np.zeros(0, np.int64), "class_id": np.zeros(0, np.int64)}
+            _write_ply(merged, tmp)
+    return Path(path)
+
+
+def write_point_cloud(points: np.ndarray, colors: np.ndarray | None, path, overwrite: bool = False) -> Path:
+    """Write points ``(N, 3)`` with optional colours ``(N, 3)`` in [0, 1] through Open3D (.ply/.pcd/.xyz...)."""
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
+    if colors is not None:
+        pc.colors = o3d.utility.Vector3dVector(np.asarray(colors, dtype=np.float64))
+    with atomic_path(path, overwrite) as tmp:
+        if not o3d.io.write_point_cloud(str(tmp), pc):
+            raise OSError(f"Open3D could not write {path}")
+    return Path(path)
+
+
+def _write_open3d(mesh: Mesh, tmp: Path) -> None:
+    import open3d as o3d
+
+    om = mesh.to_open3d()
+    if mesh.num_triangles:
+        om.compute_vertex_normals()
+        om.triangle_normals = o3d.utility.Vector3dVector(np.zeros((0, 3)))  # OBJ cannot store them
+    ok = o3d.io.write_triangle_mesh(str(tmp), om, write_ascii=False, compressed=False, write_vertex_normals=True,
+                                    write_vertex_colors=mesh.colors is not None, write_triangle_uvs=False,
+                                    print_progress=False)
+    if not ok:
+        raise OSError(f"Open3D could not write {tmp.suffix} file")
+
+
+def _colors_u8(mesh: Mesh) -> np.ndarray:
+    if mesh.colors is None:
+        return np.full((mesh.num_vertices, 3), 200, np.uint8)
+    return np.clip(np.round(np.asarray(mesh.colors) * 255.0), 0, 255).astype(np.uint8)
+
+
+def _write_ply(mesh: Mesh, tmp: Path) -> None:
+    """Binary little-endian PLY with float xyz, uchar rgb and int32 ``vertex_attrs``."""
+    attrs = {k: np.asarray(v, dtype=np.int32) for k, v in mesh.vertex_attrs.items()}
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    fields += [(k, "<i4") for k in attrs]
+    vert = np.empty(mesh.num_vertices, dtype=fields)
+    for a, name in enumerate("xyz"):
+        vert[name] = mesh.vertices[:, a]
+    rgb = _colors_u8(mesh)
+    for a, name in enumerate(("red", "green", "blue")):
+        vert[name] = rgb[:, a]
+    for k, v in attrs.items():
+        vert[k] = v
+    face = np.empty(mesh.num_triangles, dtype=[("n", "u1"), ("idx", "<i4", (3,))])
+    face["n"] = 3
+    face["idx"] = mesh.triangles
+    ptype = {"<f4": "float", "u1": "uchar", "<i4": "int"}
+    header = ["ply", "format binary_little_endian 1.0", "comment written by quadtk",
+              f"element vertex {mesh.num_vertices}"]
+    header += [f"property {ptype[t]} {n}" for n, t in fields]
+    header += [f"element face {mesh.num_triangles}", "property list uchar int vertex_indices", "end_header"]
+    with open(tmp, "wb") as fh:
+        fh.write(("\n".join(header) + "\n").encode("ascii"))
+        fh.write(vert.tobytes())
+        fh.write(face.tobytes())
+
+
+def _write_obj_groups(prims: list[PrimitiveMesh], tmp: Path) -> None:
+    """OBJ with one named object per primitive and ``v x y z r g b`` vertex colours."""
+    with open(tmp, "w", encoding="ascii") as fh:
+        fh.write("# written by quadtk: one object per superquadric, named prim<index>_<class>\n")
+        base = 1
+        for p in prims:
+            m = p.mesh
+            fh.write(f"o {p.name}\n")
+            cols = m.colors if m.colors is not None else np.full((m.num_vertices, 3), 0.8)
+            vc = np.concatenate([m.vertices, cols], axis=1)
+            np.savetxt(fh, vc, fmt="v %.6f %.6f %.6f %.4f %.4f %.4f")
+            np.savetxt(fh, m.triangles + base, fmt="f %d %d %d")
+            base += m.num_vertices
+
+
+def _write_gltf(parts: list[tuple[str, Mesh, dict | None]], tmp: Path, binary: bool) -> None:
+    """glTF 2.0 with one node + mesh per part (POSITION, NORMAL, COLOR_0, uint32 indices)."""
+    blobs: list[bytes] = []
+    offset = 0
+    views, accessors, meshes, nodes = [], [], [], []
+
+    def add(arr: np.ndarray, target: int, comp: int, typ: str, minmax: bool = False) -> int:
+        nonlocal offset
+        data = np.ascontiguousarray(arr).tobytes()
+        pad = (-len(data)) % 4
+        views.append({"buffer": 0, "byteOffset": offset, "byteLength": len(data), "target": target})
+        blobs.append(data + b"\0" * pad)
+        offset += len(data) + pad
+        acc = {"bufferView": len(views) - 1, "componentType": comp, "count": int(arr.shape[0]), "type": typ}
+        if minmax:
+            acc["min"] = [float(v) for v in arr.min(axis=0)]
+            acc["max"] = [float(v) for v in arr.max(axis=0)]
+        accessors.append(acc)
+        return len(accessors) - 1
+
+    for name, mesh, extras in parts:
+        if mesh.num_vertices == 0 or mesh.num_triangles == 0:
+            continue
+        pos = mesh.vertices.astype(np.float32)
+        attrs = {"POSITION": add(pos, 34962, 5126, "VEC3", minmax=True)}
+        attrs["NORMAL"] = add(mesh.vertex_normals().astype(np.float32), 34962, 5126, "VEC3")
+        if mesh.colors is not None:
+            attrs["COLOR_0"] = add(np.asarray(mesh.colors, dtype=np.float32), 34962, 5126, "VEC3")
+        idx = add(mesh.triangles.astype(np.uint32).reshape(-1), 34963, 5125, "SCALAR")
+        accessors[idx]["max"] = [int(mesh.triangles.max())]
+        accessors[idx]["min"] = [int(mesh.triangles.min())]
+        m = {"name": name, "primitives": [{"attributes": attrs, "indices": idx, "mode": 4, "material": 0}]}
+        node = {"name": name, "mesh": len(meshes)}
+        if extras:
+            node["extras"] = extras
+        meshes.append(m)
+        nodes.append(node)
+    blob = b"".join(blobs)
+    doc = {
+        "asset": {"version": "2.0", "generator": "quadtk"},
+        "scene": 0,
+        "scenes": [{"nodes": list(range(len(nodes)))}],
+        "nodes": nodes,
+        "meshes": meshes,
+        "materials": [{"name": "vertex_color", "pbrMetallicRoughness": {"baseColorFactor": [1, 1, 1, 1],
+                                                                       "metallicFactor": 0.0, "roughnessFactor": 0.9}}],
+        "accessors": accessors,
+        "bufferViews": views,
+        "buffers": [{"byteLength": len(blob)}],
+    }
+    if not nodes:  # glTF forbids empty arrays
+        for key in ("nodes", "meshes", "accessors", "bufferViews", "buffers"):
+            doc.pop(key)
+        doc["scenes"] = [{}]
+    if binary:
+        js = json.dumps(doc, separators=(",", ":")).encode("utf-8")
+        js += b" " * ((-len(js)) % 4)
+        chunks = struct.pack("<I4s", len(js), b"JSON") + js
+        if blob:
+            chunks += struct.pack("<I4s", len(blob), b"BIN\0") + blob
+        with open(tmp, "wb") as fh:
+            fh.write(struct.pack("<4sII", b"glTF", 2, 12 + len(chunks)))
+            fh.write(chunks)
+    else:
+        if nodes:
+            doc["buffers"][0]["uri"] = "data:application/octet-stream;base64," + base64.b64encode(blob).decode("ascii")
+        with open(tmp, "w", encoding="utf-8") as fh:
+            json.dump(doc, fh, separators=(",", ":"))
+
+
+# ---------------------------------------------------------------------------------------
+# Primitives as JSON
+# ---------------------------------------------------------------------------------------
+
+
+def write_primitives_json(
+    sq, path, grid=None, batch_index: int = 0, metadata: dict | None = None, overwrite: bool = False
+) -> Path:
+    """Write scene ``batch_index`` of a ``Superquadrics`` as JSON for other tools.
+
+    Schema (``format = "quadtk.superquadrics"``, ``version = 1``): ``grid`` (GridSpec dict or
+    null), ``class_names`` (17), ``metadata`` and ``primitives``: a list of objects with
+    ``index``, ``mean`` (3), ``scale`` (3), ``quat`` (w, x, y, z), ``eps1``, ``eps2``,
+    ``opacity``, ``class_id``, ``class_name`` and ``probs`` (C class probabilities).
+    """
+    arr = superquadrics_to_arrays(sq, batch_index)
+    cls = arr["semantics"].argmax(axis=1)
+    prims = []
+    for p in range(len(arr["means"])):
+        c = int(cls[p])
+        prims.append({
+            "index": p,
+            "mean": arr["means"][p].tolist(),
+            "scale": arr["scales"][p].tolist(),
+            "quat": arr["quats"][p].tolist(),
+            "eps1": float(arr["eps1"][p]),
+            "eps2": float(arr["eps2"][p]),
+            "opacity": float(arr["opacity"][p]),
+            "class_id": c,
+            "class_name": CLASS_NAMES[c] if c < len(CLASS_NAMES) else str(c),
+            "probs": arr["semantics"][p].tolist(),
+        })
+    doc = {
+        "format": JSON_FORMAT,
+        "version": JSON_VERSION,
+        "grid": None if grid is None else grid.to_dict(),
+        "class_names": list(CLASS_NAMES[: arr["semantics"].shape[1]]),
+        "metadata": metadata or {},
+        "primitives": prims,
+    }
+    with atomic_path(path, overwrite) as tmp:
+        with open(tmp, "w", encoding="utf-8") as fh:
+            json.dump(doc, fh, indent=1)
+    return Path(path)
+
+
+def read_primitives_json(path):
+    """Read a file written by :func:`write_primitives_json`.
+
+    Returns:
+        ``(Superquadrics with B = 1, GridSpec or None, metadata dict)``.
+
+    Raises:
+        ValueError: the file is not valid JSON in this schema (the message says what is wrong).
+    """
+    import torch
+
+    from ..core.grid import GridSpec
+    from ..core.superquadrics import Superquadrics
+
+    try:
+        with open(path, encoding="utf-8") as fh:
+            doc = json.load(fh)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path} is not valid JSON ({e.msg} at line {e.lineno})") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{path} is not a text JSON file") from None
+    if not isinstance(doc, dict) or doc.get("format") != JSON_FORMAT:
+        raise ValueError(f"{path} is not a quadtk superquadrics JSON file (format != {JSON_FORMAT!r})")
+    prims = doc.get("primitives")
+    if not isinstance(prims, list):
+        raise ValueError(f"{path}: 'primitives' must be a list")
+    try:
+        cols = {k: [p[k] for p in prims] for k in ("mean", "scale", "quat", "eps1", "eps2", "opacity", "probs")}
+        num_classes = len(prims[0]["probs"]) if prims else len(doc.get("class_names") or CLASS_NAMES[:17])
+        t = {k: torch.tensor(v, dtype=torch.float64) for k, v in cols.items()}
+    except (KeyError, TypeError, ValueError, IndexError) as e:
+        raise ValueError(f"{path}: malformed primitive entry ({type(e).__name__}: {e})") from None
+    P = len(prims)
+    sq = Superquadrics(
+        means=t["mean"].reshape(1, P, 3),
+        scales=t["scale"].reshape(1, P, 3),
+        quats=t["quat"].reshape(1, P, 4),
+        eps1=t["eps1"].reshape(1, P),
+        eps2=t["eps2"].reshape(1, P),
+        opacity=t["opacity"].reshape(1, P),
+        semantics=t["probs"].reshape(1, P, num_classes),
+    )
+    try:
+        sq.validate()
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
+    grid = GridSpec.from_dict(doc["grid"]) if doc.get("grid") else None
+    return sq, grid, doc.get("metadata") or {}

@@ -1,0 +1,271 @@
+"""Meshing and writers of quadtk.export: topology, volume, iso-level, voxel meshes, file round trips."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from quadtk.core import CLASS_NAMES, PALETTE, GridSpec, Superquadrics, quat_to_matrix
+from quadtk.export import mesh as M
+from quadtk.export import writers as W
+
+o3d = pytest.importorskip("open3d")
+
+EPS_GRID = [0.1, 0.25, 0.5, 1.0, 1.5, 2.0]
+
+
+def _scene(P=12, seed=0, dtype=torch.float32):
+    g = torch.Generator().manual_seed(seed)
+    return Superquadrics.create(
+        means=torch.rand(P, 3, generator=g) * 20 - 10,
+        scales=0.3 + 2 * torch.rand(P, 3, generator=g),
+        quats=torch.randn(P, 4, generator=g),
+        eps1=0.1 + 1.9 * torch.rand(P, generator=g),
+        eps2=0.1 + 1.9 * torch.rand(P, generator=g),
+        opacity=0.2 + 0.8 * torch.rand(P, generator=g),
+        semantics=torch.arange(P) % 16 + 1,
+        dtype=dtype,
+    )
+
+
+def _edge_check(tris: np.ndarray) -> None:
+    """Every undirected edge in exactly two triangles, every directed edge once (consistent orientation)."""
+    directed = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
+    und = np.sort(directed, axis=1)
+    _, counts = np.unique(und, axis=0, return_counts=True)
+    assert np.all(counts == 2), f"edges used {set(counts.tolist())} times, expected 2"
+    _, dcounts = np.unique(directed, axis=0, return_counts=True)
+    assert np.all(dcounts == 1), "inconsistent triangle orientation"
+
+
+@pytest.mark.parametrize("eps1", EPS_GRID)
+@pytest.mark.parametrize("eps2", EPS_GRID)
+def test_superquadric_mesh_is_closed_manifold(eps1, eps2):
+    m = M.superquadric_mesh(scale=(1.0, 2.0, 0.5), eps1=eps1, eps2=eps2)
+    n = M.DEFAULT_RESOLUTION
+    assert m.num_vertices == n * (n // 2 - 1) + 2
+    assert m.num_triangles == 2 * n * (n // 2 - 1)
+    _edge_check(m.triangles)
+    edges = len(np.unique(np.sort(np.concatenate([m.triangles[:, [0, 1]], m.triangles[:, [1, 2]], m.triangles[:, [2, 0]]]), axis=1), axis=0))
+    assert m.num_vertices - edges + m.num_triangles == 2  # Euler characteristic of a sphere
+    # no duplicated vertices (single poles, shared seam) and no degenerate triangles
+    assert len(np.unique(np.round(m.vertices, 12), axis=0)) == m.num_vertices
+    v = m.vertices[m.triangles]
+    assert np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1).min() > 1e-9
+    om = m.to_open3d()
+    assert om.is_edge_manifold(allow_boundary_edges=False)
+    assert om.is_vertex_manifold()
+    assert om.is_watertight()
+    assert m.signed_volume() > 0  # outward orientation
+
+
+def test_resolution_validation_and_counts():
+    with pytest.raises(ValueError, match="multiple of 4"):
+        M.superquadric_mesh(resolution=30)
+    m = M.superquadric_mesh(resolution=8)
+    assert (m.num_vertices, m.num_triangles) == (8 * 3 + 2, 2 * 8 * 3)
+
+
+def test_volume_matches_analytic():
+    """At resolution 64 the enclosed volume is within 1 % of V(a, eps) (measured: <= 0.4 %);
+    at the default 24x12 within 3 % (inscribed polygons lose volume; a sphere loses 2.8 %)."""
+    scale = np.array([1.0, 2.0, 0.5])
+    worst64 = worst24 = 0.0
+    for e1 in EPS_GRID:
+        for e2 in EPS_GRID:
+            a = M.iso_semi_axes(scale, e1)
+            ref = M.superquadric_volume(a, e1, e2)
+            v64 = M.superquadric_mesh(scale=scale, eps1=e1, eps2=e2, resolution=64).signed_volume()
+            v24 = M.superquadric_mesh(scale=scale, eps1=e1, eps2=e2).signed_volume()
+            worst64 = max(worst64, abs(v64 / ref - 1))
+            worst24 = max(worst24, abs(v24 / ref - 1))
+    assert worst64 < 0.01, worst64
+    assert worst24 < 0.03, worst24
+
+
+def test_analytic_volume_special_cases():
+    # eps = 1: ellipsoid 4/3 pi abc; eps1 = eps2 -> 0: box 8abc; eps = 2: octahedron 4/3 abc
+    assert M.superquadric_volume((1, 2, 3), 1.0, 1.0) == pytest.approx(4 / 3 * math.pi * 6, rel=1e-12)
+    assert M.superquadric_volume((1, 2, 3), 1e-3, 1e-3) == pytest.approx(8 * 6, rel=1e-2)
+    assert M.superquadric_volume((1, 2, 3), 2.0, 2.0) == pytest.approx(4 / 3 * 6, rel=1e-12)
+
+
+def test_iso_semi_axes_level():
+    s = np.array([1.3, 0.4, 2.0])
+    for e1 in (0.1, 1.0, 2.0):
+        a = M.iso_semi_axes(s, e1)
+        for axis in range(3):
+            t = np.zeros(3)
+            t[axis] = a[axis]
+            f = M.inside_outside(t, s, e1, 0.7)
+            assert math.exp(-f / 2) == pytest.approx(0.5, rel=1e-12)
+
+
+@pytest.mark.parametrize("eps1,eps2", [(0.1, 0.1), (0.1, 2.0), (2.0, 0.1), (1.0, 1.0), (0.4, 1.7), (2.0, 2.0)])
+def test_mesh_points_have_half_occupancy(eps1, eps2):
+    """Vertices of a rotated, translated primitive have q = exp(-f/2) = 0.5; triangle
+    centroids lie just inside (0.5 <= q < 0.65 at resolution 64)."""
+    mean, scale = np.array([3.0, -2.0, 1.0]), np.array([1.5, 0.7, 1.1])
+    quat = np.array([0.8, 0.3, -0.4, 0.33])
+    m = M.superquadric_mesh(mean, scale, quat, eps1, eps2, resolution=64)
+    R = quat_to_matrix(torch.tensor(quat, dtype=torch.float64)).numpy()
+    local = (m.vertices - mean) @ R  # R^T (x - m)
+    q = np.exp(-M.inside_outside(local, scale, eps1, eps2) / 2)
+    np.testing.assert_allclose(q, 0.5, atol=1e-9)
+    cen = ((m.vertices[m.triangles].mean(axis=1)) - mean) @ R
+    qc = np.exp(-M.inside_outside(cen, scale, eps1, eps2) / 2)
+    assert qc.min() >= 0.5 - 1e-9 and qc.max() < 0.65
+
+
+def test_quarter_angles_monotone_and_dense_in_corners():
+    phi = M.unit_quarter_angles(np.array([0.1, 1.0, 2.0]), 6)
+    assert np.all(np.diff(phi, axis=1) > 0)
+    np.testing.assert_allclose(phi[:, [0, -1]], [[0, math.pi / 2]] * 3)
+    np.testing.assert_allclose(phi[:, 3], math.pi / 4, atol=1e-9)  # diagonal (corner) always sampled
+    np.testing.assert_allclose(phi[1], np.linspace(0, math.pi / 2, 7), atol=2e-3)  # eps = 1: uniform
+
+
+def test_scene_mesh_colours_filter_and_ids():
+    sq = _scene(P=10)
+    sq.opacity[0, :3] = 0.01  # dropped by min_opacity
+    m = M.scene_mesh(sq, min_opacity=0.05, with_ids=True)
+    nv = M.DEFAULT_RESOLUTION * (M.DEFAULT_RESOLUTION // 2 - 1) + 2
+    assert m.num_vertices == 7 * nv
+    assert sorted(set(m.vertex_attrs["primitive"].tolist())) == list(range(3, 10))
+    cls = sq.semantics[0].argmax(-1).numpy()
+    for p in range(3, 10):
+        sel = m.vertex_attrs["primitive"] == p
+        assert np.all(m.vertex_attrs["class_id"][sel] == cls[p])
+        np.testing.assert_allclose(m.colors[sel], np.broadcast_to(np.asarray(PALETTE[cls[p]]) / 255.0, (int(sel.sum()), 3)))
+    _edge_check(m.triangles)
+    prims = M.primitive_meshes(sq, min_opacity=0.05)
+    assert [p.index for p in prims] == list(range(3, 10))
+    assert prims[0].name == f"prim00003_{CLASS_NAMES[cls[3]]}"
+    assert M.scene_mesh(sq, min_opacity=0.0).num_vertices == 10 * nv
+    assert M.scene_mesh(sq, min_opacity=2.0).num_vertices == 0
+
+
+def test_voxel_mesh_faces_and_speed():
+    grid = GridSpec((0.0, 0.0, 0.0), (0.5, 0.5, 0.5), (4, 4, 4))
+    lab = np.full(grid.shape, 17, np.uint8)
+    lab[1, 1, 1] = 4
+    m = M.voxel_mesh(lab, grid)
+    assert (m.num_vertices, m.num_triangles) == (24, 12)
+    assert m.signed_volume() == pytest.approx(0.125)
+    np.testing.assert_allclose(m.colors, np.asarray(PALETTE[4])[None] / 255.0 * np.ones((24, 1)))
+    lab[2, 1, 1] = 11  # neighbour of another class: the shared face is hidden
+    lab[0, 0, 0] = 0  # noise: skipped unless asked
+    m2 = M.voxel_mesh(lab, grid)
+    assert m2.num_triangles == 2 * 10 and m2.signed_volume() == pytest.approx(0.25)
+    assert M.voxel_mesh(lab, grid, include_noise=True).num_triangles == 2 * 16
+    pts, cols = M.voxel_points(lab, grid)
+    assert len(pts) == 2 and np.allclose(sorted(pts[:, 0]), [0.75, 1.25])
+    # 200 x 200 x 16 scene: ground plane plus 10 % random voxels
+    big = GridSpec.surroundocc()
+    rng = np.random.default_rng(0)
+    lab = np.full(big.shape, 17, np.uint8)
+    lab[:, :, :2] = 11
+    mask = rng.random(big.shape) < 0.1
+    lab[mask] = rng.integers(1, 17, int(mask.sum()))
+    t0 = time.perf_counter()
+    vm = M.voxel_mesh(lab, big)
+    assert time.perf_counter() - t0 < 3.0
+    assert vm.num_triangles > 0 and vm.vertices.min(axis=0)[2] >= -5.0 - 1e-9
+
+
+def test_primitives_to_labels_single_primitive():
+    grid = GridSpec((-2.0, -2.0, -2.0), (0.25, 0.25, 0.25), (16, 16, 16))
+    sq = Superquadrics.create([[0.0, 0.0, 0.0]], [[1.0, 0.5, 0.5]], semantics=[4])
+    lab = M.primitives_to_labels(sq, grid)
+    centres = grid.centers().numpy()
+    a = M.iso_semi_axes(np.array([1.0, 0.5, 0.5]), 1.0)
+    inside = ((centres / a) ** 2).sum(-1) <= 1
+    assert np.array_equal(lab == 4, inside) and set(np.unique(lab)) == {4, 17}
+
+
+# ---------------------------------------------------------------------------------------
+# Writers
+# ---------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("fmt", W.MESH_FORMATS)
+def test_mesh_files_round_trip(tmp_path, fmt):
+    sq = _scene(P=6)
+    mesh = M.scene_mesh(sq, min_opacity=0)
+    out = W.write_mesh(mesh, tmp_path / f"scene.{fmt}")
+    back = o3d.io.read_triangle_mesh(str(out))
+    assert (len(back.vertices), len(back.triangles)) == (mesh.num_vertices, mesh.num_triangles)
+    assert back.has_vertex_colors()
+    prims = M.primitive_meshes(sq, min_opacity=0)
+    out2 = W.write_primitive_meshes(prims, tmp_path / f"prims.{fmt}")
+    back2 = o3d.io.read_triangle_mesh(str(out2))
+    assert (len(back2.vertices), len(back2.triangles)) == (mesh.num_vertices, mesh.num_triangles)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [f"prims.{fmt}", f"scene.{fmt}"]  # no temp files left
+    with pytest.raises(FileExistsError):
+        W.write_mesh(mesh, out)
+    W.write_mesh(M.scene_mesh(sq.select(slice(0, 2)), min_opacity=0), out, overwrite=True)
+    assert len(o3d.io.read_triangle_mesh(str(out)).triangles) == 2 * mesh.num_triangles // 6
+
+
+def test_per_primitive_metadata_kept(tmp_path):
+    sq = _scene(P=4)
+    prims = M.primitive_meshes(sq, min_opacity=0)
+    W.write_primitive_meshes(prims, tmp_path / "p.ply")
+    raw = (tmp_path / "p.ply").read_bytes()
+    header, body = raw.split(b"end_header\n", 1)
+    assert b"property int primitive" in header and b"property int class_id" in header
+    nv = prims[0].mesh.num_vertices
+    types = {b"float": "<f4", b"uchar": "u1", b"int": "<i4"}
+    props = [ln.split() for ln in header.split(b"element face")[0].splitlines() if ln.startswith(b"property")]
+    dt = np.dtype([(p[2].decode(), types[p[1]]) for p in props])
+    vert = np.frombuffer(body[: dt.itemsize * 4 * nv], dtype=dt)
+    assert np.array_equal(vert["primitive"], np.repeat(np.arange(4), nv))
+    assert np.array_equal(vert["class_id"], np.repeat([p.class_id for p in prims], nv))
+    W.write_primitive_meshes(prims, tmp_path / "p.obj")
+    names = [ln.split()[1] for ln in (tmp_path / "p.obj").read_text().splitlines() if ln.startswith("o ")]
+    assert names == [p.name for p in prims]
+    W.write_primitive_meshes(prims, tmp_path / "p.gltf")
+    doc = json.loads((tmp_path / "p.gltf").read_text())
+    assert [n["name"] for n in doc["nodes"]] == [p.name for p in prims]
+    assert doc["nodes"][2]["extras"] == {"index": 2, "class_id": prims[2].class_id, "class_name": prims[2].class_name}
+
+
+def test_primitives_json_round_trip(tmp_path):
+    sq = _scene(P=5, dtype=torch.float64)
+    grid = GridSpec.surroundocc()
+    path = W.write_primitives_json(sq, tmp_path / "p.json", grid=grid, metadata={"source": "test"})
+    doc = json.loads(path.read_text())
+    p0 = doc["primitives"][0]
+    assert set(p0) == {"index", "mean", "scale", "quat", "eps1", "eps2", "opacity", "class_id", "class_name", "probs"}
+    assert p0["class_name"] == CLASS_NAMES[p0["class_id"]] and len(p0["probs"]) == 17
+    back, g2, meta = W.read_primitives_json(path)
+    assert g2 == grid and meta == {"source": "test"}
+    for k, v in sq.tensors().items():
+        torch.testing.assert_close(getattr(back, k), v)
+    with pytest.raises(FileExistsError):
+        W.write_primitives_json(sq, path)
+
+
+def test_read_primitives_json_rejects_bad_files(tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        W.read_primitives_json(bad)
+    bad.write_text(json.dumps({"format": "other"}))
+    with pytest.raises(ValueError, match="not a quadtk"):
+        W.read_primitives_json(bad)
+    bad.write_text(json.dumps({"format": W.JSON_FORMAT, "primitives": [{"mean": [0, 0]}]}))
+    with pytest.raises(ValueError, match="malformed"):
+        W.read_primitives_json(bad)
+
+
+def test_point_cloud_writer(tmp_path):
+    pts = np.random.default_rng(0).random((50, 3))
+    W.write_point_cloud(pts, np.ones((50, 3)) * 0.5, tmp_path / "pc.ply")
+    back = o3d.io.read_point_cloud(str(tmp_path / "pc.ply"))
+    assert len(back.points) == 50 and back.has_colors()
