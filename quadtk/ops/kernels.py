@@ -1,9 +1,10 @@
 """Taichi kernels of the mixture op: a gather forward and a hand-written backward.
 
-Forward (``fwd``): one thread per voxel walks the primitive list of its tile
-(:func:`quadtk.ops.support.bin_tiles`), tests the oriented support box, evaluates the cut
-occupancy and accumulates ``log_free``, ``weight`` and the class ``votes`` in registers; each
-voxel is written once, without atomics.
+Forward (``fwd``): one thread per tile of the grid walks the primitives binned to that tile
+(:func:`quadtk.ops.support.bin_tiles`); for each it visits, column by column, only the voxel
+rows that can lie inside the oriented support box, tests the box, evaluates the cut occupancy
+and adds ``log(1 - q)``, ``a q`` and ``a q c`` into the tile's voxels. Tiles are disjoint, so
+the adds need no atomics, and the order of primitives is fixed: results are deterministic.
 
 Backward (``bwd``): one thread per primitive re-evaluates its pairs over the hull of its
 support box, reads the upstream gradient of each voxel, accumulates the gradients of its
@@ -31,44 +32,118 @@ def build(dtype_name: str, num_classes: int):
 
     dt = ti.f32 if dtype_name == "f32" else ti.f64
     C = num_classes
+    CV = max(C, 1)  # local vectors cannot be empty
     nd = lambda ndim, dtype=dt: ti.types.ndarray(dtype=dtype, ndim=ndim)  # noqa: E731
 
+    use_fast = False  # polynomial exp/log measured slower than libm on x86-64 (see BENCHMARKS.md)
+
     @ti.func
-    def local_coords(tab: ti.template(), b, p, x):
-        d = ti.Vector([x[0] - tab[b, p, 0], x[1] - tab[b, p, 1], x[2] - tab[b, p, 2]])
-        t = ti.Vector([0.0, 0.0, 0.0], dt)
+    def exp_(x):
+        """exp; in float32 a Cody-Waite reduction and a degree-7 polynomial (rel. error < 3e-7)."""
+        r = ti.cast(0.0, dt)
+        if ti.static(use_fast):
+            y = ti.min(ti.max(x, -87.0), 88.0)
+            n = ti.floor(y * 1.4426950408889634 + 0.5)
+            f = y - n * 0.693145751953125 - n * 1.4286068203094172e-06
+            poly = 1.0 + f * (1.0 + f * (0.5 + f * (1.0 / 6.0 + f * (1.0 / 24.0 + f * (
+                1.0 / 120.0 + f * (1.0 / 720.0 + f * (1.0 / 5040.0)))))))
+            r = poly * ti.bit_cast((ti.cast(n, ti.i32) + 127) << 23, ti.f32)
+        else:
+            r = ti.exp(x)
+        return r
+
+    @ti.func
+    def log_(x):
+        """log of a positive normal number; in float32 via the exponent bits and an atanh series."""
+        r = ti.cast(0.0, dt)
+        if ti.static(use_fast):
+            bits = ti.bit_cast(x, ti.i32)
+            e = ((bits >> 23) & 0xFF) - 127
+            m = ti.bit_cast((bits & 0x007FFFFF) | 0x3F800000, ti.f32)
+            if m > 1.4142135623730951:
+                m *= 0.5
+                e += 1
+            z = (m - 1.0) / (m + 1.0)
+            z2 = z * z
+            poly = z * (2.0 + z2 * (2.0 / 3.0 + z2 * (2.0 / 5.0 + z2 * (2.0 / 7.0 + z2 * (2.0 / 9.0)))))
+            r = ti.cast(e, ti.f32) * 0.6931471805599453 + poly
+        else:
+            r = ti.log(x)
+        return r
+
+    @ti.func
+    def load(tab: ti.template(), b, p):
+        """A primitive's mean, rotation, log-scales, box half-extents, eps1, eps2 and opacity."""
+        m = ti.Vector([tab[b, p, 0], tab[b, p, 1], tab[b, p, 2]], dt)
+        R = ti.Matrix.zero(dt, 3, 3)
         for j in ti.static(range(3)):
-            t[j] = tab[b, p, 3 + 3 * j] * d[0] + tab[b, p, 4 + 3 * j] * d[1] + tab[b, p, 5 + 3 * j] * d[2]
-        return d, t
+            for k in ti.static(range(3)):
+                R[j, k] = tab[b, p, 3 + 3 * j + k]
+        ls = ti.Vector([tab[b, p, 12], tab[b, p, 13], tab[b, p, 14]], dt)
+        e = ti.Vector([tab[b, p, 15], tab[b, p, 16], tab[b, p, 17]], dt)
+        return m, R, ls, e, tab[b, p, 18], tab[b, p, 19], tab[b, p, 20]
 
     @ti.func
-    def in_box(tab: ti.template(), b, p, t):
-        return (
-            ti.abs(t[0]) < tab[b, p, 15] and ti.abs(t[1]) < tab[b, p, 16] and ti.abs(t[2]) < tab[b, p, 17]
-        )
+    def column_range(m, R, e, x, y, oz, vz, z0, z1):
+        """Voxel rows ``[lo, hi]`` of the column at (x, y) that can lie in the oriented box.
+
+        Along the column ``t_j(z) = a_j + R_j2 z``; each ``|t_j| < e_j`` bounds z. The range is
+        widened by one voxel: the box test of each voxel decides.
+        """
+        zlo = oz - 1e30
+        zhi = oz + 1e30
+        for j in ti.static(range(3)):
+            a = R[j, 0] * (x - m[0]) + R[j, 1] * (y - m[1]) - R[j, 2] * m[2]
+            r = R[j, 2]
+            if ti.abs(r) > 1e-12:
+                za = (-e[j] - a) / r
+                zb = (e[j] - a) / r
+                zlo = ti.max(zlo, ti.min(za, zb))
+                zhi = ti.min(zhi, ti.max(za, zb))
+            elif ti.abs(a) >= e[j]:
+                zhi = zlo - 1.0
+        lo = z1 + 1
+        hi = z1
+        if zhi >= zlo:
+            lo = ti.max(z0, ti.cast(ti.floor((zlo - oz) / vz - 0.5), ti.i32))
+            hi = ti.min(z1, ti.cast(ti.ceil((zhi - oz) / vz - 0.5), ti.i32))
+        return lo, hi
 
     @ti.func
-    def shape_terms(tab: ti.template(), b, p, t, floor):
-        """u_j = log|t_j| - log s_j, the two terms g, h of f and the log-sum-exp pieces."""
+    def in_box(t, e):
+        return ti.abs(t[0]) < e[0] and ti.abs(t[1]) < e[1] and ti.abs(t[2]) < e[2]
+
+    @ti.func
+    def shape_terms(t, ls, e1, e2, floor, level):
+        """u_j = log|t_j| - log s_j, the terms g, h of f = g + h and the log-sum-exp pieces.
+
+        The z term comes first: where it alone reaches the cut-off level (f >= F means
+        q <= tau) the x-y terms are skipped and g is returned as ``level``.
+        """
         u = ti.Vector([0.0, 0.0, 0.0], dt)
-        for j in ti.static(range(3)):
-            u[j] = ti.log(ti.max(ti.abs(t[j]), floor)) - tab[b, p, 12 + j]
-        e1 = tab[b, p, 18]
-        e2 = tab[b, p, 19]
-        k2 = 2.0 / e2
-        A = k2 * u[0]
-        Bv = k2 * u[1]
-        mx = ti.max(A, Bv)
-        ex = ti.exp(-ti.abs(A - Bv))
-        lse = mx + ti.log(1.0 + ex)
-        g = ti.exp(ti.min(e2 / e1 * lse, EXP_MAX))
-        h = ti.exp(ti.min(2.0 / e1 * u[2], EXP_MAX))
+        u[2] = log_(ti.max(ti.abs(t[2]), floor)) - ls[2]
+        h = exp_(ti.min(2.0 / e1 * u[2], EXP_MAX))
+        A = ti.cast(0.0, dt)
+        Bv = ti.cast(0.0, dt)
+        ex = ti.cast(0.0, dt)
+        lse = ti.cast(0.0, dt)
+        g = level
+        if h < level:
+            for j in ti.static(range(2)):
+                u[j] = log_(ti.max(ti.abs(t[j]), floor)) - ls[j]
+            k2 = 2.0 / e2
+            A = k2 * u[0]
+            Bv = k2 * u[1]
+            ex = exp_(-ti.abs(A - Bv))
+            lse = ti.max(A, Bv) + log_(1.0 + ex)
+            g = exp_(ti.min(e2 / e1 * lse, EXP_MAX))
         return u, A, Bv, ex, lse, g, h
 
     @ti.kernel
     def fwd(
         tab: nd(3),
         sem: nd(3),
+        ranges: nd(3, ti.i32),
         start: nd(1, ti.i32),
         prims: nd(1, ti.i32),
         log_free: nd(2),
@@ -76,34 +151,48 @@ def build(dtype_name: str, num_classes: int):
         votes: nd(3),
         ox: dt, oy: dt, oz: dt, vx: dt, vy: dt, vz: dt,
         X: ti.i32, Y: ti.i32, Z: ti.i32,
-        tx: ti.i32, ty: ti.i32, tz: ti.i32, TY: ti.i32, TZ: ti.i32, T: ti.i32,
-        tau: dt, floor: dt, cap: dt,
+        tx: ti.i32, ty: ti.i32, tz: ti.i32, TX: ti.i32, TY: ti.i32, TZ: ti.i32,
+        tau: dt, floor: dt, cap: dt, level: dt,
     ):
+        # One thread per tile; tiles are disjoint, so plain (non-atomic) adds into the outputs.
         B = log_free.shape[0]
         inv = 1.0 / (1.0 - tau)
-        for b, ix, iy, iz in ti.ndrange(B, X, Y, Z):
-            x = ti.Vector([ox + (ix + 0.5) * vx, oy + (iy + 0.5) * vy, oz + (iz + 0.5) * vz], dt)
-            tile = b * T + ((ix // tx) * TY + iy // ty) * TZ + iz // tz
-            s_acc = ti.cast(0.0, dt)
-            w_acc = ti.cast(0.0, dt)
-            v_acc = ti.Vector.zero(dt, ti.max(C, 1))
-            for j in range(start[tile], start[tile + 1]):
+        T = TX * TY * TZ
+        ti.loop_config(block_dim=8)
+        for b, tile in ti.ndrange(B, T):
+            bx = tile // (TY * TZ) * tx
+            by = tile // TZ % TY * ty
+            bz = tile % TZ * tz
+            for j in range(start[b * T + tile], start[b * T + tile + 1]):
                 p = prims[j]
-                _, t = local_coords(tab, b, p, x)
-                if in_box(tab, b, p, t):
-                    _, _, _, _, _, g, h = shape_terms(tab, b, p, t, floor)
-                    qc = (ti.exp(-0.5 * (g + h)) - tau) * inv
-                    if qc > 0:
-                        s_acc += ti.log(1.0 - ti.min(qc, cap))
-                        aq = tab[b, p, 20] * qc
-                        w_acc += aq
-                        for k in ti.static(range(C)):
-                            v_acc[k] += aq * sem[b, p, k]
-            n = (ix * Y + iy) * Z + iz
-            log_free[b, n] = s_acc
-            weight[b, n] = w_acc
-            for k in ti.static(range(C)):
-                votes[b, n, k] = v_acc[k]
+                m, R, ls, e, e1, e2, a = load(tab, b, p)
+                c = ti.Vector.zero(dt, CV)
+                for k in ti.static(range(C)):
+                    c[k] = sem[b, p, k]
+                x0 = ti.max(bx, ranges[b, p, 0])
+                x1 = ti.min(bx + tx - 1, ranges[b, p, 1])
+                y0 = ti.max(by, ranges[b, p, 2])
+                y1 = ti.min(by + ty - 1, ranges[b, p, 3])
+                z0 = ti.max(bz, ranges[b, p, 4])
+                z1 = ti.min(bz + tz - 1, ranges[b, p, 5])
+                for ix in range(x0, x1 + 1):
+                    x = ox + (ix + 0.5) * vx
+                    for iy in range(y0, y1 + 1):
+                        y = oy + (iy + 0.5) * vy
+                        lo, hi = column_range(m, R, e, x, y, oz, vz, z0, z1)
+                        for iz in range(lo, hi + 1):
+                            d = ti.Vector([x, y, oz + (iz + 0.5) * vz], dt) - m
+                            t = R @ d
+                            if in_box(t, e):
+                                _, _, _, _, _, g, h = shape_terms(t, ls, e1, e2, floor, level)
+                                qc = (exp_(-0.5 * (g + h)) - tau) * inv
+                                if g + h < level and qc > 0:
+                                    n = (ix * Y + iy) * Z + iz
+                                    log_free[b, n] = log_free[b, n] + log_(1.0 - ti.min(qc, cap))
+                                    aq = a * qc
+                                    weight[b, n] = weight[b, n] + aq
+                                    for k in ti.static(range(C)):
+                                        votes[b, n, k] = votes[b, n, k] + aq * c[k]
 
     @ti.kernel
     def bwd(
@@ -117,17 +206,16 @@ def build(dtype_name: str, num_classes: int):
         g_sem: nd(3),
         ox: dt, oy: dt, oz: dt, vx: dt, vy: dt, vz: dt,
         Y: ti.i32, Z: ti.i32,
-        tau: dt, floor: dt, cap: dt,
+        tau: dt, floor: dt, cap: dt, level: dt,
     ):
+        # One thread per primitive: re-evaluate its pairs, accumulate in registers, store once.
         B = tab.shape[0]
         P = tab.shape[1]
         inv = 1.0 / (1.0 - tau)
         ti.loop_config(block_dim=4)
         for b, p in ti.ndrange(B, P):
-            a = tab[b, p, 20]
-            e1 = tab[b, p, 18]
-            e2 = tab[b, p, 19]
-            c = ti.Vector.zero(dt, ti.max(C, 1))
+            m, R, ls, e, e1, e2, a = load(tab, b, p)
+            c = ti.Vector.zero(dt, CV)
             for k in ti.static(range(C)):
                 c[k] = sem[b, p, k]
             g_t = ti.Vector([0.0, 0.0, 0.0], dt)  # sum of dL/dt
@@ -136,17 +224,20 @@ def build(dtype_name: str, num_classes: int):
             g_e1 = ti.cast(0.0, dt)
             g_e2 = ti.cast(0.0, dt)
             g_a = ti.cast(0.0, dt)
-            g_c = ti.Vector.zero(dt, ti.max(C, 1))
+            g_c = ti.Vector.zero(dt, CV)
             for ix in range(ranges[b, p, 0], ranges[b, p, 1] + 1):
+                x = ox + (ix + 0.5) * vx
                 for iy in range(ranges[b, p, 2], ranges[b, p, 3] + 1):
-                    for iz in range(ranges[b, p, 4], ranges[b, p, 5] + 1):
-                        x = ti.Vector([ox + (ix + 0.5) * vx, oy + (iy + 0.5) * vy, oz + (iz + 0.5) * vz], dt)
-                        d, t = local_coords(tab, b, p, x)
-                        if in_box(tab, b, p, t):
-                            u, A, Bv, ex, lse, g, h = shape_terms(tab, b, p, t, floor)
-                            q = ti.exp(-0.5 * (g + h))
+                    y = oy + (iy + 0.5) * vy
+                    lo, hi = column_range(m, R, e, x, y, oz, vz, ranges[b, p, 4], ranges[b, p, 5])
+                    for iz in range(lo, hi + 1):
+                        d = ti.Vector([x, y, oz + (iz + 0.5) * vz], dt) - m
+                        t = R @ d
+                        if in_box(t, e):
+                            u, A, Bv, ex, lse, g, h = shape_terms(t, ls, e1, e2, floor, level)
+                            q = exp_(-0.5 * (g + h))
                             qc = (q - tau) * inv
-                            if qc > 0:
+                            if g + h < level and qc > 0:
                                 n = (ix * Y + iy) * Z + iz
                                 gw = g_weight[b, n]
                                 for k in ti.static(range(C)):
@@ -171,17 +262,16 @@ def build(dtype_name: str, num_classes: int):
                                 for j in ti.static(range(3)):
                                     gu = g_f * df_du[j]
                                     g_u[j] += gu
-                                    at = ti.abs(t[j])
-                                    if at > floor:
+                                    if ti.abs(t[j]) > floor:
                                         gt = gu / t[j]
                                         g_t[j] += gt
                                         for k in ti.static(range(3)):
                                             g_r[j, k] += gt * d[k]
                                 g_e1 += g_f * (-(g * lse * e2 + 2.0 * h * u[2]) / (e1 * e1))
                                 g_e2 += g_f * (g * lse / e1 - g * (e2 / e1) * (s_a * u[0] + s_b * u[1]) * 2.0 / (e2 * e2))
+            g_m = -(R.transpose() @ g_t)  # t = R (x - m)
             for k in ti.static(range(3)):
-                # t = R (x - m): dL/dm_k = -sum_j R_jk dL/dt_j
-                g_tab[b, p, k] = -(tab[b, p, 3 + k] * g_t[0] + tab[b, p, 6 + k] * g_t[1] + tab[b, p, 9 + k] * g_t[2])
+                g_tab[b, p, k] = g_m[k]
             for j in ti.static(range(3)):
                 for k in ti.static(range(3)):
                     g_tab[b, p, 3 + 3 * j + k] = g_r[j, k]

@@ -61,12 +61,15 @@ class SupportPlan:
         half_extent: ``(B, P, 3)`` half-extents of the oriented support box, local axes.
         ranges: ``(B, P, 6)`` int32 inclusive voxel index ranges ``x0, x1, y0, y1, z0, z1`` of the
             box's axis-aligned hull, clamped to the grid (``x0 > x1`` when it misses the grid).
+        means, rot: ``(B, P, 3)``, ``(B, P, 3, 3)`` detached copies the boxes were built from.
     """
 
     grid: GridSpec
     threshold: float
     half_extent: torch.Tensor
     ranges: torch.Tensor
+    means: torch.Tensor
+    rot: torch.Tensor
 
     @property
     def candidate_voxels(self) -> torch.Tensor:
@@ -107,7 +110,7 @@ def plan_support(means, rot, scales, eps1, grid: GridSpec, threshold: float) -> 
     lo = torch.where(empty, shape, lo)  # canonical empty range: lo = n > hi
     hi = torch.where(empty, shape - 1, hi)
     ranges = torch.stack([lo, hi], dim=-1).reshape(*lo.shape[:-1], 6).to(torch.int32).contiguous()
-    return SupportPlan(grid=grid, threshold=threshold, half_extent=half.contiguous(), ranges=ranges)
+    return SupportPlan(grid=grid, threshold=threshold, half_extent=half.contiguous(), ranges=ranges, means=means, rot=rot)
 
 
 @torch.no_grad()
@@ -144,7 +147,20 @@ def bin_tiles(plan: SupportPlan, tile: tuple[int, int, int] = DEFAULT_TILE):
     dy = (local // n_f[:, 2]) % n_f[:, 1]
     dx = local // (n_f[:, 2] * n_f[:, 1])
     b = owner // P
-    tile_id = b * T + ((lo_f[:, 0] + dx) * tiles[1] + lo_f[:, 1] + dy) * tiles[2] + lo_f[:, 2] + dz
+    tix, tiy, tiz = lo_f[:, 0] + dx, lo_f[:, 1] + dy, lo_f[:, 2] + dz
+    # Cull tiles outside the oriented box: separating axes along the box's own axes.
+    g = plan.grid
+    dt_ = plan.half_extent.dtype
+    voxel = torch.tensor(g.voxel_size, dtype=dt_, device=dev)
+    origin = torch.tensor(g.origin, dtype=dt_, device=dev)
+    half_tile = 0.5 * size.to(dt_) * voxel
+    centre = origin + (torch.stack([tix, tiy, tiz], -1).to(dt_) + 0.5) * size.to(dt_) * voxel
+    rot = plan.rot.reshape(-1, 3, 3)[owner]
+    t = torch.einsum("kij,kj->ki", rot, centre - plan.means.reshape(-1, 3)[owner])
+    reach = plan.half_extent.reshape(-1, 3)[owner] + (rot.abs() * half_tile).sum(-1)
+    keep = (t.abs() <= reach).all(-1)
+    owner, b, tix, tiy, tiz = owner[keep], b[keep], tix[keep], tiy[keep], tiz[keep]
+    tile_id = b * T + (tix * tiles[1] + tiy) * tiles[2] + tiz
     tile_id, order = torch.sort(tile_id, stable=True)
     prims = (owner[order] % P).to(torch.int32).contiguous()
     start = torch.zeros(B * T + 1, dtype=torch.int64, device=dev)

@@ -7,9 +7,14 @@ from torch.autograd.function import once_differentiable
 
 from . import runtime
 from .kernels import CONSTANTS, TABLE_WIDTH, build
-from .support import DEFAULT_TILE, SupportPlan, bin_tiles
+from .support import DEFAULT_TILE, SupportPlan, bin_tiles, cutoff_level
 
 _DTYPES = {torch.float32: "f32", torch.float64: "f64"}
+
+
+def _level(plan: SupportPlan) -> float:
+    """The cut-off level F of f (``q <= tau`` where ``f >= F``), finite for the kernels."""
+    return min(cutoff_level(plan.threshold), 1e30)
 
 
 def _grid_args(plan: SupportPlan, dtype):
@@ -38,21 +43,17 @@ class _MixtureFunction(torch.autograd.Function):
             dim=-1,
         ).detach().contiguous()
         sem = semantics.detach().contiguous() if C else torch.zeros(1, 1, 1, **kw)
-        log_free = torch.empty(B, N, **kw)
-        weight = torch.empty(B, N, **kw)
-        votes = torch.empty(B, N, C, **kw) if C else torch.zeros(1, 1, 1, **kw)
-        if P == 0:
-            log_free.zero_()
-            weight.zero_()
-            votes.zero_()
-        else:
+        log_free = torch.zeros(B, N, **kw)
+        weight = torch.zeros(B, N, **kw)
+        votes = torch.zeros(B, N, C, **kw) if C else torch.zeros(1, 1, 1, **kw)
+        if P:
             runtime.ensure(means.device.type)
             fwd, _ = build(_DTYPES[means.dtype], C)
             tiles, start, prims = bin_tiles(plan, tile)
             fwd(
-                table, sem, start, prims, log_free, weight, votes,
-                *_grid_args(plan, means.dtype), X, Y, Z, *tile, tiles[1], tiles[2],
-                tiles[0] * tiles[1] * tiles[2], plan.threshold, CONSTANTS["floor"], CONSTANTS["cap"],
+                table, sem, plan.ranges, start, prims, log_free, weight, votes,
+                *_grid_args(plan, means.dtype), X, Y, Z, *tile, *tiles,
+                plan.threshold, CONSTANTS["floor"], CONSTANTS["cap"], _level(plan),
             )
         ctx.save_for_backward(table, sem)
         ctx.plan = plan
@@ -78,7 +79,7 @@ class _MixtureFunction(torch.autograd.Function):
             X, Y, Z = plan.grid.shape
             bwd(
                 table, sem, plan.ranges, g_log_free, g_weight, g_votes, g_tab, g_sem,
-                *_grid_args(plan, table.dtype), Y, Z, plan.threshold, CONSTANTS["floor"], CONSTANTS["cap"],
+                *_grid_args(plan, table.dtype), Y, Z, plan.threshold, CONSTANTS["floor"], CONSTANTS["cap"], _level(plan),
             )
         return (
             g_tab[..., 0:3],
