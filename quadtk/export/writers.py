@@ -34,7 +34,7 @@ JSON_VERSION = 1
 
 __all__ = [
     "MESH_FORMATS", "write_mesh", "write_primitive_meshes", "write_point_cloud",
-    "write_primitives_json", "read_primitives_json", "atomic_path",
+    "write_primitives_json", "read_primitives_json", "atomic_path", "InputError", "load_scene_file", "export_file",
 ]
 
 
@@ -369,3 +369,122 @@ def read_primitives_json(path):
         raise ValueError(f"{path}: {e}") from None
     grid = GridSpec.from_dict(doc["grid"]) if doc.get("grid") else None
     return sq, grid, doc.get("metadata") or {}
+
+
+# ---------------------------------------------------------------------------------------
+# Input files and the export entry point
+# ---------------------------------------------------------------------------------------
+
+
+class InputError(ValueError):
+    """An input file is missing, unreadable or of an unknown kind (one-line message)."""
+
+
+def load_scene_file(path):
+    """Load a primitives file or a voxel-grid file.
+
+    Tried in order: a JSON file of :func:`write_primitives_json`; ``quadtk.io.primitives.load_primitives``
+    (when that module exists); ``quadtk.io.grids.load_grid`` (when it exists); a dense ``.npy``
+    label volume ``(X, Y, Z)`` (integer, 0..17), whose grid is the SurroundOcc grid when the
+    shape is 200x200x16, else 0.5 m voxels from the origin.
+
+    Returns:
+        ``(item, grid)``: a ``Superquadrics`` (B = 1) or a ``render.VoxelScene``, and its
+        ``GridSpec`` (``None`` if a primitives file has none).
+
+    Raises:
+        InputError: with a one-line reason.
+    """
+    from ..core.grid import GridSpec
+    from .render import VoxelScene
+
+    p = Path(path)
+    if not p.exists():
+        raise InputError(f"{p} does not exist")
+    if not p.is_file():
+        raise InputError(f"{p} is not a file")
+    errors = []
+    if p.suffix.lower() == ".json":
+        try:
+            sq, grid, _ = read_primitives_json(p)
+            return sq, grid
+        except ValueError as e:
+            errors.append(str(e))
+    try:
+        from ..io.primitives import load_primitives  # written by a colleague; optional here
+    except ImportError:
+        load_primitives = None
+    if load_primitives is not None and p.suffix.lower() != ".npy":
+        try:
+            sq, grid, _ = load_primitives(p)
+            return sq, grid
+        except Exception as e:  # noqa: BLE001 - any failure means "not this kind of file"
+            errors.append(f"not a primitives file ({e})")
+    try:
+        from ..io.grids import load_grid
+    except ImportError:
+        load_grid = None
+    if load_grid is not None:
+        try:
+            g = load_grid(p)
+            return VoxelScene(np.asarray(g.labels), g.grid), g.grid
+        except Exception as e:  # noqa: BLE001
+            errors.append(f"not a grid file ({e})")
+    if p.suffix.lower() == ".npy":
+        try:
+            lab = np.load(p, allow_pickle=False)
+        except (ValueError, OSError) as e:
+            raise InputError(f"{p} is not a readable .npy file ({e})") from None
+        if lab.ndim != 3 or not np.issubdtype(lab.dtype, np.integer):
+            raise InputError(f"{p}: expected a dense integer (X, Y, Z) label volume, got {lab.dtype} {lab.shape}")
+        if lab.size and (lab.min() < 0 or lab.max() > 255):
+            raise InputError(f"{p}: labels must be in 0..255")
+        grid = GridSpec.surroundocc() if lab.shape == (200, 200, 16) else GridSpec((0.0, 0.0, 0.0), 0.5, lab.shape)
+        return VoxelScene(lab.astype(np.uint8), grid), grid
+    raise InputError(errors[0] if errors else f"{p}: unknown input (expected primitives .json or a grid .npy)")
+
+
+def export_file(
+    src,
+    out,
+    fmt: str | None = None,
+    per_primitive: bool = False,
+    resolution: int = 24,
+    min_opacity: float = 0.05,
+    points: bool = False,
+    overwrite: bool = False,
+) -> Path:
+    """Export a primitives or grid file (see :func:`load_scene_file`) to ``out``.
+
+    Args:
+        fmt: ``ply``, ``obj``, ``glb``, ``gltf`` or ``json`` (default: from the suffix of ``out``).
+        per_primitive: one mesh per primitive with index and class kept (superquadrics only).
+        points: write a grid's voxel centres as a coloured point cloud (.ply) instead of cubes.
+
+    Raises:
+        InputError, ValueError, FileExistsError: with one-line messages.
+    """
+    from ..core.superquadrics import Superquadrics
+    from .mesh import primitive_meshes, scene_mesh, voxel_mesh, voxel_points
+
+    item, grid = load_scene_file(src)
+    f = (fmt or Path(out).suffix.lstrip(".")).lower()
+    if f == "json":
+        if not isinstance(item, Superquadrics):
+            raise ValueError("JSON export is for superquadrics; a voxel grid exports as ply, obj, glb or gltf")
+        return write_primitives_json(item, out, grid=grid, overwrite=overwrite)
+    _format_of(out, f)
+    if isinstance(item, Superquadrics):
+        if points:
+            raise ValueError("--points is for voxel grids")
+        if per_primitive:
+            return write_primitive_meshes(primitive_meshes(item, resolution, min_opacity), out, overwrite, f)
+        return write_mesh(scene_mesh(item, resolution, min_opacity), out, overwrite, f)
+    if per_primitive:
+        raise ValueError("--per-primitive is for superquadrics, not voxel grids")
+    if points:
+        if f != "ply":
+            raise ValueError("point clouds are written as .ply")
+        pts, cols = voxel_points(item.labels, item.grid)
+        return write_point_cloud(pts, cols, out, overwrite)
+    return write_mesh(voxel_mesh(item.labels, item.grid), out, overwrite, f)

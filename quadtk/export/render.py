@@ -1,0 +1,432 @@
+"""Headless pictures: perspective renders through Open3D's offscreen renderer, and BEV maps.
+
+Perspective renders use ``open3d.visualization.rendering.OffscreenRenderer`` (Filament). On a
+machine without a GPU or display it runs on Mesa's CPU drivers (llvmpipe through Vulkan or
+EGL; Debian packages libvulkan1 mesa-vulkan-drivers libegl1 libgl1): Open3D 0.20 notices that
+GLFW cannot open a display and falls back to headless mode by itself; we also set
+``EGL_PLATFORM=surfaceless`` (unless already set) for its EGL path. Each render runs in a fresh
+Python subprocess (this file run as a script, importing only numpy and Open3D): a renderer
+that cannot start, or crashes inside Filament, then becomes a one-line :class:`RenderError`
+instead of killing the caller, and Filament's console chatter stays out of the caller's output.
+(In-process rendering, ``isolate=False``, also works with Open3D 0.20, which allows several
+renderers per process.)
+
+Colours: lighting is baked into the vertex colours (Lambert with a fixed sun plus ambient,
+clamped at 1) and drawn with the unlit shader and post-processing off, so faces facing the sun
+(e.g. voxel tops) show the exact class colour of ``PALETTE``.
+
+BEV maps need no renderer: the top-most drawn class of each ``(x, y)`` column, as an RGB image
+with +x (forward) up and +y (left) to the left, i.e. pixel ``(row, col) = (X-1-x, Y-1-y)``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "RenderError", "Camera", "VoxelScene", "default_camera", "shade", "render_meshes", "render_item",
+    "compose_side_by_side", "bev_map", "bev_image", "save_png", "render_to_png", "renderer_available",
+    "render_file", "display_available", "view_file",
+]
+
+_SUN = np.array([0.3, 0.4, 1.0]) / np.linalg.norm([0.3, 0.4, 1.0])
+_WORKER_TIMEOUT_S = 300
+
+
+class RenderError(RuntimeError):
+    """The offscreen renderer could not start or failed; the message is one line saying why."""
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A perspective camera: ``eye`` looks at ``center`` with ``up``; vertical field of view in degrees."""
+
+    eye: tuple[float, float, float]
+    center: tuple[float, float, float]
+    up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    fov_deg: float = 50.0
+
+
+@dataclass
+class VoxelScene:
+    """A dense label volume ``labels`` ``(X, Y, Z)`` uint8 on ``grid`` (a ``GridSpec``)."""
+
+    labels: np.ndarray
+    grid: object
+
+
+def default_camera(lower, upper, fov_deg: float = 50.0) -> Camera:
+    """A three-quarter view from behind-left and above that frames the box ``[lower, upper]``.
+
+    For the LiDAR/ego frame (+x forward, +z up) the eye sits behind the scene (-x), to its
+    right (-y) and above, looking at the box centre.
+    """
+    lo, hi = np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64)
+    center = (lo + hi) / 2
+    radius = max(float(np.linalg.norm(hi - lo)) / 2, 1e-3)
+    direction = np.array([-0.75, -0.45, 0.85])
+    direction /= np.linalg.norm(direction)
+    dist = radius / np.tan(np.radians(fov_deg) / 2) * 1.05
+    return Camera(tuple(center + direction * dist), tuple(center), (0.0, 0.0, 1.0), fov_deg)
+
+
+def shade(normals: np.ndarray, colors: np.ndarray, ambient: float = 0.5, diffuse: float = 0.6) -> np.ndarray:
+    """Baked Lambert shading: ``colors * min(1, ambient + diffuse * max(0, n . sun))`` ``(V, 3)``."""
+    lam = np.clip(normals @ _SUN, 0.0, None)
+    return np.clip(colors * np.minimum(1.0, ambient + diffuse * lam)[:, None], 0.0, 1.0)
+
+
+def _mesh_for_render(mesh) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    cols = mesh.colors if mesh.colors is not None else np.full((mesh.num_vertices, 3), 0.7)
+    return (
+        mesh.vertices.astype(np.float32),
+        mesh.triangles.astype(np.int32),
+        shade(mesh.vertex_normals(), cols).astype(np.float32),
+    )
+
+
+def render_meshes(
+    meshes: list,
+    width: int = 1024,
+    height: int = 768,
+    camera: Camera | None = None,
+    background=(1.0, 1.0, 1.0),
+    isolate: bool = True,
+) -> np.ndarray:
+    """Render :class:`~quadtk.export.mesh.Mesh` objects to an RGB image ``(height, width, 3)`` uint8.
+
+    Args:
+        meshes: meshes with vertex colours (world coordinates).
+        camera: defaults to :func:`default_camera` of the meshes' bounds.
+        isolate: render in a fresh subprocess (default; see module doc).
+
+    Raises:
+        RenderError: the offscreen renderer is missing or failed (one line).
+    """
+    from .mesh import Mesh
+
+    if width < 16 or height < 16:
+        raise ValueError(f"image size must be at least 16x16, got {width}x{height}")
+    mesh = Mesh.concatenate([m for m in meshes if m.num_triangles])
+    if camera is None:
+        if mesh.num_vertices:
+            camera = default_camera(mesh.vertices.min(axis=0), mesh.vertices.max(axis=0))
+        else:
+            camera = default_camera((-1, -1, -1), (1, 1, 1))
+    if mesh.num_triangles:
+        v, t, c = _mesh_for_render(mesh)
+    else:
+        v, t, c = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.float32)
+    job = {
+        "width": int(width), "height": int(height), "eye": list(camera.eye), "center": list(camera.center),
+        "up": list(camera.up), "fov": float(camera.fov_deg), "background": [float(x) for x in background],
+    }
+    with tempfile.TemporaryDirectory(prefix="quadtk-render-") as tmp:
+        np.savez(Path(tmp) / "mesh.npz", vertices=v, triangles=t, colors=c)
+        (Path(tmp) / "job.json").write_text(json.dumps(job))
+        if isolate:
+            _run_worker(Path(tmp))
+        else:
+            _worker_main(Path(tmp))
+        return np.load(Path(tmp) / "image.npy")
+
+
+def _worker_env() -> dict:
+    env = dict(os.environ)
+    env.setdefault("EGL_PLATFORM", "surfaceless")
+    return env
+
+
+def _run_worker(job_dir: Path) -> None:
+    try:
+        proc = subprocess.run(
+            [sys.executable, str(Path(__file__).resolve()), "--worker", str(job_dir)],
+            capture_output=True, text=True, timeout=_WORKER_TIMEOUT_S, env=_worker_env(),
+        )
+    except subprocess.TimeoutExpired:
+        raise RenderError(f"the offscreen renderer did not finish within {_WORKER_TIMEOUT_S} s") from None
+    if proc.returncode != 0 or not (job_dir / "image.npy").exists():
+        raise RenderError(_failure_line(proc.returncode, proc.stdout + "\n" + proc.stderr))
+
+
+def _failure_line(rc: int, output: str) -> str:
+    lines = [ln.strip() for ln in output.splitlines() if ln.strip()]
+    tagged = [ln for ln in lines if ln.startswith("RENDER-ERROR:")]
+    if tagged:
+        return tagged[-1].split(":", 1)[1].strip()
+    hints = [ln for ln in lines if any(w in ln.lower() for w in ("egl", "vulkan", "error", "failed", "cannot"))]
+    why = hints[-1] if hints else (lines[-1] if lines else "no output")
+    sig = f"signal {-rc}" if rc < 0 else f"exit code {rc}"
+    return (f"Open3D's offscreen renderer failed ({sig}): {why[:200]} — it needs EGL or Vulkan "
+            "(e.g. Debian packages libegl1 libgl1 libvulkan1 mesa-vulkan-drivers)")
+
+
+def _worker_main(job_dir: Path) -> None:
+    """Render ``job_dir/mesh.npz`` with ``job_dir/job.json`` into ``job_dir/image.npy``."""
+    try:
+        import open3d as o3d
+        from open3d.visualization import rendering
+    except ImportError as e:
+        raise RenderError(f"Open3D is not installed or cannot be imported ({e})") from None
+    job = json.loads((job_dir / "job.json").read_text())
+    data = np.load(job_dir / "mesh.npz")
+    try:
+        renderer = rendering.OffscreenRenderer(job["width"], job["height"])
+    except Exception as e:  # noqa: BLE001 - Open3D raises plain RuntimeError
+        raise RenderError(f"Open3D's offscreen renderer could not start: {e}") from None
+    scene = renderer.scene
+    scene.set_background(list(job["background"]) + [1.0])
+    scene.view.set_post_processing(False)
+    if len(data["triangles"]):
+        m = o3d.geometry.TriangleMesh(
+            o3d.utility.Vector3dVector(data["vertices"].astype(np.float64)),
+            o3d.utility.Vector3iVector(data["triangles"].astype(np.int32)),
+        )
+        m.vertex_colors = o3d.utility.Vector3dVector(data["colors"].astype(np.float64))
+        mat = rendering.MaterialRecord()
+        mat.shader = "defaultUnlit"
+        scene.add_geometry("scene", m, mat)
+    renderer.setup_camera(job["fov"], job["center"], job["eye"], job["up"])
+    img = np.asarray(renderer.render_to_image())
+    np.save(job_dir / "image.npy", np.ascontiguousarray(img[..., :3]).astype(np.uint8))
+
+
+@lru_cache(maxsize=1)
+def renderer_available() -> str | None:
+    """``None`` if the offscreen renderer works here, else the one-line reason (cached; ~2 s)."""
+    from .mesh import superquadric_mesh
+
+    try:
+        img = render_meshes([superquadric_mesh(color=(1.0, 0.0, 0.0))], 64, 48)
+    except RenderError as e:
+        return str(e)
+    if img.shape != (48, 64, 3):
+        return f"the offscreen renderer returned an image of shape {img.shape}"
+    return None
+
+
+# ---------------------------------------------------------------------------------------
+# Scenes -> pictures
+# ---------------------------------------------------------------------------------------
+
+
+def _item_mesh(item, resolution: int, min_opacity: float):
+    from ..core.superquadrics import Superquadrics
+    from .mesh import scene_mesh, voxel_mesh
+
+    if isinstance(item, Superquadrics):
+        return scene_mesh(item, resolution=resolution, min_opacity=min_opacity)
+    if isinstance(item, VoxelScene):
+        return voxel_mesh(item.labels, item.grid)
+    raise TypeError(f"cannot render a {type(item).__name__}; pass Superquadrics or VoxelScene")
+
+
+def _item_bounds(item, mesh, grid):
+    g = getattr(item, "grid", None) or grid
+    if g is not None:
+        return np.asarray(g.origin), np.asarray(g.upper)
+    if mesh.num_vertices:
+        return mesh.vertices.min(axis=0), mesh.vertices.max(axis=0)
+    return np.full(3, -1.0), np.full(3, 1.0)
+
+
+def render_item(
+    item, width: int = 1024, height: int = 768, camera: Camera | None = None, grid=None,
+    resolution: int = 24, min_opacity: float = 0.05, isolate: bool = True,
+) -> np.ndarray:
+    """Perspective RGB image ``(height, width, 3)`` uint8 of a ``Superquadrics`` or :class:`VoxelScene`.
+
+    The default camera frames ``grid`` (or the item's own grid, or its mesh bounds).
+    """
+    mesh = _item_mesh(item, resolution, min_opacity)
+    if camera is None:
+        camera = default_camera(*_item_bounds(item, mesh, grid))
+    return render_meshes([mesh], width, height, camera, isolate=isolate)
+
+
+def compose_side_by_side(images: list[np.ndarray], titles: list[str] | None = None, gap: int = 8) -> np.ndarray:
+    """Images ``(H, W_i, 3)`` side by side on white, with optional titles above (PIL's default font)."""
+    from PIL import Image, ImageDraw
+
+    h = max(im.shape[0] for im in images)
+    title_h = 24 if titles else 0
+    w = sum(im.shape[1] for im in images) + gap * (len(images) - 1)
+    canvas = Image.new("RGB", (w, h + title_h), (255, 255, 255))
+    draw = ImageDraw.Draw(canvas)
+    x = 0
+    for i, im in enumerate(images):
+        canvas.paste(Image.fromarray(np.ascontiguousarray(im, dtype=np.uint8)), (x, title_h))
+        if titles:
+            draw.text((x + 8, 5), titles[i], fill=(0, 0, 0))
+        x += im.shape[1] + gap
+    return np.asarray(canvas)
+
+
+def bev_map(labels: np.ndarray, include_noise: bool = False) -> np.ndarray:
+    """Top-most drawn class per column: ``(X, Y)`` uint8, 17 where a column is empty.
+
+    Classes 1..16 are drawn (0 too with ``include_noise``); 17 and other values are see-through.
+    """
+    from ..core.classes import EMPTY, NOISE
+
+    lab = np.asarray(labels)
+    if lab.ndim != 3:
+        raise ValueError(f"labels must be a 3-D (X, Y, Z) volume, got shape {lab.shape}")
+    drawn = (lab >= (NOISE if include_noise else 1)) & (lab < EMPTY)
+    Z = lab.shape[2]
+    top = Z - 1 - np.argmax(drawn[:, :, ::-1], axis=2)  # highest drawn z per column
+    out = np.take_along_axis(lab, top[:, :, None], axis=2)[:, :, 0].astype(np.uint8)
+    out[~drawn.any(axis=2)] = EMPTY
+    return out
+
+
+def bev_image(labels: np.ndarray, include_noise: bool = False, scale: int = 1) -> np.ndarray:
+    """RGB BEV image ``(X*scale, Y*scale, 3)`` uint8 of :func:`bev_map`, +x up and +y left; empty is white."""
+    from .mesh import palette_colors
+
+    top = bev_map(labels, include_noise)
+    rgb = np.round(palette_colors(top) * 255).astype(np.uint8)
+    rgb = rgb[::-1, ::-1]  # row = X-1-x (forward up), col = Y-1-y (left on the left)
+    if scale > 1:
+        rgb = np.repeat(np.repeat(rgb, scale, axis=0), scale, axis=1)
+    return np.ascontiguousarray(rgb)
+
+
+def save_png(image: np.ndarray, path, overwrite: bool = False) -> Path:
+    """Write an RGB image ``(H, W, 3)`` uint8 as PNG, atomically (see ``writers.atomic_path``)."""
+    from PIL import Image
+
+    from .writers import atomic_path
+
+    with atomic_path(path, overwrite) as tmp:
+        Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8)).save(tmp, format="PNG")
+    return Path(path)
+
+
+def _labels_of(item, grid, bev_method: str):
+    """Label volume of an item for BEV maps."""
+    from ..core.superquadrics import Superquadrics
+    from .mesh import primitives_to_labels
+
+    if isinstance(item, VoxelScene):
+        return item.labels
+    if not isinstance(item, Superquadrics):
+        raise TypeError(f"cannot map a {type(item).__name__}")
+    if grid is None:
+        raise ValueError("a BEV map of superquadrics needs a grid spec (none in the primitives file)")
+    if bev_method == "mixture":
+        from ..ops import superquadric_mixture
+
+        out = superquadric_mixture(item.map(lambda t: t[:1].float()), grid, semantics=True)
+        return out.probs[0].argmax(dim=0).to("cpu").numpy().astype(np.uint8)
+    if bev_method == "iso":
+        return primitives_to_labels(item, grid)
+    raise ValueError(f"unknown BEV method {bev_method!r}; use 'mixture' or 'iso'")
+
+
+def render_to_png(
+    item,
+    out,
+    compare=None,
+    view: str = "perspective",
+    grid=None,
+    titles: tuple[str, str] = ("ground truth", "fit"),
+    width: int = 960,
+    height: int = 720,
+    resolution: int = 24,
+    min_opacity: float = 0.05,
+    bev_method: str = "mixture",
+    overwrite: bool = False,
+) -> Path:
+    """Render ``item`` (and ``compare`` beside it, same camera) to the PNG ``out``.
+
+    Args:
+        item, compare: ``Superquadrics`` or :class:`VoxelScene`.
+        view: ``"perspective"`` (Open3D offscreen) or ``"bev"`` (top-most class per column,
+            no renderer; superquadrics are voxelised on ``grid`` with the mixture op, or with
+            ``bev_method="iso"`` by their own q >= 0.5 regions).
+        grid: the grid framing the camera and voxelising superquadrics; defaults to a
+            ``VoxelScene``'s own grid.
+
+    Raises:
+        RenderError: the perspective renderer is unavailable; ``ValueError`` for bad options.
+    """
+    items = [item] if compare is None else [item, compare]
+    if grid is None:
+        grid = next((it.grid for it in items if isinstance(it, VoxelScene)), None)
+    if view == "perspective":
+        meshes = [_item_mesh(it, resolution, min_opacity) for it in items]
+        lo = np.min([_item_bounds(it, m, grid)[0] for it, m in zip(items, meshes)], axis=0)
+        hi = np.max([_item_bounds(it, m, grid)[1] for it, m in zip(items, meshes)], axis=0)
+        cam = default_camera(lo, hi)
+        w = width if compare is None else max(16, width // 2)
+        images = [render_meshes([m], w, height, cam) for m in meshes]
+    elif view == "bev":
+        scale = max(1, min(4, 800 // max(1, (grid.shape[0] if grid is not None else 200))))
+        images = [bev_image(_labels_of(it, grid, bev_method), scale=scale) for it in items]
+    else:
+        raise ValueError(f"unknown view {view!r}; use 'perspective' or 'bev'")
+    image = images[0] if compare is None else compose_side_by_side(images, list(titles))
+    return save_png(image, out, overwrite=overwrite)
+
+
+
+def render_file(src, out, compare=None, view: str = "perspective", titles=None, **kwargs) -> Path:
+    """Load ``src`` (and ``compare``) with ``writers.load_scene_file`` and :func:`render_to_png` them.
+
+    ``titles`` default to the two file names; other keyword arguments go to :func:`render_to_png`.
+    """
+    from .writers import load_scene_file
+
+    item, grid = load_scene_file(src)
+    other = None
+    if compare is not None:
+        other, grid2 = load_scene_file(compare)
+        grid = grid or grid2
+    if titles is None:
+        titles = (Path(src).name, Path(compare).name if compare is not None else "")
+    return render_to_png(item, out, compare=other, view=view, grid=grid, titles=tuple(titles), **kwargs)
+
+
+def display_available() -> str | None:
+    """``None`` if a window can be opened (DISPLAY or WAYLAND_DISPLAY set), else the reason."""
+    if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
+        return None
+    return "no display (DISPLAY / WAYLAND_DISPLAY unset); use `quadtk render` for a PNG instead"
+
+
+def view_file(src, resolution: int = 24, min_opacity: float = 0.05) -> None:
+    """Open an interactive Open3D window on a primitives or grid file.
+
+    Raises:
+        RenderError: no display is available (one line).
+    """
+    from .writers import load_scene_file
+
+    item, _ = load_scene_file(src)
+    why = display_available()
+    if why:
+        raise RenderError(why)
+    mesh = _item_mesh(item, resolution, min_opacity)
+    import open3d as o3d
+
+    om = mesh.to_open3d()
+    om.compute_vertex_normals()
+    o3d.visualization.draw_geometries([om], window_name=f"quadtk: {Path(src).name}")
+
+
+if __name__ == "__main__" and len(sys.argv) == 3 and sys.argv[1] == "--worker":
+    try:
+        _worker_main(Path(sys.argv[2]))
+    except RenderError as err:
+        print(f"RENDER-ERROR: {err}", file=sys.stderr)
+        sys.exit(3)

@@ -1,0 +1,138 @@
+"""Pictures of quadtk.export.render (offscreen Open3D, BEV maps) and the render/view CLI."""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+import torch
+import typer
+from PIL import Image
+from typer.testing import CliRunner
+
+from quadtk.core import PALETTE, GridSpec, Superquadrics
+from quadtk.export import render as R
+from quadtk.export import writers as W
+
+
+@pytest.fixture(scope="module")
+def renderer():
+    why = R.renderer_available()
+    if why is not None:
+        pytest.skip(f"offscreen renderer unavailable: {why}")
+
+
+def _boxes():
+    """Two box-like superquadrics (eps 0.1): a car and vegetation, side by side."""
+    return Superquadrics.create(
+        means=[[-2.0, 0.0, 0.0], [2.0, 0.0, 0.0]], scales=[[1.5, 1.5, 1.0]] * 2,
+        eps1=0.1, eps2=0.1, semantics=[4, 16], dtype=torch.float64,
+    )
+
+
+def _has_colour(img: np.ndarray, rgb, tol: int = 3, min_pixels: int = 50) -> bool:
+    d = np.abs(img.astype(int) - np.asarray(rgb)[None, None]).max(axis=-1)
+    return int((d <= tol).sum()) >= min_pixels
+
+
+def _app() -> typer.Typer:
+    from cli import render as cli_render
+
+    app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+    app.callback()(lambda: None)  # keep sub-command names as in the real `quadtk` app
+    cli_render.register(app)
+    return app
+
+
+def test_render_superquadrics_has_class_colours(renderer):
+    img = R.render_item(_boxes(), width=320, height=240)
+    assert img.shape == (240, 320, 3) and img.dtype == np.uint8
+    assert _has_colour(img, PALETTE[4]) and _has_colour(img, PALETTE[16])
+    assert _has_colour(img, (255, 255, 255))  # background
+    assert not _has_colour(img, PALETTE[3], min_pixels=1)  # no bus in the scene
+
+
+def test_render_voxels_and_side_by_side_png(renderer, tmp_path):
+    grid = GridSpec((-4.0, -4.0, -1.0), 0.5, (16, 16, 4))
+    lab = np.full(grid.shape, 17, np.uint8)
+    lab[:, :, 0] = 11
+    lab[4:8, 4:8, 1:3] = 10
+    vox = R.VoxelScene(lab, grid)
+    img = R.render_item(vox, width=200, height=150)
+    assert _has_colour(img, PALETTE[11]) and _has_colour(img, PALETTE[10])
+    out = R.render_to_png(vox, tmp_path / "cmp.png", compare=_boxes(), width=400, height=150)
+    with Image.open(out) as im:
+        assert im.size == (200 + 8 + 200, 150 + 24) and im.mode == "RGB"
+        arr = np.asarray(im)
+    assert _has_colour(arr[:, :200], PALETTE[11]) and _has_colour(arr[:, 208:], PALETTE[4])
+    with pytest.raises(FileExistsError):
+        R.render_to_png(vox, out)
+
+
+def test_worker_failure_is_one_line_render_error(monkeypatch):
+    monkeypatch.setattr(sys, "executable", "/bin/false")
+    with pytest.raises(R.RenderError) as info:
+        R.render_meshes([], 32, 32)
+    assert "\n" not in str(info.value) and "offscreen renderer failed" in str(info.value)
+
+
+def test_bev_map_top_most_class_and_orientation(tmp_path):
+    lab = np.full((4, 3, 5), 17, np.uint8)
+    lab[0, 0, 0] = 11  # road only
+    lab[1, 1, 0], lab[1, 1, 3] = 11, 4  # car on road: car is on top
+    lab[2, 2, 1], lab[2, 2, 4] = 16, 0  # noise on top is see-through by default
+    top = R.bev_map(lab)
+    assert top[0, 0] == 11 and top[1, 1] == 4 and top[2, 2] == 16 and top[3, 0] == 17
+    assert R.bev_map(lab, include_noise=True)[2, 2] == 0
+    img = R.bev_image(lab, scale=2)
+    assert img.shape == (8, 6, 3)
+    # +x up, +y left: voxel (x=0, y=0) is the bottom-right pixel block
+    assert tuple(img[-1, -1]) == PALETTE[11] and tuple(img[0, 0]) == PALETTE[17]
+    assert tuple(img[2 * (4 - 1 - 1), 2 * (3 - 1 - 1)]) == PALETTE[4]
+    out = R.save_png(img, tmp_path / "bev.png")
+    with Image.open(out) as im:
+        assert im.size == (6, 8)
+
+
+def test_bev_of_superquadrics_iso_and_mixture():
+    grid = GridSpec((-4.0, -4.0, -1.0), 0.5, (16, 16, 4))
+    sq = _boxes().map(lambda t: t.float())
+    for method in ("iso", "mixture"):
+        lab = R._labels_of(sq, grid, method)
+        top = R.bev_map(lab)
+        assert top[3, 8] == 4 and top[12, 8] == 16 and top[8, 0] == 17, method
+
+
+def test_cli_render_good_and_bad_inputs(renderer, tmp_path):
+    sq = _boxes()
+    src = W.write_primitives_json(sq, tmp_path / "prims.json", grid=GridSpec((-4.0, -4.0, -1.0), 0.5, (16, 16, 4)))
+    runner = CliRunner()
+    out = tmp_path / "pic.png"
+    res = runner.invoke(_app(), ["render", str(src), "--out", str(out), "--width", "160", "--height", "120"])
+    assert res.exit_code == 0, res.output
+    with Image.open(out) as im:
+        assert im.size == (160, 120)
+    res = runner.invoke(_app(), ["render", str(src), "--view", "bev", "--out", str(tmp_path / "bev.png"),
+                                 "--bev-method", "iso"])
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "bev.png").exists()
+
+
+def test_cli_render_errors(tmp_path, monkeypatch):
+    runner = CliRunner()
+    res = runner.invoke(_app(), ["render", str(tmp_path / "missing.json"), "--out", str(tmp_path / "x.png")])
+    assert res.exit_code != 0 and "does not exist" in res.output
+    assert len(res.output.strip().splitlines()) == 1 and "Traceback" not in res.output
+    bad = tmp_path / "corrupt.json"
+    bad.write_text('{"format": "quadtk.superquadrics", "primitives": [')
+    res = runner.invoke(_app(), ["render", str(bad), "--out", str(tmp_path / "x.png")])
+    assert res.exit_code != 0 and res.output.startswith("error:") and len(res.output.strip().splitlines()) == 1
+    np.save(tmp_path / "g.npy", np.zeros((4, 4), np.float32))
+    res = runner.invoke(_app(), ["render", str(tmp_path / "g.npy"), "--view", "bev", "--out", str(tmp_path / "x.png")])
+    assert res.exit_code != 0 and "label volume" in res.output
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    W.write_primitives_json(_boxes(), tmp_path / "p.json")
+    res = runner.invoke(_app(), ["view", str(tmp_path / "p.json")])
+    assert res.exit_code == 2 and "no display" in res.output and len(res.output.strip().splitlines()) == 1
