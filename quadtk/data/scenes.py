@@ -108,6 +108,8 @@ class SceneConfig:
         median_probability: chance that the main road has a median strip.
         crossing_road_probability: chance of a crossing road (a four-way or T junction).
         sidewalk_width: range of sidewalk widths.
+        hollow_buildings: buildings are one-voxel facades plus a roof, with unobserved (empty)
+            insides, like LiDAR-reconstructed ground truth; False fills them solid.
         noise_fraction: fraction of occupied voxels relabelled noise (class 0).
         Others: numbers of each kind of object (see the module docstring).
     """
@@ -390,6 +392,7 @@ class _Builder:
 
     # -- small helpers ------------------------------------------------------------------------
     def count(self, n: int) -> int:
+        """A config count scaled to this grid's ground area (positive counts stay >= 1)."""
         return 0 if n <= 0 else max(1, int(round(n * self.area_scale)))
 
     def uniform(self, lo: float, hi: float) -> float:
@@ -439,13 +442,11 @@ class _Builder:
             return None
         return _Patch(slice(ij[0], ij[0] + 1), slice(ij[1], ij[1] + 1), np.ones((1, 1), bool))
 
-    def is_free(self, p: _Patch | None, allowed, clear: _Patch | None = None, min_allowed=1.0) -> bool:
-        """Footprint cells are on ``allowed`` ground and the clearance footprint is unreserved."""
+    def is_free(self, p: _Patch | None, allowed, clear: _Patch | None = None) -> bool:
+        """All footprint cells are on ``allowed`` ground and the clearance footprint is unreserved."""
         if p is None:
             return False
-        g = self.ground[p.si, p.sj][p.mask]
-        ok = np.isin(g, allowed)
-        if ok.mean() < min_allowed:
+        if not np.isin(self.ground[p.si, p.sj][p.mask], allowed).all():
             return False
         q = p if clear is None else clear
         return not self.reserved[q.si, q.sj][q.mask].any()
@@ -917,7 +918,7 @@ class _Builder:
                 _, x, y = pt
                 p = self.footprint(x, y, length / 2, 0.3, road.theta)
                 clear = self.footprint(x, y, length / 2 + 1.0, 0.8, road.theta)
-                if not self.is_free(p, (DRIVEABLE,), clear, min_allowed=1.0):
+                if not self.is_free(p, (DRIVEABLE,), clear):
                     continue
                 b = self.base(p)
                 self.fill(p, b, self.layers(1.0), BARRIER)
