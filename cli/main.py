@@ -14,9 +14,10 @@ app = typer.Typer(
 
 
 def _register() -> None:
-    from . import demo
+    from . import export, render
 
-    demo.register(app)
+    export.register(app)
+    render.register(app)
 
 
 _register()

@@ -128,9 +128,9 @@ def test_cli_render_errors(tmp_path, monkeypatch):
     bad.write_text('{"format": "quadtk.superquadrics", "primitives": [')
     res = runner.invoke(_app(), ["render", str(bad), "--out", str(tmp_path / "x.png")])
     assert res.exit_code != 0 and res.output.startswith("error:") and len(res.output.strip().splitlines()) == 1
-    np.save(tmp_path / "g.npy", np.zeros((4, 4), np.float32))
+    np.save(tmp_path / "g.npy", np.zeros((4, 5), np.float32))  # neither (M, 4) rows nor a 3-D volume
     res = runner.invoke(_app(), ["render", str(tmp_path / "g.npy"), "--view", "bev", "--out", str(tmp_path / "x.png")])
-    assert res.exit_code != 0 and "label volume" in res.output
+    assert res.exit_code != 0 and "3-D" in res.output and len(res.output.strip().splitlines()) == 1
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     W.write_primitives_json(_boxes(), tmp_path / "p.json")

@@ -105,8 +105,11 @@ def build(dtype_name: str, num_classes: int):
         lo = z1 + 1
         hi = z1
         if zhi >= zlo:
-            lo = ti.max(z0, ti.cast(ti.floor((zlo - oz) / vz - 0.5), ti.i32))
-            hi = ti.min(z1, ti.cast(ti.ceil((zhi - oz) / vz - 0.5), ti.i32))
+            # clamp in floating point first: the box can be unbounded (threshold 0)
+            flo = ti.min(ti.max((zlo - oz) / vz - 0.5, z0 - 1.0), z1 + 1.0)
+            fhi = ti.min(ti.max((zhi - oz) / vz - 0.5, z0 - 1.0), z1 + 1.0)
+            lo = ti.max(z0, ti.cast(ti.floor(flo), ti.i32))
+            hi = ti.min(z1, ti.cast(ti.ceil(fhi), ti.i32))
         return lo, hi
 
     @ti.func

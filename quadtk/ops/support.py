@@ -19,7 +19,7 @@ evaluate ``f`` only inside it. Since ``q_cut = 0`` outside the box, the truncate
 **Error against the uncut mixture** (``tau = 0``). Per primitive ``|q_cut - q| <=
 min(q, tau)``, and ``p_occ = 1 - prod(1 - q_i)`` is 1-Lipschitz in each ``q_i``, so at every
 voxel ``|p_occ(tau) - p_occ(0)| <= sum_i min(q_i, tau)``: at most ``tau`` per primitive whose
-tail reaches the voxel. ``tests/ops/test_support.py`` checks this bound against an evaluation
+tail reaches the voxel. ``tests/test_support.py`` checks this bound against an evaluation
 with no cutoff.
 """
 

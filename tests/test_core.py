@@ -1,0 +1,87 @@
+"""Grid spec, class table and superquadric container."""
+
+import pytest
+import torch
+
+from quadtk import CLASS_NAMES, PALETTE, GridSpec, ParamRanges, Superquadrics, activate, deactivate
+from quadtk.core.classes import class_index
+from quadtk.core.random import random_superquadrics
+from quadtk.core.superquadrics import matrix_to_quat, quat_to_matrix, world_to_local
+
+
+def test_grid_presets_and_centres():
+    g = GridSpec.surroundocc()
+    assert g.shape == (200, 200, 16) and g.num_voxels == 640000
+    assert g.upper == (50.0, 50.0, 3.0)
+    c = g.centers()
+    assert c.shape == (200, 200, 16, 3)
+    assert torch.allclose(c[0, 0, 0], torch.tensor([-49.75, -49.75, -4.75]))
+    assert GridSpec.occ3d().upper[2] == pytest.approx(5.4)
+    assert GridSpec.from_dict(g.to_dict()) == g
+    sub = g.crop((10, 20, 0), (64, 64, 16))
+    assert sub.origin == (-45.0, -40.0, -5.0) and sub.shape == (64, 64, 16)
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(origin=(0, 0, 0), voxel_size=-0.5, shape=(4, 4, 4)), "voxel_size"),
+        (dict(origin=(0, 0, float("nan")), voxel_size=0.5, shape=(4, 4, 4)), "origin"),
+        (dict(origin=(0, 0, 0), voxel_size=0.5, shape=(4, 0, 4)), "shape"),
+        (dict(origin=(0, 0, 0), voxel_size=0.5, shape=(4, 4.5, 4)), "shape"),
+        (dict(origin=(0, 0), voxel_size=0.5, shape=(4, 4, 4)), "origin"),
+    ],
+)
+def test_invalid_grid_is_named(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        GridSpec(**kwargs)
+
+
+def test_class_table():
+    assert len(CLASS_NAMES) == len(PALETTE) == 18
+    assert class_index("car") == 4 and CLASS_NAMES[17] == "empty"
+    assert PALETTE[16] == (0, 175, 0)
+    with pytest.raises(ValueError, match="unknown class"):
+        class_index("spaceship")
+
+
+def test_rotations_round_trip():
+    q = torch.nn.functional.normalize(torch.randn(100, 4, dtype=torch.float64), dim=-1)
+    R = quat_to_matrix(q)
+    eye = torch.eye(3, dtype=torch.float64).expand(100, 3, 3)
+    torch.testing.assert_close(R @ R.transpose(-1, -2), eye)
+    assert torch.allclose(torch.det(R), torch.ones(100, dtype=torch.float64))
+    q2 = matrix_to_quat(R)
+    torch.testing.assert_close(quat_to_matrix(q2), R)
+    # a 90 degree turn about z takes the local x axis to world y
+    qz = torch.tensor([[2**-0.5, 0, 0, 2**-0.5]], dtype=torch.float64)
+    torch.testing.assert_close(quat_to_matrix(qz)[0] @ torch.tensor([1.0, 0, 0], dtype=torch.float64),
+                               torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64))
+    torch.testing.assert_close(world_to_local(qz)[0] @ torch.tensor([0.0, 1.0, 0], dtype=torch.float64),
+                               torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64))
+
+
+def test_activation_round_trip():
+    g = GridSpec.surroundocc()
+    ranges = ParamRanges(scale_max=10.0)
+    sq = random_superquadrics(50, g, batch_size=2, dtype=torch.float64, margin=1.0)
+    back = activate(deactivate(sq, g, ranges), g, ranges)
+    for name, t in sq.tensors().items():
+        torch.testing.assert_close(getattr(back, name), t, atol=1e-6, rtol=1e-6, msg=name)
+
+
+def test_create_broadcasts_and_one_hot():
+    sq = Superquadrics.create([[0, 0, 0], [1, 1, 1]], [1.0, 2.0, 3.0], semantics=[4, 11], eps1=0.5)
+    assert sq.batch_size == 1 and sq.num_primitives == 2 and sq.num_classes == 17
+    assert sq.semantics[0, 1, 11] == 1 and sq.eps1.shape == (1, 2)
+    assert torch.equal(sq.quats[0, 0], torch.tensor([1.0, 0, 0, 0]))
+    sq.validate()
+    both = Superquadrics.cat([sq, sq])
+    assert both.num_primitives == 4
+
+
+def test_param_ranges_validate():
+    with pytest.raises(ValueError, match="scale range"):
+        ParamRanges(scale_min=1.0, scale_max=0.5)
+    with pytest.raises(ValueError, match="eps range"):
+        ParamRanges(eps_min=0.0)

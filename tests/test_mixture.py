@@ -1,0 +1,222 @@
+"""The mixture op: Taichi against the PyTorch twin, gradients, edge cases and bad input."""
+
+import math
+
+import pytest
+import torch
+
+from quadtk import GridSpec, Superquadrics, superquadric_mixture
+from quadtk.core.random import random_superquadrics
+
+from .conftest import requires_grad
+
+SMALL = GridSpec((-4.0, -4.0, -2.0), 0.25, (32, 32, 16))
+# tolerances: float64 agrees to rounding; float32 to a few ulp of the largest values
+TOL = {torch.float64: dict(atol=1e-10, rtol=1e-9), torch.float32: dict(atol=3e-5, rtol=1e-4)}
+
+
+def scene(dtype=torch.float64, P=24, B=2, seed=3, **kw):
+    kw.setdefault("scale_range", (0.2, 1.4))
+    kw.setdefault("eps_range", (0.1, 2.0))
+    return random_superquadrics(P, SMALL, batch_size=B, seed=seed, dtype=dtype, margin=0.5, **kw)
+
+
+def run(sq, backend, cot_seed=0, **kw):
+    """Forward, then backward of a random linear functional of occupancy and probabilities."""
+    sq = requires_grad(sq)
+    out = superquadric_mixture(sq, SMALL, backend=backend, **kw)
+    gen = torch.Generator().manual_seed(cot_seed)
+    loss = (out.occupancy * torch.randn(out.occupancy.shape, generator=gen, dtype=sq.dtype)).sum()
+    if out.probs is not None:
+        loss = loss + (out.probs * torch.randn(out.probs.shape, generator=gen, dtype=sq.dtype)).sum()
+    loss.backward()
+    return out, {k: v.grad for k, v in sq.tensors().items()}
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_taichi_matches_twin_forward_and_backward(dtype):
+    sq = scene(dtype)
+    ref, g_ref = run(sq, "torch")
+    out, g = run(sq, "taichi")
+    assert ref.occupancy.max() > 0.9, "scene should have occupied voxels"
+    torch.testing.assert_close(out.occupancy, ref.occupancy, **TOL[dtype])
+    torch.testing.assert_close(out.probs, ref.probs, **TOL[dtype])
+    torch.testing.assert_close(out.log_free, ref.log_free, **TOL[dtype])
+    for name in g_ref:
+        scale = g_ref[name].abs().max().item()
+        assert scale > 0, f"no gradient reached {name}"
+        err = (g[name] - g_ref[name]).abs().max().item()
+        limit = 1e-9 * scale if dtype == torch.float64 else 2e-5 * max(scale, 1.0)
+        assert err <= limit, f"{name}: max gradient difference {err:.3g} (scale {scale:.3g})"
+
+
+def test_semantics_off_matches(backend):
+    sq = scene()
+    full = superquadric_mixture(sq, SMALL, backend=backend)
+    occ_only = superquadric_mixture(sq, SMALL, backend=backend, semantics=False)
+    assert occ_only.probs is None
+    torch.testing.assert_close(occ_only.occupancy, full.occupancy)
+    torch.testing.assert_close(occ_only.weight, full.weight)
+
+
+def test_batch_equals_scenes_one_by_one(backend):
+    sq = scene(B=3)
+    batched = superquadric_mixture(sq, SMALL, backend=backend)
+    for b in range(3):
+        one = superquadric_mixture(sq.map(lambda t: t[b : b + 1]), SMALL, backend=backend)
+        torch.testing.assert_close(one.probs[0], batched.probs[b])
+
+
+@pytest.mark.parametrize("backend", ["torch", "taichi"])
+def test_gradcheck_float64(backend):
+    grid = GridSpec((-1.0, -1.0, -0.75), 0.25, (8, 8, 6))
+    gen = torch.Generator().manual_seed(7)
+    P = 3
+    means = (torch.rand(P, 3, generator=gen, dtype=torch.float64) - 0.5) * 0.8
+    raw = [
+        means[None],
+        (0.3 + 0.4 * torch.rand(1, P, 3, generator=gen, dtype=torch.float64)),
+        torch.randn(1, P, 4, generator=gen, dtype=torch.float64),
+        0.4 + 1.2 * torch.rand(1, P, generator=gen, dtype=torch.float64),
+        0.4 + 1.2 * torch.rand(1, P, generator=gen, dtype=torch.float64),
+        0.3 + 0.6 * torch.rand(1, P, generator=gen, dtype=torch.float64),
+        torch.softmax(torch.randn(1, P, 5, generator=gen, dtype=torch.float64), -1),
+    ]
+    raw = [t.requires_grad_(True) for t in raw]
+
+    def f(m, s, q, e1, e2, a, c):
+        out = superquadric_mixture(Superquadrics(m, s, q, e1, e2, a, c), grid, backend=backend, check=False)
+        return out.occupancy, out.probs
+
+    assert torch.autograd.gradcheck(f, raw, eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
+def test_single_primitive_matches_formula(backend):
+    """An axis-aligned ellipsoid (eps = 1) is an unnormalised Gaussian: q = exp(-|t/s|^2 / 2)."""
+    grid = GridSpec((-2.0, -2.0, -2.0), 0.5, (8, 8, 8))
+    sq = Superquadrics.create([[0.25, 0.25, 0.25]], [[1.0, 0.5, 0.75]], semantics=[4], dtype=torch.float64)
+    out = superquadric_mixture(sq, grid, backend=backend, threshold=0.0)
+    c = grid.centers(dtype=torch.float64) - torch.tensor([0.25, 0.25, 0.25], dtype=torch.float64)
+    q = torch.exp(-0.5 * ((c / torch.tensor([1.0, 0.5, 0.75], dtype=torch.float64)) ** 2).sum(-1))
+    expect = torch.clamp(q, max=1 - 1e-4)
+    torch.testing.assert_close(out.occupancy[0], expect, atol=1e-12, rtol=1e-9)
+    # one class: every occupied voxel votes car, empty gets the rest
+    torch.testing.assert_close(out.probs[0, 4], expect, atol=1e-12, rtol=1e-9)
+    torch.testing.assert_close(out.probs[0, 17], 1 - expect, atol=1e-12, rtol=1e-9)
+    assert int(out.labels()[0, 4, 4, 4]) == 4
+
+
+def _finite_everywhere(sq, grid, backend):
+    sq = requires_grad(sq)
+    out = superquadric_mixture(sq, grid, backend=backend)
+    for name in ("occupancy", "probs", "log_free", "weight"):
+        assert torch.isfinite(getattr(out, name)).all(), f"{name} not finite"
+    (out.probs.square().sum() + out.log_free.sum() * 1e-3).backward()
+    for name, t in sq.tensors().items():
+        assert torch.isfinite(t.grad).all(), f"gradient of {name} not finite"
+    return out, sq
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("eps1,eps2", [(0.1, 0.1), (0.1, 2.0), (2.0, 0.1), (2.0, 2.0), (1.0, 1.0)])
+def test_exponent_bounds_and_axis_planes_are_finite(backend, dtype, eps1, eps2):
+    """Voxel centres on the local axis planes and at the centre itself (t = 0 components)."""
+    grid = GridSpec((-2.0, -2.0, -2.0), 0.5, (8, 8, 8))
+    centre = [[0.25, 0.25, 0.25], [-0.75, 0.25, -0.25]]  # voxel centres
+    sq = Superquadrics.create(centre, [[1.0, 0.7, 0.5], [0.4, 0.4, 0.9]], eps1=eps1, eps2=eps2,
+                              opacity=0.7, semantics=[3, 9], dtype=dtype)
+    out, sq = _finite_everywhere(sq, grid, backend)
+    assert out.occupancy[0, 4, 4, 4] > 0.99
+    assert sq.means.grad.abs().sum() > 0
+
+
+def test_both_xy_terms_vanish_with_eps2_below_eps1(backend):
+    """The reference's NaN case: t_x = t_y = 0 (voxel on the local z axis) with eps2 < eps1."""
+    grid = GridSpec((-1.0, -1.0, -2.0), 0.5, (4, 4, 8))
+    sq = Superquadrics.create([[0.25, 0.25, 0.25]], [[0.5, 0.5, 1.5]], eps1=1.8, eps2=0.2, dtype=torch.float64)
+    out, _ = _finite_everywhere(sq, grid, backend)
+    assert out.occupancy[0, 2, 2].min() > 0  # the whole z column through the centre is touched
+
+
+@pytest.mark.parametrize("scale", [0.01, 60.0])
+def test_tiny_and_huge_primitives(backend, scale):
+    sq = Superquadrics.create([[0.1, -0.3, 0.2]], [[scale, scale, scale]], eps1=0.5, eps2=1.5,
+                              dtype=torch.float64)
+    out, _ = _finite_everywhere(sq, SMALL, backend)
+    if scale > 1:
+        assert out.occupancy.min() > 0.5  # the grid lies deep inside
+    else:
+        assert out.occupancy.max() < 0.5  # smaller than a voxel: it misses every centre
+
+
+def test_no_primitives(backend):
+    sq = Superquadrics.empty(batch_size=2, dtype=torch.float64)
+    out = superquadric_mixture(sq, SMALL, backend=backend)
+    assert out.occupancy.abs().max() == 0
+    torch.testing.assert_close(out.probs[:, :17].sum(1), torch.zeros(2, *SMALL.shape, dtype=torch.float64))
+    torch.testing.assert_close(out.probs[:, 17], torch.ones(2, *SMALL.shape, dtype=torch.float64))
+
+
+def test_no_voxel_inside_any_primitive(backend):
+    sq = Superquadrics.create([[40.0, 40.0, 40.0], [0.0, 0.0, 30.0]], [[1.0, 1.0, 1.0]] * 2, dtype=torch.float64)
+    out, sq = _finite_everywhere(sq, SMALL, backend)
+    assert out.occupancy.max() == 0
+    assert sq.means.grad.abs().max() == 0
+    torch.testing.assert_close(out.probs[:, :17].sum(1).mean(), torch.tensor(0.0, dtype=torch.float64))
+
+
+def test_uniform_semantics_where_no_evidence(backend):
+    """Where occupancy is zero the class distribution falls back to uniform, times p_occ = 0."""
+    sq = Superquadrics.create([[0.0, 0.0, 0.0]], [[0.5, 0.5, 0.5]], semantics=[7], dtype=torch.float64)
+    out = superquadric_mixture(sq, SMALL, backend=backend)
+    assert out.probs[0, 7].max() > 0.9
+    far = out.probs[0, :, 0, 0, 0]
+    assert far[17] == 1 and far[:17].abs().max() == 0
+
+
+def test_bad_input_is_named():
+    sq = scene(B=1, P=4)
+    with pytest.raises(ValueError, match="scales must have shape"):
+        superquadric_mixture(sq.replace(scales=sq.scales[..., :2]), SMALL)
+    with pytest.raises(ValueError, match="means contains NaN"):
+        superquadric_mixture(sq.replace(means=sq.means.clone().index_fill_(1, torch.tensor([0]), math.nan)), SMALL)
+    with pytest.raises(ValueError, match="eps1 has dtype"):
+        superquadric_mixture(sq.replace(eps1=sq.eps1.float()), SMALL)
+    with pytest.raises(ValueError, match="opacity is on"):
+        superquadric_mixture(sq.replace(opacity=sq.opacity.to("meta")), SMALL)
+    with pytest.raises(ValueError, match="scales must be positive"):
+        superquadric_mixture(sq.replace(scales=-sq.scales), SMALL)
+    with pytest.raises(ValueError, match="semantics must have shape"):
+        superquadric_mixture(sq.replace(semantics=sq.semantics[0]), SMALL)
+    with pytest.raises(ValueError, match="grid must be a GridSpec"):
+        superquadric_mixture(sq, (200, 200, 16))
+    with pytest.raises(ValueError, match="threshold"):
+        superquadric_mixture(sq, SMALL, threshold=0.7)
+    with pytest.raises(ValueError, match="backend"):
+        superquadric_mixture(sq, SMALL, backend="cuda")
+    with pytest.raises(ValueError, match="float32 or float64"):
+        superquadric_mixture(sq.map(lambda t: t.half()), SMALL)
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs an NVIDIA GPU")
+def test_cuda_matches_cpu_twin(tmp_path):
+    """Taichi keeps one architecture per process, so the CUDA run happens in a fresh one."""
+    import subprocess
+    import sys
+
+    code = f"""
+import torch, quadtk
+from quadtk.ops import runtime
+from tests.test_mixture import scene, SMALL, run
+sq = scene(torch.float32)
+ref, g_ref = run(sq, "torch")
+out, g = run(sq.to("cuda"), "taichi")
+assert runtime.initialized_arch() == "cuda"
+torch.testing.assert_close(out.probs.cpu(), ref.probs, atol=3e-5, rtol=1e-4)
+for k in g_ref:
+    assert (g[k].cpu() - g_ref[k]).abs().max() <= 2e-5 * max(g_ref[k].abs().max().item(), 1.0), k
+print("ok")
+"""
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=str(__import__("pathlib").Path(__file__).parents[1]))
+    assert res.returncode == 0 and "ok" in res.stdout, res.stderr[-2000:]
