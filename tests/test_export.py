@@ -318,7 +318,7 @@ def test_cli_export_errors(tmp_path):
     for args, needle in [
         ([str(tmp_path / "nope.json"), "--out", str(tmp_path / "a.ply")], "does not exist"),
         ([str(tmp_path / "bad.json"), "--out", str(tmp_path / "a.ply")], "not valid JSON"),
-        ([str(tmp_path / "bad.npy"), "--out", str(tmp_path / "a.ply")], "not a readable .npy"),
+        ([str(tmp_path / "bad.npy"), "--out", str(tmp_path / "a.ply")], "unreadable or corrupt .npy"),
         ([str(tmp_path / "ok.json"), "--out", str(tmp_path / "a.stl")], "unsupported mesh format"),
         ([str(tmp_path / "ok.json"), "--out", str(tmp_path / "a.ply"), "--resolution", "30"], "multiple of 4"),
         ([str(tmp_path / "ok.json"), "--out", str(tmp_path / "no_such_dir" / "a.ply")], "does not exist"),

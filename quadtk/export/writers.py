@@ -16,16 +16,15 @@ as integer vertex properties ``primitive`` and ``class_id``, OBJ as named object
 from __future__ import annotations
 
 import base64
-import contextlib
 import json
 import os
 import struct
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from ..core.classes import CLASS_NAMES
+from ..io.atomic import atomic_path
 from .mesh import Mesh, PrimitiveMesh, superquadrics_to_arrays
 
 MESH_FORMATS = ("ply", "obj", "glb", "gltf")
@@ -41,30 +40,6 @@ __all__ = [
 # ---------------------------------------------------------------------------------------
 # Atomic writing
 # ---------------------------------------------------------------------------------------
-
-
-@contextlib.contextmanager
-def atomic_path(path, overwrite: bool = False):
-    """Yield a temporary path next to ``path`` (same suffix); on success move it onto ``path``.
-
-    Raises ``FileExistsError`` if ``path`` exists and ``overwrite`` is false, and
-    ``FileNotFoundError`` if its folder does not exist. The temporary file is removed on error.
-    """
-    path = Path(path)
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path} exists (use overwrite=True / --force to replace it)")
-    folder = path.parent if str(path.parent) else Path(".")
-    if not folder.is_dir():
-        raise FileNotFoundError(f"folder {folder} does not exist")
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.stem}.", suffix=path.suffix)
-    os.close(fd)
-    try:
-        yield Path(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
 
 
 def _format_of(path, fmt: str | None) -> str:
@@ -381,21 +356,20 @@ class InputError(ValueError):
 
 
 def load_scene_file(path):
-    """Load a primitives file or a voxel-grid file.
+    """Load a primitives file or a voxel-grid file, chosen by its suffix.
 
-    Tried in order: a JSON file of :func:`write_primitives_json`; ``quadtk.io.primitives.load_primitives``
-    (when that module exists); ``quadtk.io.grids.load_grid`` (when it exists); a dense ``.npy``
-    label volume ``(X, Y, Z)`` (integer, 0..17), whose grid is the SurroundOcc grid when the
-    shape is 200x200x16, else 0.5 m voxels from the origin.
+    ``.json``: primitives written by :func:`write_primitives_json`; ``.safetensors``: a
+    primitives file (:func:`quadtk.io.load_primitives`); anything else: a grid
+    (:func:`quadtk.io.load_grid`: SurroundOcc ``.npy``, Occ3D ``labels.npz``, dense volumes).
 
     Returns:
-        ``(item, grid)``: a ``Superquadrics`` (B = 1) or a ``render.VoxelScene``, and its
-        ``GridSpec`` (``None`` if a primitives file has none).
+        ``(item, grid)``: a ``Superquadrics`` or a ``render.VoxelScene``, and its ``GridSpec``
+        (``None`` if a primitives JSON file has none).
 
     Raises:
         InputError: with a one-line reason.
     """
-    from ..core.grid import GridSpec
+    from ..io import GridFormatError, PrimitivesFormatError, load_grid, load_primitives
     from .render import VoxelScene
 
     p = Path(path)
@@ -403,45 +377,20 @@ def load_scene_file(path):
         raise InputError(f"{p} does not exist")
     if not p.is_file():
         raise InputError(f"{p} is not a file")
-    errors = []
-    if p.suffix.lower() == ".json":
-        try:
+    suffix = p.suffix.lower()
+    try:
+        if suffix == ".json":
             sq, grid, _ = read_primitives_json(p)
             return sq, grid
-        except ValueError as e:
-            errors.append(str(e))
-    try:
-        from ..io.primitives import load_primitives  # written by a colleague; optional here
-    except ImportError:
-        load_primitives = None
-    if load_primitives is not None and p.suffix.lower() != ".npy":
-        try:
+        if suffix == ".safetensors":
             sq, grid, _ = load_primitives(p)
             return sq, grid
-        except Exception as e:  # noqa: BLE001 - any failure means "not this kind of file"
-            errors.append(f"not a primitives file ({e})")
-    try:
-        from ..io.grids import load_grid
-    except ImportError:
-        load_grid = None
-    if load_grid is not None:
-        try:
-            g = load_grid(p)
-            return VoxelScene(np.asarray(g.labels), g.grid), g.grid
-        except Exception as e:  # noqa: BLE001
-            errors.append(f"not a grid file ({e})")
-    if p.suffix.lower() == ".npy":
-        try:
-            lab = np.load(p, allow_pickle=False)
-        except (ValueError, OSError) as e:
-            raise InputError(f"{p} is not a readable .npy file ({e})") from None
-        if lab.ndim != 3 or not np.issubdtype(lab.dtype, np.integer):
-            raise InputError(f"{p}: expected a dense integer (X, Y, Z) label volume, got {lab.dtype} {lab.shape}")
-        if lab.size and (lab.min() < 0 or lab.max() > 255):
-            raise InputError(f"{p}: labels must be in 0..255")
-        grid = GridSpec.surroundocc() if lab.shape == (200, 200, 16) else GridSpec((0.0, 0.0, 0.0), 0.5, lab.shape)
-        return VoxelScene(lab.astype(np.uint8), grid), grid
-    raise InputError(errors[0] if errors else f"{p}: unknown input (expected primitives .json or a grid .npy)")
+        g = load_grid(p)
+    except (GridFormatError, PrimitivesFormatError, InputError) as e:
+        raise InputError(str(e)) from None
+    except ValueError as e:
+        raise InputError(f"{p}: {e}") from None
+    return VoxelScene(np.asarray(g.labels), g.grid), g.grid
 
 
 def export_file(

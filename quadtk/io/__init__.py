@@ -1,4 +1,4 @@
-"""File I/O: ground-truth occupancy grids (SurroundOcc, Occ3D-nuScenes, dense volumes)."""
+"""File I/O: ground-truth occupancy grids (SurroundOcc, Occ3D-nuScenes, dense volumes) and primitives files."""
 
 from .grids import (
     DEFAULT_OCCUPIED_CLASS,
@@ -9,8 +9,9 @@ from .grids import (
     load_grid,
     save_grid,
 )
+from .primitives import PrimitivesFormatError, load_primitives, save_primitives
 
 __all__ = [
     "DEFAULT_OCCUPIED_CLASS", "FORMATS", "GridFormatError", "MASK_SOURCES", "OccupancyGrid",
-    "load_grid", "save_grid",
+    "load_grid", "save_grid", "PrimitivesFormatError", "load_primitives", "save_primitives",
 ]

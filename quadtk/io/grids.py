@@ -52,7 +52,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import tempfile
 import warnings
 import zipfile
 import zlib
@@ -62,8 +61,10 @@ from typing import Callable
 
 import numpy as np
 
+
 from ..core.classes import CLASS_NAMES, EMPTY, NUM_CLASSES
 from ..core.grid import GridSpec
+from .atomic import atomic_path
 
 FORMATS: tuple[str, ...] = ("surroundocc", "occ3d", "dense")
 MASK_SOURCES: tuple[str, ...] = ("camera", "lidar", "none")
@@ -516,21 +517,8 @@ def save_grid(
 
 def _atomic_write(path: Path, write: Callable, overwrite: bool) -> None:
     """Run ``write(file)`` on a temporary sibling of ``path``, then move it into place."""
-    mode = (path.stat().st_mode & 0o777) if path.exists() else 0o644
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, mode)
-        if not overwrite and path.exists():  # appeared while we were writing
-            raise FileExistsError(f"{path}: already exists (pass overwrite=True to replace it)")
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path, overwrite) as tmp, open(tmp, "wb") as f:
+        write(f)
 
 
 __all__ = [
