@@ -18,6 +18,7 @@ def _register() -> None:
 
     export.register(app)
     render.register(app)
+    __import__("cli.synth", fromlist=["register"]).register(app)
 
 
 _register()

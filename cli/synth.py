@@ -1,0 +1,64 @@
+"""``quadtk synth``: a synthetic nuScenes-like dataset (GT grids, six camera views, info pickle)."""
+
+from __future__ import annotations
+
+from enum import Enum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+class ImageFormat(str, Enum):
+    jpg = "jpg"
+    png = "png"
+
+
+def synth(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Dataset root folder (created if needed).")],
+    scenes: Annotated[int, typer.Option("--scenes", "-n", help="Number of frames (one procedural scene each).")] = 10,
+    seed: Annotated[int, typer.Option(help="Base seed; frame i uses a seed derived from (seed, i).")] = 0,
+    split: Annotated[str, typer.Option(help="Split name: writes synth_infos_<split>.pkl; splits can share a root.")] = "train",
+    resolution: Annotated[str, typer.Option(help="Image size HxW; intrinsics are scaled from nuScenes 1600x900.")] = "224x400",
+    image_format: Annotated[ImageFormat, typer.Option("--image-format", help="jpg or png.")] = ImageFormat.jpg,
+    force: Annotated[bool, typer.Option("--force", help="Regenerate the split even if it exists (complete or with other settings).")] = False,
+) -> None:
+    """Generate a synthetic multi-camera occupancy dataset that the real-data loader reads.
+
+    Rerunning an interrupted run with the same settings resumes it.
+    """
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    from quadtk.data.cameras import parse_resolution
+    from quadtk.data.synth import SynthConfig, SynthError, generate_dataset
+
+    try:
+        config = SynthConfig(scenes=scenes, seed=seed, split=split, resolution=parse_resolution(resolution),
+                             image_format=image_format.value)
+    except ValueError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+
+    columns = (TextColumn(f"synth {split}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn())
+    try:
+        with Progress(*columns, transient=False) as bar:
+            task = bar.add_task("frames", total=scenes)
+            report = generate_dataset(out, config, force=force,
+                                      progress=lambda done, total: bar.update(task, completed=done, total=total))
+    except SynthError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(1) from None
+    except (ValueError, OSError) as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(1) from None
+    if report.already_complete:
+        typer.echo(f"{report.infos_path} is already complete ({report.frames} frames); nothing to do (--force regenerates)")
+    else:
+        extra = f", {report.resumed} kept from an earlier run" if report.resumed else ""
+        typer.echo(f"wrote {report.frames} frames ({report.rendered} rendered{extra}) in {report.seconds:.1f} s: "
+                   f"{report.infos_path}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add the ``synth`` command to ``app``."""
+    app.command("synth")(synth)
