@@ -1,0 +1,1 @@
+"""Benchmarks of quadtk (run as modules: ``python -m benchmarks.bench_mixture``)."""
