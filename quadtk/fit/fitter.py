@@ -1,0 +1,338 @@
+"""Fit a semantic superquadric mixture to a voxel grid by gradient descent through the mixture op.
+
+The loop: activate the raw parameters, evaluate :func:`quadtk.superquadric_mixture`, take
+the loss against the grid's labels, step Adam. Every ``densify_every`` iterations (until
+``densify_until`` of the run) the primitives are *pruned and split*, keeping P constant:
+
+1. each primitive's mass ``sum_v q_i(v)`` and error mass ``sum_v q_i(v) [v mispredicted]``
+   are read off the kernels' backward (gradients with respect to the opacities);
+2. up to ``k = densify_fraction * P`` primitives whose mass is below a fifth of their class's
+   median are removed (judged within the class, so small classes keep their primitives);
+3. half of the freed slots split the worst-fitting primitives (largest error mass) in two
+   along their longest axis (two halves of half the extent, offset by half of it);
+4. the other half are re-seeded, small, at ground-truth voxels that the fit currently gets
+   wrong, with the class of the voxel.
+
+Adam's moments are reset for every slot that changed. The run stops at ``iters``, or when
+the loss has not improved by ``min_improvement`` (relative) for ``patience`` iterations.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import torch
+
+from ..core.grid import GridSpec
+from ..core.superquadrics import ParamRanges, Superquadrics, deactivate, quat_to_matrix
+from ..losses import LOSSES
+from ..metrics import OccupancyMetrics, occupancy_metrics
+from ..ops import superquadric_mixture
+from .config import FitConfig
+from .init import initialize
+
+
+@dataclass
+class FitResult:
+    """What :func:`fit` returns.
+
+    Attributes:
+        superquadrics: the fitted primitives ``(1, P)`` (detached, on the CPU).
+        metrics: IoU / mIoU / per-class IoU of the final prediction.
+        prediction: ``(X, Y, Z)`` uint8 predicted labels.
+        history: one dict per evaluation (iteration, loss, iou, miou, seconds).
+        iterations: Adam steps taken; seconds: wall time of the fit.
+        pairs: primitive-voxel pairs with a contribution in the final evaluation.
+    """
+
+    superquadrics: Superquadrics
+    metrics: OccupancyMetrics
+    prediction: torch.Tensor
+    history: list[dict] = field(default_factory=list)
+    iterations: int = 0
+    seconds: float = 0.0
+    pairs: int = 0
+    stopped: str = "iters"
+
+    def summary(self) -> dict:
+        return {
+            **self.metrics.to_dict(),
+            "primitives": self.superquadrics.num_primitives,
+            "iterations": self.iterations,
+            "seconds": round(self.seconds, 3),
+            "pairs": self.pairs,
+            "stopped": self.stopped,
+        }
+
+
+class _Model:
+    """The fitted parameters and their optimiser.
+
+    Means are optimised in metres (clamped to the grid), scales as logarithms (clamped to
+    the configured range): Adam's step is then a distance and a relative change, the same
+    along every axis and at every size. Exponents and opacity go through sigmoids into their
+    ranges and class logits through a softmax. ``shape="gaussian"`` pins eps1 = eps2 = 1.
+    Learning rates decay exponentially to 10 % over the run.
+    """
+
+    def __init__(self, init: Superquadrics, grid: GridSpec, cfg: FitConfig, device):
+        self.grid = grid
+        self.cfg = cfg
+        self.ranges = ParamRanges(cfg.scale_min, cfg.scale_max, cfg.eps_min, cfg.eps_max)
+        self.lo = torch.tensor(grid.origin, device=device)
+        self.hi = torch.tensor(grid.upper, device=device)
+        self.params = {k: v.detach().to(device).clone().requires_grad_(True) for k, v in self._encode(init.to(device)).items()}
+        lr = cfg.lr
+        rates = {"means": lr.means, "log_scales": lr.scales, "quats": lr.quats, "opacity": lr.opacity,
+                 "semantics": lr.semantics}
+        if cfg.shape == "superquadric":
+            rates["eps"] = lr.eps
+        self.opt = torch.optim.Adam([{"params": [self.params[k]], "lr": r} for k, r in rates.items()])
+        steps = max(cfg.iters, 1)
+        self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, lambda i: 0.1 ** min(i / steps, 1.0))
+
+    def _encode(self, sq: Superquadrics) -> dict[str, torch.Tensor]:
+        raw = deactivate(sq, self.grid, self.ranges)
+        return {
+            "means": sq.means.clone(),
+            "log_scales": torch.log(sq.scales.clamp(self.cfg.scale_min, self.cfg.scale_max)),
+            "quats": raw.quats,
+            "eps": raw.eps,
+            "opacity": raw.opacity,
+            "semantics": raw.semantics,
+        }
+
+    def superquadrics(self) -> Superquadrics:
+        p, r = self.params, self.ranges
+        eps = r.eps_min + (r.eps_max - r.eps_min) * torch.sigmoid(p["eps"])
+        e1, e2 = eps[..., 0], eps[..., 1]
+        if self.cfg.shape == "gaussian":
+            e1 = e2 = torch.ones_like(e1)
+        return Superquadrics(
+            means=torch.maximum(torch.minimum(p["means"], self.hi), self.lo),
+            scales=torch.exp(p["log_scales"]).clamp(r.scale_min, r.scale_max),
+            quats=p["quats"] / p["quats"].norm(dim=-1, keepdim=True).clamp_min(1e-12),
+            eps1=e1,
+            eps2=e2,
+            opacity=torch.sigmoid(p["opacity"]),
+            semantics=torch.softmax(p["semantics"], dim=-1),
+        )
+
+    def step(self) -> None:
+        self.opt.step()
+        self.sched.step()
+
+    def reset_state(self, slots: torch.Tensor) -> None:
+        for group in self.opt.param_groups:
+            for p in group["params"]:
+                st = self.opt.state.get(p)
+                if st:
+                    for key in ("exp_avg", "exp_avg_sq"):
+                        if key in st:
+                            st[key][:, slots] = 0
+
+    @torch.no_grad()
+    def write(self, slots: torch.Tensor, sq: Superquadrics) -> None:
+        """Overwrite primitives ``slots`` with ``sq`` (``(1, len(slots))``)."""
+        for name, t in self._encode(sq.to(self.lo.device)).items():
+            self.params[name][:, slots] = t.to(self.params[name])
+        self.reset_state(slots)
+
+
+def _coverage(model: _Model, wrong: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(P,)`` mass ``sum_v q_i(v)`` and error mass ``sum_v q_i(v) [v wrong]`` of each primitive.
+
+    Both come from the gradient of ``sum_v w(v) * weight(v)`` with respect to the opacities
+    (``weight = sum_i a_i q_i``), for ``w = 1`` and ``w = wrong``.
+    """
+    sq = model.superquadrics().detach()
+    opacity = sq.opacity.clone().requires_grad_(True)
+    out = superquadric_mixture(sq.replace(opacity=opacity), model.grid, threshold=model.cfg.threshold,
+                               semantics=False, check=False)
+    (mass,) = torch.autograd.grad(out.weight.sum(), opacity, retain_graph=True)
+    (err,) = torch.autograd.grad((out.weight[0] * wrong.to(out.weight)).sum(), opacity)
+    return mass[0].detach().cpu(), err[0].detach().cpu()
+
+
+@torch.no_grad()
+def densify(model: _Model, pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | None,
+            gen: torch.Generator) -> dict:
+    """One prune-and-split step; returns counts for the log.
+
+    Prune: primitives whose mass is below ``0.2 x`` the median mass of their class (at most
+    ``densify_fraction * P``) — judged within the class, so the few small primitives of small
+    classes (pedestrians, cones) are not sacrificed to large road slabs. Half of the freed
+    slots split the primitives with the largest error mass along their longest axis; the rest
+    are re-seeded at wrongly predicted ground-truth voxels.
+    """
+    cfg = model.cfg
+    P = cfg.primitives
+    k = int(cfg.densify_fraction * P)
+    wrong = (pred != target) & (target != 0)
+    if valid is not None:
+        wrong &= valid
+    if k < 2 or not wrong.any():
+        return {"pruned": 0, "split": 0, "reseeded": 0}
+    with torch.enable_grad():
+        mass, err_mass = _coverage(model, wrong.to(model.lo.device))
+    sq = model.superquadrics().detach().to("cpu")
+    cls = sq.semantics[0].argmax(-1)
+    ratio = torch.empty(P)
+    for c in cls.unique().tolist():
+        sel = cls == c
+        ratio[sel] = mass[sel] / mass[sel].median().clamp_min(1e-6)
+    order = torch.argsort(ratio)
+    pruned = order[: k][ratio[order[:k]] < 0.2]
+    n = pruned.numel()
+    if n < 2:
+        return {"pruned": 0, "split": 0, "reseeded": 0}
+    err_mass[pruned] = -1
+    n_split = n // 2
+    parents = torch.argsort(err_mass, descending=True)[:n_split]
+    # split: the parent keeps one half, a freed slot takes the other
+    R = quat_to_matrix(sq.quats[0, parents])  # local -> world
+    s = sq.scales[0, parents].clone()
+    axis = s.argmax(-1)
+    ar = torch.arange(n_split)
+    offset = R[ar, :, axis] * (0.5 * s[ar, axis])[:, None]
+    s[ar, axis] = (0.5 * s[ar, axis]).clamp_min(cfg.scale_min)
+    halves = [sq.select(parents).replace(means=(sq.means[0, parents] + sign * offset)[None], scales=s[None])
+              for sign in (1.0, -1.0)]
+    model.write(parents, halves[0])
+    model.write(pruned[:n_split], halves[1])
+    # re-seed: small primitives at wrongly predicted ground-truth voxels
+    rest = pruned[n_split:]
+    idx = torch.nonzero((wrong & (target >= 1) & (target <= 16)).reshape(-1)).reshape(-1)
+    reseeded = 0
+    if idx.numel() and rest.numel():
+        pick = idx[torch.randint(idx.numel(), (rest.numel(),), generator=gen)]
+        centres = model.grid.centers(dtype=sq.dtype).reshape(-1, 3)[pick]
+        label = target.reshape(-1)[pick].long()
+        sem = torch.full((1, rest.numel(), sq.num_classes), 0.1 / (sq.num_classes - 1), dtype=sq.dtype)
+        sem[0, torch.arange(rest.numel()), label] = 0.9
+        voxel = min(model.grid.voxel_size)
+        eps = 1.0 if cfg.shape == "gaussian" else cfg.init_eps
+        new = Superquadrics.create(centres, [max(voxel, cfg.scale_min)] * 3, eps1=eps, eps2=eps,
+                                   opacity=0.5, semantics=sem, dtype=sq.dtype)
+        model.write(rest, new)
+        reseeded = rest.numel()
+    return {"pruned": n, "split": n_split, "reseeded": reseeded}
+
+
+def fit(
+    labels,
+    grid: GridSpec,
+    config: FitConfig | None = None,
+    *,
+    valid=None,
+    init: Superquadrics | None = None,
+    progress: Callable[[dict], None] | None = None,
+) -> FitResult:
+    """Fit ``config.primitives`` semantic superquadrics to a label volume.
+
+    Args:
+        labels: ``(X, Y, Z)`` integer labels 0..17 (numpy or torch) on ``grid``.
+        grid: the grid of ``labels``.
+        config: settings (:class:`FitConfig`); default ``FitConfig()``.
+        valid: optional ``(X, Y, Z)`` bool mask of voxels that count in loss and metric.
+        init: start from these superquadrics instead of the k-means initialisation.
+        progress: called with a dict (iteration, loss, iou, miou, ...) at every evaluation.
+
+    Returns:
+        A :class:`FitResult`.
+    """
+    cfg = config or FitConfig()
+    device = torch.device(cfg.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device cuda requested but no CUDA GPU is available")
+    target = torch.as_tensor(labels).long()
+    if tuple(target.shape) != grid.shape:
+        raise ValueError(f"labels have shape {tuple(target.shape)}, grid expects {grid.shape}")
+    if target.min() < 0 or target.max() > 17:
+        raise ValueError(f"labels must be in 0..17, got {int(target.min())}..{int(target.max())}")
+    valid_t = None if valid is None else torch.as_tensor(valid).bool()
+    if not ((target >= 1) & (target <= 16)).any():
+        raise ValueError("the grid has no occupied voxel (classes 1..16) to fit")
+
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed + 1)
+    ranges = ParamRanges(cfg.scale_min, cfg.scale_max, cfg.eps_min, cfg.eps_max)
+    eps0 = 1.0 if cfg.shape == "gaussian" else cfg.init_eps
+    start = init if init is not None else initialize(target, grid, cfg.primitives, valid=valid_t, eps=eps0,
+                                                      ranges=ranges, seed=cfg.seed)
+    if start.num_primitives != cfg.primitives:
+        raise ValueError(f"init has {start.num_primitives} primitives, config asks for {cfg.primitives}")
+    model = _Model(start, grid, cfg, device)
+    loss_fn = LOSSES[cfg.loss]
+    target_d = target.to(device)[None]
+    valid_d = None if valid_t is None else valid_t.to(device)[None]
+
+    t0 = time.perf_counter()
+    history: list[dict] = []
+    best, since_best, stopped = math.inf, 0, "iters"
+    densify_stop = int(cfg.densify_until * cfg.iters)
+    it = 0
+    for it in range(1, cfg.iters + 1):
+        out = superquadric_mixture(model.superquadrics(), grid, threshold=cfg.threshold, check=False)
+        loss = loss_fn(out.probs, target_d, valid_d)
+        model.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        model.step()
+        lv = float(loss.detach())
+        if not math.isfinite(lv):
+            raise FloatingPointError(f"the loss became {lv} at iteration {it}")
+        if lv < best * (1 - cfg.min_improvement):
+            best, since_best = lv, 0
+        else:
+            since_best += 1
+        do_densify = cfg.densify_every and it % cfg.densify_every == 0 and it <= densify_stop
+        if it % cfg.eval_every == 0 or it == 1 or do_densify:
+            pred = out.labels()[0].detach().cpu()
+            m = occupancy_metrics(pred, target, valid_t)
+            rec = {"iteration": it, "loss": lv, "iou": m.iou, "miou": m.miou,
+                   "seconds": time.perf_counter() - t0}
+            if do_densify:
+                rec.update(densify(model, pred, target, valid_t, gen))
+                since_best = 0
+            history.append(rec)
+            if progress:
+                progress(rec)
+        if cfg.patience and since_best >= cfg.patience and it > densify_stop:
+            stopped = "converged"
+            break
+
+    with torch.no_grad():
+        sq = model.superquadrics().detach()
+        out = superquadric_mixture(sq, grid, threshold=cfg.threshold, check=False)
+        pred = out.labels()[0].cpu()
+        pairs = _count_pairs(sq, grid, cfg.threshold)
+    seconds = time.perf_counter() - t0
+    metrics = occupancy_metrics(pred, target, valid_t)
+    final = {"iteration": it, "loss": history[-1]["loss"] if history else float("nan"), "iou": metrics.iou,
+             "miou": metrics.miou, "seconds": seconds, "final": True}
+    history.append(final)
+    if progress:
+        progress(final)
+    return FitResult(
+        superquadrics=sq.to("cpu"),
+        metrics=metrics,
+        prediction=pred.to(torch.uint8),
+        history=history,
+        iterations=it,
+        seconds=seconds,
+        pairs=pairs,
+        stopped=stopped,
+    )
+
+
+@torch.no_grad()
+def _count_pairs(sq: Superquadrics, grid: GridSpec, threshold: float) -> int:
+    """Primitive-voxel pairs inside the support boxes (what the kernels evaluate)."""
+    from ..core.superquadrics import world_to_local
+    from ..ops.support import plan_support
+
+    plan = plan_support(sq.means, world_to_local(sq.quats), sq.scales, sq.eps1, grid, threshold)
+    return int(plan.candidate_voxels.sum())
