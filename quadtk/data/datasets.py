@@ -1,0 +1,625 @@
+"""Torch datasets of six-camera frames with semantic occupancy ground truth (real or synthetic).
+
+:class:`OccupancyDataset` reads an info pickle in the SurroundOcc / mmdet3d layout
+(DESIGN.md §6) — nuScenes infos, GaussianFormer-style scene dictionaries, or what
+``quadtk synth`` writes — the six camera images of each frame and its ground truth:
+
+* **SurroundOcc** (``occ_format="surroundocc"``): ``.npy`` rows ``[x, y, z, label]``. The path
+  is the frame's ``occ_path`` (relative to ``occ_root``, else ``data_root``) or, as in
+  SurroundOcc, ``occ_root / (basename(lidar_path) + ".npy")``.
+* **Occ3D-nuScenes** (``occ_format="occ3d"``): ``labels.npz`` with ``semantics`` and the
+  camera / LiDAR masks (:func:`quadtk.io.grids.load_grid` ``format="occ3d"``). The path is the
+  frame's ``occ_path`` (a ``labels.npz`` or the folder holding one) or Occ3D's own layout
+  ``occ_root / <scene name> / <token> / labels.npz``.
+* ``"auto"`` decides per file (an ``.npz`` with ``semantics`` is Occ3D).
+
+Image paths (``cams[name]["data_path"]``) may be absolute, relative to ``data_root``, or carry
+a prefix such as ``./data/nuscenes/`` (the part from ``samples/`` or ``sweeps/`` on is then
+joined to ``data_root``).
+
+Every sample is a dict (N = number of cameras, 6 by default)::
+
+    images      float32 (N, 3, H, W)   RGB in [0, 1] (or normalised, see ImageAugConfig.normalize)
+    lidar2img   float32 (N, 4, 4)      K · [R | -R t], R = inverse(sensor2lidar_rotation),
+                                        updated for resize / crop / flip
+    intrinsics  float32 (N, 3, 3)      K after the image transform
+    extrinsics  float32 (N, 4, 4)      camera -> LiDAR pose [sensor2lidar_rotation | translation]
+                                        (camera -> ego with frame="ego", the Occ3D default)
+    img_aug     float32 (N, 3, 3)      the image-space affine applied to each camera
+    frame       str                    "lidar" or "ego": the frame lidar2img maps from
+    labels      int64 (X, Y, Z)        0 noise, 1..16 classes, 17 empty (None without GT)
+    mask        bool (X, Y, Z) | None  voxels that count (Occ3D camera mask); None = all
+    token, scene (str), index (int), image_paths (list of str)
+
+Use :func:`collate_occupancy` as the ``collate_fn`` of a ``DataLoader`` (masks may be None).
+
+Every problem with an input — a missing or corrupt file, a pickle without the expected keys,
+a malformed matrix — raises :class:`DatasetError` (a ``ValueError``) with one line naming the
+file and, where it applies, the frame and the key.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import pickle
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import Dataset
+
+from ..core.grid import GridSpec
+from ..io.grids import GridFormatError, load_grid
+from .cameras import CAMERA_NAMES, lidar2img as _lidar2img
+
+OCC_FORMATS: tuple[str, ...] = ("auto", "surroundocc", "occ3d")
+CROP_ANCHORS: tuple[str, ...] = ("top", "center", "bottom")
+#: ImageNet mean / std (RGB, [0, 1] scale), for ``ImageAugConfig(normalize=IMAGENET)``.
+IMAGENET: tuple[tuple[float, float, float], tuple[float, float, float]] = (
+    (0.485, 0.456, 0.406), (0.229, 0.224, 0.225))
+_CAM_KEYS = ("data_path", "sensor2lidar_rotation", "sensor2lidar_translation", "cam_intrinsic")
+
+
+class DatasetError(ValueError):
+    """A dataset file is missing, unreadable or malformed; the one-line message names it."""
+
+
+# ---------------------------------------------------------------------------------------------
+# image-space geometry
+# ---------------------------------------------------------------------------------------------
+def apply_image_affine(affine, intrinsics=None, lidar2img=None):
+    """Update projection matrices for an image-space affine map ``x' = A x``.
+
+    ``A`` acts on homogeneous pixel coordinates ``(u, v, 1)`` (continuous convention of
+    :mod:`quadtk.data.cameras`) and has last row ``(0, 0, 1)``: resizes, crops and flips.
+
+    Args:
+        affine: ``(..., 3, 3)`` tensor or array.
+        intrinsics: ``(..., 3, 3)`` K, or None.
+        lidar2img: ``(..., 4, 4)`` projections, or None.
+
+    Returns:
+        ``(A @ K, A4 @ lidar2img)`` with ``A4 = diag(A, 1)`` (entries None where the input was),
+        as float tensors of the promoted dtype.
+    """
+    A = torch.as_tensor(affine)
+    K_out = L_out = None
+    if intrinsics is not None:
+        K = torch.as_tensor(intrinsics)
+        dt = torch.promote_types(A.dtype, K.dtype)
+        K_out = A.to(dt) @ K.to(dt)
+    if lidar2img is not None:
+        L = torch.as_tensor(lidar2img)
+        dt = torch.promote_types(A.dtype, L.dtype)
+        A4 = torch.zeros(A.shape[:-2] + (4, 4), dtype=dt)
+        A4[..., :3, :3] = A.to(dt)
+        A4[..., 3, 3] = 1.0
+        L_out = A4 @ L.to(dt)
+    return K_out, L_out
+
+
+def resize_crop_flip_affine(scale: tuple[float, float], top: int, left: int, flip: bool, out_width: int) -> np.ndarray:
+    """``float64 (3, 3)``: scale by ``(sx, sy)``, crop at ``(top, left)``, then mirror ``u -> W - u``."""
+    sx, sy = scale
+    A = np.array([[sx, 0.0, -left], [0.0, sy, -top], [0.0, 0.0, 1.0]])
+    if flip:
+        A = np.array([[-1.0, 0.0, out_width], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]) @ A
+    return A
+
+
+def crop_pad(image: torch.Tensor, top: int, left: int, height: int, width: int) -> torch.Tensor:
+    """Window ``[top, top + height) x [left, left + width)`` of ``(C, H, W)``, zero outside."""
+    C, H, W = image.shape
+    out = image.new_zeros((C, height, width))
+    y0, y1 = max(top, 0), min(top + height, H)
+    x0, x1 = max(left, 0), min(left + width, W)
+    if y1 > y0 and x1 > x0:
+        out[:, y0 - top : y1 - top, x0 - left : x1 - left] = image[:, y0:y1, x0:x1]
+    return out
+
+
+@dataclass(frozen=True)
+class ImageAugConfig:
+    """Image transform of :class:`MultiViewTransform`.
+
+    Attributes:
+        size: output ``(height, width)``; None keeps each input's size.
+        scale_range: training only: the resize factor is ``s0 * U(lo, hi)`` where ``s0`` is the
+            smallest scale at which the image covers ``size``; evaluation uses ``s0``.
+        crop_anchor: evaluation crop: keep the "top", "center" or "bottom" rows (the column
+            window is centred); training draws the window uniformly.
+        flip_prob: training only: probability of a horizontal flip per camera.
+        color_jitter: training only: ``(brightness, contrast, saturation, hue)`` of
+            ``torchvision.transforms.v2.ColorJitter`` per camera (global torch RNG), or None.
+        normalize: ``(mean, std)`` per RGB channel applied last, or None (keep [0, 1]).
+    """
+
+    size: tuple[int, int] | None = None
+    scale_range: tuple[float, float] = (1.0, 1.0)
+    crop_anchor: str = "bottom"
+    flip_prob: float = 0.0
+    color_jitter: tuple[float, float, float, float] | None = None
+    normalize: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
+
+    def __post_init__(self) -> None:
+        if self.size is not None and (len(self.size) != 2 or min(self.size) < 1):
+            raise ValueError(f"ImageAugConfig.size must be (height, width) >= 1, got {self.size}")
+        lo, hi = self.scale_range
+        if not 0 < lo <= hi:
+            raise ValueError(f"ImageAugConfig.scale_range must satisfy 0 < lo <= hi, got {self.scale_range}")
+        if self.crop_anchor not in CROP_ANCHORS:
+            raise ValueError(f"ImageAugConfig.crop_anchor must be one of {CROP_ANCHORS}, got {self.crop_anchor!r}")
+        if not 0.0 <= self.flip_prob <= 1.0:
+            raise ValueError(f"ImageAugConfig.flip_prob must be in [0, 1], got {self.flip_prob}")
+
+    @classmethod
+    def train(cls, size: tuple[int, int] | None = None) -> "ImageAugConfig":
+        """A training preset: resize 0.94-1.10, random crop, flips, mild colour jitter."""
+        return cls(size=size, scale_range=(0.94, 1.10), flip_prob=0.5, color_jitter=(0.3, 0.3, 0.3, 0.03))
+
+
+class MultiViewTransform:
+    """Resize / crop / flip (+ photometric jitter) of each camera image, with its projections.
+
+    ``train=False`` is deterministic: scale ``s0``, crop at ``crop_anchor``, no flip, no jitter.
+
+    Args:
+        config: the transform settings.
+        train: draw random scale, crop, flip and jitter.
+        generator: ``torch.Generator`` for the geometric draws (default: the global RNG).
+    """
+
+    def __init__(self, config: ImageAugConfig | None = None, train: bool = False, generator: torch.Generator | None = None):
+        self.config = ImageAugConfig() if config is None else config
+        self.train = bool(train)
+        self.generator = generator
+        self._jitter = None
+        if self.train and self.config.color_jitter is not None:
+            from torchvision.transforms import v2
+
+            b, c, s, h = self.config.color_jitter
+            self._jitter = v2.ColorJitter(brightness=b, contrast=c, saturation=s, hue=h)
+
+    def _rand(self) -> float:
+        return float(torch.rand((), generator=self.generator))
+
+    def plan(self, height: int, width: int) -> tuple[np.ndarray, tuple[int, int], tuple[int, int], tuple[int, int], bool]:
+        """Draw the geometry for one ``height x width`` image.
+
+        Returns:
+            ``(affine (3, 3), resized (rh, rw), crop (top, left), out (h, w), flip)``.
+        """
+        cfg = self.config
+        h, w = cfg.size if cfg.size is not None else (height, width)
+        s = max(h / height, w / width)
+        if self.train:
+            lo, hi = cfg.scale_range
+            s *= lo + (hi - lo) * self._rand()
+        rh, rw = max(1, round(height * s)), max(1, round(width * s))
+        if self.train:
+            top = min(0, rh - h) + int(math.floor(self._rand() * (abs(rh - h) + 1)))
+            left = min(0, rw - w) + int(math.floor(self._rand() * (abs(rw - w) + 1)))
+            flip = self._rand() < cfg.flip_prob
+        else:
+            top = {"top": 0, "center": (rh - h) // 2, "bottom": rh - h}[cfg.crop_anchor]
+            left = (rw - w) // 2
+            flip = False
+        A = resize_crop_flip_affine((rw / width, rh / height), top, left, flip, w)
+        return A, (rh, rw), (top, left), (h, w), flip
+
+    def __call__(self, images: Sequence[torch.Tensor], intrinsics, lidar2img):
+        """Transform the images of one frame.
+
+        Args:
+            images: N float tensors ``(3, H_i, W_i)`` in [0, 1].
+            intrinsics: ``(N, 3, 3)``.
+            lidar2img: ``(N, 4, 4)``.
+
+        Returns:
+            ``(images (N, 3, h, w), intrinsics (N, 3, 3), lidar2img (N, 4, 4), affine (N, 3, 3))``
+            (matrices in float64).
+        """
+        outs, affs = [], []
+        for img in images:
+            _, H, W = img.shape
+            A, (rh, rw), (top, left), (h, w), flip = self.plan(H, W)
+            x = img
+            if (rh, rw) != (H, W):
+                x = F.interpolate(x[None], size=(rh, rw), mode="bilinear", align_corners=False,
+                                  antialias=rh < H or rw < W)[0].clamp_(0.0, 1.0)
+            if (top, left, h, w) != (0, 0, rh, rw):
+                x = crop_pad(x, top, left, h, w)
+            if flip:
+                x = torch.flip(x, dims=(-1,))
+            if self._jitter is not None:
+                x = self._jitter(x)
+            outs.append(x)
+            affs.append(A)
+        if len({tuple(o.shape) for o in outs}) > 1:
+            raise DatasetError(f"camera images have different sizes {[tuple(o.shape[1:]) for o in outs]}; "
+                               "set ImageAugConfig.size")
+        out = torch.stack(outs)
+        if self.config.normalize is not None:
+            mean, std = (torch.tensor(v, dtype=out.dtype).view(1, 3, 1, 1) for v in self.config.normalize)
+            out = (out - mean) / std
+        A = torch.from_numpy(np.stack(affs))
+        K, L = apply_image_affine(A, torch.as_tensor(np.asarray(intrinsics), dtype=torch.float64),
+                                  torch.as_tensor(np.asarray(lidar2img), dtype=torch.float64))
+        return out, K, L, A
+
+
+# ---------------------------------------------------------------------------------------------
+# infos
+# ---------------------------------------------------------------------------------------------
+def load_infos(path: str | os.PathLike) -> tuple[list[tuple[str, dict]], dict]:
+    """Read an info pickle: ``infos`` as a flat list of frames or a dict scene -> frames.
+
+    Returns:
+        ``(frames, metadata)``: ``frames`` a list of ``(scene name, frame dict)`` in file order
+        (for a flat list the scene is the frame's ``scene_name`` / ``scene_token``, else "");
+        ``metadata`` the pickle's ``metadata`` dict (or ``{}``).
+
+    Raises:
+        DatasetError: missing or unreadable file, no ``infos`` key, frames that are not dicts.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise DatasetError(f"{p}: info file not found")
+    _check_synth_manifest(p)
+    try:
+        with open(p, "rb") as f:
+            data = pickle.load(f)
+    except Exception as e:  # noqa: BLE001 - any unpickling failure is a bad file
+        raise DatasetError(f"{p}: cannot read the info pickle ({type(e).__name__}: {_one_line(e)})") from None
+    if isinstance(data, dict):
+        if "infos" not in data:
+            raise DatasetError(f"{p}: key 'infos' missing (top-level keys: {sorted(map(str, data))})")
+        infos, meta = data["infos"], data.get("metadata") or {}
+    elif isinstance(data, list):
+        infos, meta = data, {}
+    else:
+        raise DatasetError(f"{p}: expected a dict with key 'infos', got {type(data).__name__}")
+    frames: list[tuple[str, dict]] = []
+    if isinstance(infos, dict):
+        for scene, seq in infos.items():
+            if not isinstance(seq, (list, tuple)):
+                raise DatasetError(f"{p}: infos[{scene!r}] must be a list of frames, got {type(seq).__name__}")
+            frames.extend((str(scene), fr) for fr in seq)
+    elif isinstance(infos, (list, tuple)):
+        for fr in infos:
+            scene = fr.get("scene_name", fr.get("scene_token", "")) if isinstance(fr, dict) else ""
+            frames.append((str(scene), fr))
+    else:
+        raise DatasetError(f"{p}: key 'infos' must be a list or a dict of lists, got {type(infos).__name__}")
+    for i, (_, fr) in enumerate(frames):
+        if not isinstance(fr, dict):
+            raise DatasetError(f"{p}: frame {i} must be a dict, got {type(fr).__name__}")
+    if not isinstance(meta, dict):
+        meta = {}
+    return frames, meta
+
+
+def _check_synth_manifest(p: Path) -> None:
+    m = re.fullmatch(r"synth_infos_(.+)\.pkl", p.name)
+    if not m:
+        return
+    man = p.with_name(f"synth_{m.group(1)}.manifest.json")
+    if man.exists():
+        import json
+
+        try:
+            status = json.loads(man.read_text()).get("status")
+        except (OSError, ValueError, AttributeError):
+            status = None
+        if status != "complete":
+            raise DatasetError(f"{man}: the synthetic dataset is not complete (status {status!r}); rerun quadtk synth")
+
+
+def _one_line(e: BaseException) -> str:
+    return " ".join(str(e).split()) or type(e).__name__
+
+
+def _matrix(value, shape: tuple[int, ...], where: str) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise DatasetError(f"{where} must be a numeric {shape} array") from None
+    if arr.size != int(np.prod(shape)):
+        raise DatasetError(f"{where} must have shape {shape}, got {arr.shape}")
+    arr = arr.reshape(shape)
+    if not np.all(np.isfinite(arr)):
+        raise DatasetError(f"{where} has non-finite values")
+    return arr
+
+
+def resolve_path(root: Path, stored: str) -> Path:
+    """Where a path stored in an info file lives.
+
+    Tries: the path itself if absolute and present; ``root / stored``; ``root`` joined with the
+    part from ``samples/`` / ``sweeps/`` / ``gts/`` on (real infos carry ``./data/nuscenes/...``).
+    Returns ``root / stored`` (or the absolute path) when nothing exists.
+    """
+    p = Path(stored)
+    if p.is_absolute() and p.exists():
+        return p
+    cand = root / p
+    if cand.exists():
+        return cand
+    parts = p.parts
+    for anchor in ("samples", "sweeps", "gts"):
+        if anchor in parts:
+            alt = root.joinpath(*parts[parts.index(anchor):])
+            if alt.exists():
+                return alt
+    return p if p.is_absolute() else cand
+
+
+# ---------------------------------------------------------------------------------------------
+# the dataset
+# ---------------------------------------------------------------------------------------------
+class OccupancyDataset(Dataset):
+    """Six-camera frames with semantic occupancy GT, from an info pickle (see module docstring).
+
+    Args:
+        infos_path: the info pickle.
+        data_root: folder the image paths are relative to (default: the pickle's folder).
+        occ_root: folder of the GT files (default ``data_root``); see the module docstring.
+        occ_format: "auto", "surroundocc" or "occ3d".
+        occ_key: frame key holding the GT path (default ``"occ_path"``; absent -> derived).
+        mask: Occ3D mask source, "camera" (default), "lidar" or "none".
+        grid: grid of SurroundOcc files (default: the pickle's ``metadata["grid"]`` if any,
+            else :meth:`GridSpec.surroundocc`); Occ3D files use :meth:`GridSpec.occ3d`.
+        cameras: camera names, in output order (default the six nuScenes cameras).
+        transform: a :class:`MultiViewTransform` (default: none, images as stored).
+        load_occ: read the GT (False: ``labels`` and ``mask`` are None).
+        frame: frame of the grid the projections map from: "lidar" (SurroundOcc) or "ego"
+            (Occ3D: ``lidar2img`` becomes ``lidar2img @ inverse(lidar2ego)`` and ``extrinsics``
+            the camera -> ego pose, from the frame's ``lidar2ego_rotation`` (wxyz) and
+            ``lidar2ego_translation``); default "ego" for ``occ_format="occ3d"``, else "lidar".
+
+    Raises:
+        DatasetError: bad pickle or a frame without the needed keys (checked for every frame
+            up front); files are checked when a sample is read.
+
+    Example:
+        >>> ds = OccupancyDataset("data/synth/synth_infos_train.pkl")   # doctest: +SKIP
+        >>> s = ds[0]; s["images"].shape, s["lidar2img"].shape, s["labels"].shape
+        (torch.Size([6, 3, 224, 400]), torch.Size([6, 4, 4]), torch.Size([200, 200, 16]))
+    """
+
+    def __init__(
+        self,
+        infos_path: str | os.PathLike,
+        data_root: str | os.PathLike | None = None,
+        *,
+        occ_root: str | os.PathLike | None = None,
+        occ_format: str = "auto",
+        occ_key: str = "occ_path",
+        mask: str = "camera",
+        grid: GridSpec | None = None,
+        cameras: Sequence[str] = CAMERA_NAMES,
+        transform: MultiViewTransform | None = None,
+        load_occ: bool = True,
+        frame: str | None = None,
+    ):
+        if frame is None:
+            frame = "ego" if occ_format == "occ3d" else "lidar"
+        if frame not in ("lidar", "ego"):
+            raise ValueError(f"frame must be 'lidar' or 'ego', got {frame!r}")
+        self.frame = frame
+        if occ_format not in OCC_FORMATS:
+            raise ValueError(f"occ_format must be one of {OCC_FORMATS}, got {occ_format!r}")
+        if mask not in ("camera", "lidar", "none"):
+            raise ValueError(f"mask must be 'camera', 'lidar' or 'none', got {mask!r}")
+        self.infos_path = Path(infos_path)
+        self.frames, self.metadata = load_infos(self.infos_path)
+        self.data_root = Path(data_root) if data_root is not None else self.infos_path.parent
+        self.occ_root = Path(occ_root) if occ_root is not None else None
+        self.occ_format, self.occ_key, self.mask = occ_format, occ_key, mask
+        self.cameras = tuple(cameras)
+        self.transform = transform
+        self.load_occ = bool(load_occ)
+        if grid is None and isinstance(self.metadata.get("grid"), dict):
+            try:
+                grid = GridSpec.from_dict(self.metadata["grid"])
+            except ValueError as e:
+                raise DatasetError(f"{self.infos_path}: metadata['grid'] is malformed ({e})") from None
+        self.grid = grid
+        for i in range(len(self.frames)):
+            self._check_frame(i)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    # -- validation ---------------------------------------------------------------------------
+    def _where(self, i: int) -> str:
+        tok = self.frames[i][1].get("token", "?")
+        return f"{self.infos_path}: frame {i} (token {tok})"
+
+    def _check_frame(self, i: int) -> None:
+        _, fr = self.frames[i]
+        where = self._where(i)
+        if "token" not in fr:
+            raise DatasetError(f"{self.infos_path}: frame {i}: key 'token' missing")
+        cams = fr.get("cams")
+        if not isinstance(cams, dict):
+            raise DatasetError(f"{where}: key 'cams' missing" if cams is None else f"{where}: 'cams' must be a dict")
+        for name in self.cameras:
+            if name not in cams:
+                raise DatasetError(f"{where}: key 'cams'['{name}'] missing (has {sorted(cams)})")
+            for key in _CAM_KEYS:
+                if key not in cams[name]:
+                    raise DatasetError(f"{where}: key 'cams'['{name}']['{key}'] missing")
+        if self.frame == "ego":
+            for key in ("lidar2ego_rotation", "lidar2ego_translation"):
+                if key not in fr:
+                    raise DatasetError(f"{where}: key '{key}' missing (needed for frame='ego')")
+        if self.load_occ and self.occ_key not in fr:
+            if self.occ_root is None:
+                raise DatasetError(f"{where}: key '{self.occ_key}' missing and no occ_root given to derive the GT path")
+            if self.occ_format in ("surroundocc", "auto") and "lidar_path" not in fr:
+                raise DatasetError(f"{where}: keys '{self.occ_key}' and 'lidar_path' missing; cannot find the GT")
+
+    # -- pieces -------------------------------------------------------------------------------
+    def occ_path(self, index: int) -> Path:
+        """Path of the GT file of frame ``index`` (see the module docstring)."""
+        scene, fr = self.frames[index]
+        root = self.occ_root if self.occ_root is not None else self.data_root
+        if self.occ_key in fr:
+            p = resolve_path(root, str(fr[self.occ_key]))
+            if p.is_dir():
+                p = p / "labels.npz"
+            return p
+        if self.occ_format == "occ3d":
+            return self.occ_root / scene / str(fr["token"]) / "labels.npz"
+        p = self.occ_root / (Path(str(fr["lidar_path"])).name + ".npy")
+        if self.occ_format == "auto" and not p.exists():
+            alt = self.occ_root / scene / str(fr["token"]) / "labels.npz"
+            if alt.exists():
+                return alt
+        return p
+
+    def camera_matrices(self, index: int) -> dict[str, np.ndarray]:
+        """Stored calibration of frame ``index``, float64: ``intrinsics (N, 3, 3)``,
+        ``extrinsics (N, 4, 4)`` camera -> LiDAR, ``lidar2img (N, 4, 4)`` (before transforms)."""
+        _, fr = self.frames[index]
+        Ks, Es, Ls = [], [], []
+        for name in self.cameras:
+            cam = fr["cams"][name]
+            pre = f"{self._where(index)}: 'cams'['{name}']"
+            K = _matrix(cam["cam_intrinsic"], (3, 3), f"{pre}['cam_intrinsic']")
+            R = _matrix(cam["sensor2lidar_rotation"], (3, 3), f"{pre}['sensor2lidar_rotation']")
+            t = _matrix(cam["sensor2lidar_translation"], (3,), f"{pre}['sensor2lidar_translation']")
+            if abs(np.linalg.det(R)) < 1e-6:
+                raise DatasetError(f"{pre}['sensor2lidar_rotation'] is singular")
+            E = np.eye(4)
+            E[:3, :3], E[:3, 3] = R, t
+            Ks.append(K)
+            Es.append(E)
+            Ls.append(_lidar2img(K, R, t))
+        Es, Ls = np.stack(Es), np.stack(Ls)
+        if self.frame == "ego":
+            T = self.lidar2ego(index)
+            Es, Ls = T @ Es, Ls @ np.linalg.inv(T)
+        return {"intrinsics": np.stack(Ks), "extrinsics": Es, "lidar2img": Ls}
+
+    def lidar2ego(self, index: int) -> np.ndarray:
+        """``float64 (4, 4)`` LiDAR -> ego transform of frame ``index`` (from wxyz + translation)."""
+        from .cameras import quaternion_to_matrix
+
+        _, fr = self.frames[index]
+        where = self._where(index)
+        q = _matrix(fr.get("lidar2ego_rotation"), (4,), f"{where}: 'lidar2ego_rotation'")
+        if np.linalg.norm(q) < 1e-9:
+            raise DatasetError(f"{where}: 'lidar2ego_rotation' is a zero quaternion")
+        T = np.eye(4)
+        T[:3, :3] = quaternion_to_matrix(q)
+        T[:3, 3] = _matrix(fr.get("lidar2ego_translation"), (3,), f"{where}: 'lidar2ego_translation'")
+        return T
+
+    def image_paths(self, index: int) -> list[Path]:
+        _, fr = self.frames[index]
+        return [resolve_path(self.data_root, str(fr["cams"][name]["data_path"])) for name in self.cameras]
+
+    def _read_image(self, path: Path, index: int, name: str) -> torch.Tensor:
+        from PIL import Image, UnidentifiedImageError
+
+        if not path.is_file():
+            raise DatasetError(f"{path}: image file not found ({self._where(index)}, camera {name})")
+        try:
+            with Image.open(path) as im:
+                arr = np.asarray(im.convert("RGB"))
+        except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as e:
+            raise DatasetError(f"{path}: cannot read image ({_one_line(e)})") from None
+        return torch.from_numpy(arr.copy()).permute(2, 0, 1).float().div_(255.0)
+
+    def _read_occ(self, index: int):
+        path = self.occ_path(index)
+        if not path.is_file():
+            raise DatasetError(f"{path}: ground-truth file not found ({self._where(index)})")
+        fmt = self.occ_format
+        grid = self.grid if fmt != "occ3d" else None
+        try:
+            if fmt == "surroundocc" or (fmt == "auto" and path.suffix.lower() == ".npy"):
+                occ = load_grid(path, format="surroundocc", grid=grid, allow_empty=True)
+            else:
+                occ = load_grid(path, format="occ3d" if fmt == "occ3d" else "auto", mask=self.mask,
+                                allow_empty=True)
+        except GridFormatError as e:
+            raise DatasetError(_one_line(e)) from None
+        return occ
+
+    def __getitem__(self, index: int) -> dict:
+        if not -len(self) <= index < len(self):
+            raise IndexError(f"index {index} out of range for {len(self)} frames")
+        index = index % len(self)
+        scene, fr = self.frames[index]
+        mats = self.camera_matrices(index)
+        paths = self.image_paths(index)
+        images = [self._read_image(p, index, n) for p, n in zip(paths, self.cameras)]
+        if self.transform is not None:
+            imgs, K, L, A = self.transform(images, mats["intrinsics"], mats["lidar2img"])
+        else:
+            if len({tuple(im.shape) for im in images}) > 1:
+                raise DatasetError(f"{self._where(index)}: camera images have different sizes; use a transform with a size")
+            imgs = torch.stack(images)
+            K, L = torch.from_numpy(mats["intrinsics"]), torch.from_numpy(mats["lidar2img"])
+            A = torch.eye(3, dtype=torch.float64).expand(len(images), 3, 3).clone()
+        labels = mask = None
+        if self.load_occ:
+            occ = self._read_occ(index)
+            labels = torch.from_numpy(occ.labels.astype(np.int64))
+            mask = None if occ.mask is None else torch.from_numpy(occ.mask)
+        return {
+            "images": imgs.float(),
+            "lidar2img": L.float(),
+            "intrinsics": K.float(),
+            "extrinsics": torch.from_numpy(mats["extrinsics"]).float(),
+            "img_aug": A.float(),
+            "frame": self.frame,
+            "labels": labels,
+            "mask": mask,
+            "token": str(fr["token"]),
+            "scene": scene,
+            "index": index,
+            "image_paths": [str(p) for p in paths],
+        }
+
+
+def collate_occupancy(batch: list[dict]) -> dict:
+    """Stack samples of :class:`OccupancyDataset` into a batch.
+
+    Tensors gain a leading batch dimension; ``mask`` is None if every sample's is, otherwise
+    missing masks become all-True; ``labels`` None if every sample's is; strings, ints and path
+    lists become lists.
+    """
+    if not batch:
+        raise ValueError("empty batch")
+    out: dict = {}
+    for key in batch[0]:
+        vals = [b[key] for b in batch]
+        if key == "mask":
+            if all(v is None for v in vals):
+                out[key] = None
+            else:
+                shape = next(v for v in vals if v is not None).shape
+                out[key] = torch.stack([torch.ones(shape, dtype=torch.bool) if v is None else v for v in vals])
+        elif all(isinstance(v, torch.Tensor) for v in vals):
+            out[key] = torch.stack(vals)
+        elif all(v is None for v in vals):
+            out[key] = None
+        else:
+            out[key] = vals
+    return out
+
+
+__all__ = [
+    "CROP_ANCHORS", "DatasetError", "IMAGENET", "ImageAugConfig", "MultiViewTransform", "OCC_FORMATS",
+    "OccupancyDataset", "apply_image_affine", "collate_occupancy", "crop_pad", "load_infos",
+    "resize_crop_flip_affine", "resolve_path",
+]
