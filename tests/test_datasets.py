@@ -12,7 +12,7 @@ from PIL import Image
 
 from quadtk.core.classes import EMPTY
 from quadtk.core.grid import GridSpec
-from quadtk.data.cameras import CAMERA_NAMES, lidar2img, nuscenes_rig, project_points, quaternion_to_matrix
+from quadtk.data.cameras import nuscenes_rig, project_points, quaternion_to_matrix
 from quadtk.data.datasets import (
     DatasetError,
     ImageAugConfig,
