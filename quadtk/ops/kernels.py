@@ -1,19 +1,31 @@
-"""Taichi kernels of the mixture op: a gather forward and a hand-written backward.
+"""Taichi kernels of the mixture op: a fused gather forward and a hand-written backward.
 
-Forward (``fwd``): one thread per tile of the grid walks the primitives binned to that tile
-(:func:`quadtk.ops.support.bin_tiles`); for each it visits, column by column, only the voxel
-rows that can lie inside the oriented support box, tests the box, evaluates the cut occupancy
-and adds ``log(1 - q)``, ``a q`` and ``a q c`` into the tile's voxels. Tiles are disjoint, so
-the adds need no atomics, and the order of primitives is fixed: results are deterministic.
+Forward (``fwd``): one thread per *column chunk* (one (x, y) voxel column, ``ZC`` voxels
+tall) walks the primitives binned to its tile (:func:`quadtk.ops.support.bin_tiles`, tiles
+``tx x ty x ZC``). For each primitive it intersects the column with the oriented support box
+and the ellipsoid bound (:mod:`quadtk.ops.support`) analytically, tests each voxel of that
+range cheaply (box, ellipsoid: no logarithm), evaluates the cut occupancy and accumulates
+``prod(1 - q)``, ``a q`` and ``a q c`` in thread-local arrays (no memory traffic per pair).
+At the end it writes the finished outputs of its voxels once: ``log_free``, ``weight``,
+``occupancy = -expm1(log_free)``, the class distribution ``sem`` and ``probs``
+(the work of :func:`quadtk.ops.mixture.assemble`, fused). ``log(1 - q)`` is accumulated as
+a product, folded into a logarithm whenever it falls below ``1e-30`` (factors are at least
+``1 - Q_CAP``, so it never underflows): one logarithm per voxel instead of one per pair.
+Columns are disjoint and the order of primitives is fixed: results are deterministic.
+On CUDA the same code gives one GPU thread per column chunk.
 
-Backward (``bwd``): one thread per primitive re-evaluates its pairs over the hull of its
-support box, reads the upstream gradient of each voxel, accumulates the gradients of its
-attributes in registers and stores them once.
+Backward: ``prep`` turns the upstream gradients of the outputs into per-voxel gradients of the
+sums (``d/d log_free``, ``d/d weight``, ``d/d votes``: the backward of ``assemble``), laid out
+``(B, N, 2 + C)`` so a pair reads one contiguous record; ``bwd`` runs one thread per
+primitive, re-evaluates its pairs column by column over the hull of its support, accumulates
+the gradients of its attributes in registers and stores them once. Without an upstream
+gradient on ``probs`` the class part is compiled out (no 17 reads per pair).
 
-Primitive attributes travel in a packed table ``(B, P, 21)``:
+Primitive attributes travel in a packed table ``(B, P, 24)``:
 ``[0:3] mean, [3:12] world-to-local rotation (row-major), [12:15] log scale,
-[15:18] support-box half-extent, [18] eps1, [19] eps2, [20] opacity``; class probabilities
-in ``(B, P, C)``. Kernels are built per (dtype, C) after ``ti.init`` and cached.
+[15:18] support-box half-extent, [18] eps1, [19] eps2, [20] opacity, [21:24] ellipsoid
+coefficients``; gradients come back in ``(B, P, 21)`` (the first 21 columns); class
+probabilities in ``(B, P, C)``. Kernels are built per (dtype, C) after ``ti.init`` and cached.
 """
 
 # (no `from __future__ import annotations`: Taichi reads the annotations as objects)
@@ -22,12 +34,19 @@ from functools import lru_cache
 
 from .reference import EXP_MAX, Q_CAP, T_FLOOR
 
-TABLE_WIDTH = 21
+TABLE_WIDTH = 24
+GRAD_WIDTH = 21
+ZC = 16  # voxels per column chunk (static: the size of the thread-local accumulators)
+SEM_EPS = 1e-9  # as quadtk.ops.mixture.SEM_EPS
+_FOLD = 1e-30  # the running product of (1 - q) is folded into a logarithm below this
 
 
 @lru_cache(maxsize=None)
-def build(dtype_name: str, num_classes: int):
-    """Build the (fwd, bwd) kernels for ``dtype_name`` ("f32"/"f64") and ``num_classes`` (0 = none)."""
+def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int = 2):
+    """Build ``(fwd, prep, bwd)`` for ``dtype_name`` ("f32"/"f64") and ``num_classes`` (0 = none).
+
+    ``prep`` and ``bwd`` are dicts keyed by ``sem_grad`` (whether ``probs`` has a gradient).
+    """
     import taichi as ti
 
     dt = ti.f32 if dtype_name == "f32" else ti.f64
@@ -35,45 +54,9 @@ def build(dtype_name: str, num_classes: int):
     CV = max(C, 1)  # local vectors cannot be empty
     nd = lambda ndim, dtype=dt: ti.types.ndarray(dtype=dtype, ndim=ndim)  # noqa: E731
 
-    use_fast = False  # polynomial exp/log measured slower than libm on x86-64 (see BENCHMARKS.md)
-
-    @ti.func
-    def exp_(x):
-        """exp; in float32 a Cody-Waite reduction and a degree-7 polynomial (rel. error < 3e-7)."""
-        r = ti.cast(0.0, dt)
-        if ti.static(use_fast):
-            y = ti.min(ti.max(x, -87.0), 88.0)
-            n = ti.floor(y * 1.4426950408889634 + 0.5)
-            f = y - n * 0.693145751953125 - n * 1.4286068203094172e-06
-            poly = 1.0 + f * (1.0 + f * (0.5 + f * (1.0 / 6.0 + f * (1.0 / 24.0 + f * (
-                1.0 / 120.0 + f * (1.0 / 720.0 + f * (1.0 / 5040.0)))))))
-            r = poly * ti.bit_cast((ti.cast(n, ti.i32) + 127) << 23, ti.f32)
-        else:
-            r = ti.exp(x)
-        return r
-
-    @ti.func
-    def log_(x):
-        """log of a positive normal number; in float32 via the exponent bits and an atanh series."""
-        r = ti.cast(0.0, dt)
-        if ti.static(use_fast):
-            bits = ti.bit_cast(x, ti.i32)
-            e = ((bits >> 23) & 0xFF) - 127
-            m = ti.bit_cast((bits & 0x007FFFFF) | 0x3F800000, ti.f32)
-            if m > 1.4142135623730951:
-                m *= 0.5
-                e += 1
-            z = (m - 1.0) / (m + 1.0)
-            z2 = z * z
-            poly = z * (2.0 + z2 * (2.0 / 3.0 + z2 * (2.0 / 5.0 + z2 * (2.0 / 7.0 + z2 * (2.0 / 9.0)))))
-            r = ti.cast(e, ti.f32) * 0.6931471805599453 + poly
-        else:
-            r = ti.log(x)
-        return r
-
     @ti.func
     def load(tab: ti.template(), b, p):
-        """A primitive's mean, rotation, log-scales, box half-extents, eps1, eps2 and opacity."""
+        """A primitive's mean, rotation, log-scales, box half-extents, ellipsoid, eps1, eps2, opacity."""
         m = ti.Vector([tab[b, p, 0], tab[b, p, 1], tab[b, p, 2]], dt)
         R = ti.Matrix.zero(dt, 3, 3)
         for j in ti.static(range(3)):
@@ -81,27 +64,40 @@ def build(dtype_name: str, num_classes: int):
                 R[j, k] = tab[b, p, 3 + 3 * j + k]
         ls = ti.Vector([tab[b, p, 12], tab[b, p, 13], tab[b, p, 14]], dt)
         e = ti.Vector([tab[b, p, 15], tab[b, p, 16], tab[b, p, 17]], dt)
-        return m, R, ls, e, tab[b, p, 18], tab[b, p, 19], tab[b, p, 20]
+        w = ti.Vector([tab[b, p, 21], tab[b, p, 22], tab[b, p, 23]], dt)
+        return m, R, ls, e, w, tab[b, p, 18], tab[b, p, 19], tab[b, p, 20]
 
     @ti.func
-    def column_range(m, R, e, x, y, oz, vz, z0, z1):
-        """Voxel rows ``[lo, hi]`` of the column at (x, y) that can lie in the oriented box.
+    def column(m, R, e, w, x, y, oz, vz, z0, z1):
+        """The column at (x, y): ``t(z) = a + r z`` and the voxel rows ``[lo, hi]`` that can lie
+        in both the oriented box (``|t_j| < e_j``) and the ellipsoid (``sum_j w_j t_j^2 < 1``).
 
-        Along the column ``t_j(z) = a_j + R_j2 z``; each ``|t_j| < e_j`` bounds z. The range is
-        widened by one voxel: the box test of each voxel decides.
+        The range is widened by up to one voxel on each side: the per-voxel tests decide.
         """
+        a = R @ ti.Vector([x - m[0], y - m[1], -m[2]], dt)
+        r = ti.Vector([R[0, 2], R[1, 2], R[2, 2]], dt)
         zlo = oz - 1e30
         zhi = oz + 1e30
         for j in ti.static(range(3)):
-            a = R[j, 0] * (x - m[0]) + R[j, 1] * (y - m[1]) - R[j, 2] * m[2]
-            r = R[j, 2]
-            if ti.abs(r) > 1e-12:
-                za = (-e[j] - a) / r
-                zb = (e[j] - a) / r
+            if ti.abs(r[j]) > 1e-12:
+                za = (-e[j] - a[j]) / r[j]
+                zb = (e[j] - a[j]) / r[j]
                 zlo = ti.max(zlo, ti.min(za, zb))
                 zhi = ti.min(zhi, ti.max(za, zb))
-            elif ti.abs(a) >= e[j]:
+            elif ti.abs(a[j]) >= e[j]:
                 zhi = zlo - 1.0
+        # ellipsoid: A z^2 + 2 B z + Cq < 0 (A = 0 only without a threshold: no constraint)
+        A = w[0] * r[0] * r[0] + w[1] * r[1] * r[1] + w[2] * r[2] * r[2]
+        if A > 0:
+            Bq = w[0] * a[0] * r[0] + w[1] * a[1] * r[1] + w[2] * a[2] * r[2]
+            Cq = w[0] * a[0] * a[0] + w[1] * a[1] * a[1] + w[2] * a[2] * a[2] - 1.0
+            disc = Bq * Bq - A * Cq
+            if disc <= 0:
+                zhi = zlo - 1.0
+            else:
+                sq = ti.sqrt(disc)
+                zlo = ti.max(zlo, (-Bq - sq) / A)
+                zhi = ti.min(zhi, (-Bq + sq) / A)
         lo = z1 + 1
         hi = z1
         if zhi >= zlo:
@@ -110,11 +106,13 @@ def build(dtype_name: str, num_classes: int):
             fhi = ti.min(ti.max((zhi - oz) / vz - 0.5, z0 - 1.0), z1 + 1.0)
             lo = ti.max(z0, ti.cast(ti.floor(flo), ti.i32))
             hi = ti.min(z1, ti.cast(ti.ceil(fhi), ti.i32))
-        return lo, hi
+        return a, r, lo, hi
 
     @ti.func
-    def in_box(t, e):
-        return ti.abs(t[0]) < e[0] and ti.abs(t[1]) < e[1] and ti.abs(t[2]) < e[2]
+    def inside(t, e, w):
+        """Cheap necessary conditions for ``q > tau``: the oriented box and the ellipsoid."""
+        return (ti.abs(t[0]) < e[0] and ti.abs(t[1]) < e[1] and ti.abs(t[2]) < e[2]
+                and w[0] * t[0] * t[0] + w[1] * t[1] * t[1] + w[2] * t[2] * t[2] < 1.0)
 
     @ti.func
     def shape_terms(t, ls, e1, e2, floor, level):
@@ -124,8 +122,8 @@ def build(dtype_name: str, num_classes: int):
         q <= tau) the x-y terms are skipped and g is returned as ``level``.
         """
         u = ti.Vector([0.0, 0.0, 0.0], dt)
-        u[2] = log_(ti.max(ti.abs(t[2]), floor)) - ls[2]
-        h = exp_(ti.min(2.0 / e1 * u[2], EXP_MAX))
+        u[2] = ti.log(ti.max(ti.abs(t[2]), floor)) - ls[2]
+        h = ti.exp(ti.min(2.0 / e1 * u[2], EXP_MAX))
         A = ti.cast(0.0, dt)
         Bv = ti.cast(0.0, dt)
         ex = ti.cast(0.0, dt)
@@ -133,14 +131,21 @@ def build(dtype_name: str, num_classes: int):
         g = level
         if h < level:
             for j in ti.static(range(2)):
-                u[j] = log_(ti.max(ti.abs(t[j]), floor)) - ls[j]
+                u[j] = ti.log(ti.max(ti.abs(t[j]), floor)) - ls[j]
             k2 = 2.0 / e2
             A = k2 * u[0]
             Bv = k2 * u[1]
-            ex = exp_(-ti.abs(A - Bv))
-            lse = ti.max(A, Bv) + log_(1.0 + ex)
-            g = exp_(ti.min(e2 / e1 * lse, EXP_MAX))
+            ex = ti.exp(-ti.abs(A - Bv))
+            lse = ti.max(A, Bv) + ti.log(1.0 + ex)
+            g = ti.exp(ti.min(e2 / e1 * lse, EXP_MAX))
         return u, A, Bv, ex, lse, g, h
+
+    @ti.func
+    def expm1_(x):
+        r = ti.exp(x) - 1.0
+        if ti.abs(x) < 1e-3:
+            r = x * (1.0 + x * (0.5 + x * (1.0 / 6.0 + x * (1.0 / 24.0 + x * (1.0 / 120.0)))))
+        return r
 
     @ti.kernel
     def fwd(
@@ -151,141 +156,194 @@ def build(dtype_name: str, num_classes: int):
         prims: nd(1, ti.i32),
         log_free: nd(2),
         weight: nd(2),
-        votes: nd(3),
+        occ: nd(2),
+        probs: nd(3),
+        sem_out: nd(3),
         ox: dt, oy: dt, oz: dt, vx: dt, vy: dt, vz: dt,
         X: ti.i32, Y: ti.i32, Z: ti.i32,
-        tx: ti.i32, ty: ti.i32, tz: ti.i32, TX: ti.i32, TY: ti.i32, TZ: ti.i32,
+        tx: ti.i32, ty: ti.i32, TX: ti.i32, TY: ti.i32, TZ: ti.i32,
         tau: dt, floor: dt, cap: dt, level: dt,
     ):
-        # One thread per tile; tiles are disjoint, so plain (non-atomic) adds into the outputs.
         B = log_free.shape[0]
         inv = 1.0 / (1.0 - tau)
         T = TX * TY * TZ
-        ti.loop_config(block_dim=8)
-        for b, tile in ti.ndrange(B, T):
-            bx = tile // (TY * TZ) * tx
-            by = tile // TZ % TY * ty
-            bz = tile % TZ * tz
-            for j in range(start[b * T + tile], start[b * T + tile + 1]):
-                p = prims[j]
-                m, R, ls, e, e1, e2, a = load(tab, b, p)
-                c = ti.Vector.zero(dt, CV)
-                for k in ti.static(range(C)):
-                    c[k] = sem[b, p, k]
-                x0 = ti.max(bx, ranges[b, p, 0])
-                x1 = ti.min(bx + tx - 1, ranges[b, p, 1])
-                y0 = ti.max(by, ranges[b, p, 2])
-                y1 = ti.min(by + ty - 1, ranges[b, p, 3])
-                z0 = ti.max(bz, ranges[b, p, 4])
-                z1 = ti.min(bz + tz - 1, ranges[b, p, 5])
-                for ix in range(x0, x1 + 1):
-                    x = ox + (ix + 0.5) * vx
-                    for iy in range(y0, y1 + 1):
-                        y = oy + (iy + 0.5) * vy
-                        lo, hi = column_range(m, R, e, x, y, oz, vz, z0, z1)
-                        for iz in range(lo, hi + 1):
-                            d = ti.Vector([x, y, oz + (iz + 0.5) * vz], dt) - m
-                            t = R @ d
-                            if in_box(t, e):
-                                _, _, _, _, _, g, h = shape_terms(t, ls, e1, e2, floor, level)
-                                qc = (exp_(-0.5 * (g + h)) - tau) * inv
-                                if g + h < level and qc > 0:
-                                    n = (ix * Y + iy) * Z + iz
-                                    log_free[b, n] = log_free[b, n] + log_(1.0 - ti.min(qc, cap))
-                                    aq = a * qc
-                                    weight[b, n] = weight[b, n] + aq
-                                    for k in ti.static(range(C)):
-                                        votes[b, n, k] = votes[b, n, k] + aq * c[k]
-
-    @ti.kernel
-    def bwd(
-        tab: nd(3),
-        sem: nd(3),
-        ranges: nd(3, ti.i32),
-        g_log_free: nd(2),
-        g_weight: nd(2),
-        g_votes: nd(3),
-        g_tab: nd(3),
-        g_sem: nd(3),
-        ox: dt, oy: dt, oz: dt, vx: dt, vy: dt, vz: dt,
-        Y: ti.i32, Z: ti.i32,
-        tau: dt, floor: dt, cap: dt, level: dt,
-    ):
-        # One thread per primitive: re-evaluate its pairs, accumulate in registers, store once.
-        B = tab.shape[0]
-        P = tab.shape[1]
-        inv = 1.0 / (1.0 - tau)
-        ti.loop_config(block_dim=4)
-        for b, p in ti.ndrange(B, P):
-            m, R, ls, e, e1, e2, a = load(tab, b, p)
-            c = ti.Vector.zero(dt, CV)
-            for k in ti.static(range(C)):
-                c[k] = sem[b, p, k]
-            g_t = ti.Vector([0.0, 0.0, 0.0], dt)  # sum of dL/dt
-            g_r = ti.Matrix.zero(dt, 3, 3)  # sum of dL/dt_j * d_k
-            g_u = ti.Vector([0.0, 0.0, 0.0], dt)  # sum of dL/du_j
-            g_e1 = ti.cast(0.0, dt)
-            g_e2 = ti.cast(0.0, dt)
-            g_a = ti.cast(0.0, dt)
-            g_c = ti.Vector.zero(dt, CV)
-            for ix in range(ranges[b, p, 0], ranges[b, p, 1] + 1):
+        ti.loop_config(block_dim=block_fwd)
+        for b, tile, col in ti.ndrange(B, T, tx * ty):
+            ix = tile // (TY * TZ) * tx + col // ty
+            iy = tile // TZ % TY * ty + col % ty
+            bz = tile % TZ * ZC
+            if ix < X and iy < Y:
                 x = ox + (ix + 0.5) * vx
-                for iy in range(ranges[b, p, 2], ranges[b, p, 3] + 1):
-                    y = oy + (iy + 0.5) * vy
-                    lo, hi = column_range(m, R, e, x, y, oz, vz, ranges[b, p, 4], ranges[b, p, 5])
-                    for iz in range(lo, hi + 1):
-                        d = ti.Vector([x, y, oz + (iz + 0.5) * vz], dt) - m
-                        t = R @ d
-                        if in_box(t, e):
-                            u, A, Bv, ex, lse, g, h = shape_terms(t, ls, e1, e2, floor, level)
-                            q = exp_(-0.5 * (g + h))
-                            qc = (q - tau) * inv
-                            if g + h < level and qc > 0:
-                                n = (ix * Y + iy) * Z + iz
-                                gw = g_weight[b, n]
-                                for k in ti.static(range(C)):
-                                    gv = g_votes[b, n, k]
-                                    gw += gv * c[k]
-                                    g_c[k] += a * qc * gv
-                                g_a += qc * gw
-                                dlog = ti.cast(0.0, dt)
-                                if qc < cap:
-                                    dlog = -1.0 / (1.0 - qc)
-                                g_q = g_log_free[b, n] * dlog + a * gw  # dL/dq_cut
-                                g_f = g_q * inv * (-0.5 * q)  # dL/df
-                                # softmax weights of the x-y log-sum-exp
-                                s_big = 1.0 / (1.0 + ex)
-                                s_small = ex * s_big
-                                s_a = s_big
-                                s_b = s_small
-                                if Bv > A:
-                                    s_a = s_small
-                                    s_b = s_big
-                                df_du = ti.Vector([2.0 / e1 * g * s_a, 2.0 / e1 * g * s_b, 2.0 / e1 * h], dt)
-                                for j in ti.static(range(3)):
-                                    gu = g_f * df_du[j]
-                                    g_u[j] += gu
-                                    if ti.abs(t[j]) > floor:
-                                        gt = gu / t[j]
-                                        g_t[j] += gt
-                                        for k in ti.static(range(3)):
-                                            g_r[j, k] += gt * d[k]
-                                g_e1 += g_f * (-(g * lse * e2 + 2.0 * h * u[2]) / (e1 * e1))
-                                g_e2 += g_f * (g * lse / e1 - g * (e2 / e1) * (s_a * u[0] + s_b * u[1]) * 2.0 / (e2 * e2))
-            g_m = -(R.transpose() @ g_t)  # t = R (x - m)
-            for k in ti.static(range(3)):
-                g_tab[b, p, k] = g_m[k]
-            for j in ti.static(range(3)):
-                for k in ti.static(range(3)):
-                    g_tab[b, p, 3 + 3 * j + k] = g_r[j, k]
-                g_tab[b, p, 12 + j] = -g_u[j]  # u_j = log|t_j| - log s_j
-            g_tab[b, p, 18] = g_e1
-            g_tab[b, p, 19] = g_e2
-            g_tab[b, p, 20] = g_a
-            for k in ti.static(range(C)):
-                g_sem[b, p, k] = g_c[k]
+                y = oy + (iy + 0.5) * vy
+                zt = ti.min(bz + ZC, Z) - 1
+                lf = ti.Vector.zero(dt, ZC)
+                pr = ti.Vector.one(dt, ZC)
+                wt = ti.Vector.zero(dt, ZC)
+                vt = ti.Matrix.zero(dt, ZC, CV)
+                for j in range(start[b * T + tile], start[b * T + tile + 1]):
+                    p = prims[j]
+                    if ranges[b, p, 0] <= ix and ix <= ranges[b, p, 1] and ranges[b, p, 2] <= iy and iy <= ranges[b, p, 3]:
+                        m, R, ls, e, w, e1, e2, a = load(tab, b, p)
+                        av, r, lo, hi = column(m, R, e, w, x, y, oz, vz, ti.max(bz, ranges[b, p, 4]), ti.min(zt, ranges[b, p, 5]))
+                        for iz in range(lo, hi + 1):
+                            t = av + r * (oz + (iz + 0.5) * vz)
+                            if inside(t, e, w):
+                                _, _, _, _, _, g, h = shape_terms(t, ls, e1, e2, floor, level)
+                                qc = (ti.exp(-0.5 * (g + h)) - tau) * inv
+                                if g + h < level and qc > 0:
+                                    k = iz - bz
+                                    pk = pr[k] * (1.0 - ti.min(qc, cap))
+                                    if pk < _FOLD:
+                                        lf[k] += ti.log(pk)
+                                        pk = 1.0
+                                    pr[k] = pk
+                                    aq = a * qc
+                                    wt[k] += aq
+                                    for c in ti.static(range(C)):
+                                        vt[k, c] += aq * sem[b, p, c]
+                for k in range(zt - bz + 1):
+                    n = (ix * Y + iy) * Z + bz + k
+                    L = lf[k] + ti.log(pr[k])
+                    o = -expm1_(L)
+                    log_free[b, n] = L
+                    weight[b, n] = wt[k]
+                    occ[b, n] = o
+                    if ti.static(C > 0):
+                        W = wt[k]
+                        probs[b, C, n] = 1.0 - o
+                        for c in ti.static(range(C)):
+                            s = ti.cast(1.0 / C, dt)
+                            if W > SEM_EPS:
+                                s = vt[k, c] / W
+                            sem_out[b, n, c] = s
+                            probs[b, c, n] = o * s
 
-    return fwd, bwd
+    def make_prep(sem_grad: bool):
+        GW = 2 + (C if sem_grad else 0)
+
+        @ti.kernel
+        def prep(
+            log_free: nd(2), weight: nd(2), occ: nd(2), sem_s: nd(3),
+            g_log_free: nd(2), g_weight: nd(2), g_occ: nd(2), g_probs: nd(3), G: nd(3),
+        ):
+            """Backward of the per-voxel assembly: G = [dL/dlog_free, dL/dweight, dL/dvotes]."""
+            for b, n in ti.ndrange(log_free.shape[0], log_free.shape[1]):
+                go = g_occ[b, n]
+                gw = g_weight[b, n]
+                if ti.static(sem_grad):
+                    o = occ[b, n]
+                    W = weight[b, n]
+                    go -= g_probs[b, C, n]
+                    for c in ti.static(range(C)):
+                        go += g_probs[b, c, n] * sem_s[b, n, c]
+                    inv_w = ti.cast(0.0, dt)
+                    if W > SEM_EPS:
+                        inv_w = 1.0 / W
+                    for c in ti.static(range(C)):
+                        gv = g_probs[b, c, n] * o * inv_w  # d/dvotes_c of sem_c = votes_c / weight
+                        G[b, n, 2 + c] = gv
+                        gw -= gv * sem_s[b, n, c]
+                G[b, n, 0] = g_log_free[b, n] - go * ti.exp(log_free[b, n])  # occ = -expm1(log_free)
+                G[b, n, 1] = gw
+
+        return prep, GW
+
+    def make_bwd(sem_grad: bool):
+        CG = C if sem_grad else 0
+
+        @ti.kernel
+        def bwd(
+            tab: nd(3),
+            sem: nd(3),
+            ranges: nd(3, ti.i32),
+            G: nd(3),
+            g_tab: nd(3),
+            g_sem: nd(3),
+            ox: dt, oy: dt, oz: dt, vx: dt, vy: dt, vz: dt,
+            Y: ti.i32, Z: ti.i32,
+            tau: dt, floor: dt, cap: dt, level: dt,
+        ):
+            # One thread per primitive: re-evaluate its pairs, accumulate in registers, store once.
+            B = tab.shape[0]
+            P = tab.shape[1]
+            inv = 1.0 / (1.0 - tau)
+            ti.loop_config(block_dim=block_bwd)
+            for b, p in ti.ndrange(B, P):
+                m, R, ls, e, w, e1, e2, a = load(tab, b, p)
+                c = ti.Vector.zero(dt, CV)
+                for k in ti.static(range(CG)):
+                    c[k] = sem[b, p, k]
+                g_t = ti.Vector([0.0, 0.0, 0.0], dt)  # sum of dL/dt
+                g_r = ti.Matrix.zero(dt, 3, 3)  # sum of dL/dt_j * d_k
+                g_u = ti.Vector([0.0, 0.0, 0.0], dt)  # sum of dL/du_j
+                g_e1 = ti.cast(0.0, dt)
+                g_e2 = ti.cast(0.0, dt)
+                g_a = ti.cast(0.0, dt)
+                g_c = ti.Vector.zero(dt, CV)
+                for ix in range(ranges[b, p, 0], ranges[b, p, 1] + 1):
+                    x = ox + (ix + 0.5) * vx
+                    for iy in range(ranges[b, p, 2], ranges[b, p, 3] + 1):
+                        y = oy + (iy + 0.5) * vy
+                        av, r, lo, hi = column(m, R, e, w, x, y, oz, vz, ranges[b, p, 4], ranges[b, p, 5])
+                        for iz in range(lo, hi + 1):
+                            zc = oz + (iz + 0.5) * vz
+                            t = av + r * zc
+                            if inside(t, e, w):
+                                u, A, Bv, ex, lse, g, h = shape_terms(t, ls, e1, e2, floor, level)
+                                q = ti.exp(-0.5 * (g + h))
+                                qc = (q - tau) * inv
+                                if g + h < level and qc > 0:
+                                    d = ti.Vector([x - m[0], y - m[1], zc - m[2]], dt)
+                                    n = (ix * Y + iy) * Z + iz
+                                    gw = G[b, n, 1]
+                                    for k in ti.static(range(CG)):
+                                        gv = G[b, n, 2 + k]
+                                        gw += gv * c[k]
+                                        g_c[k] += a * qc * gv
+                                    g_a += qc * gw
+                                    dlog = ti.cast(0.0, dt)
+                                    if qc < cap:
+                                        dlog = -1.0 / (1.0 - qc)
+                                    g_q = G[b, n, 0] * dlog + a * gw  # dL/dq_cut
+                                    g_f = g_q * inv * (-0.5 * q)  # dL/df
+                                    # softmax weights of the x-y log-sum-exp
+                                    s_big = 1.0 / (1.0 + ex)
+                                    s_small = ex * s_big
+                                    s_a = s_big
+                                    s_b = s_small
+                                    if Bv > A:
+                                        s_a = s_small
+                                        s_b = s_big
+                                    df_du = ti.Vector([2.0 / e1 * g * s_a, 2.0 / e1 * g * s_b, 2.0 / e1 * h], dt)
+                                    for j in ti.static(range(3)):
+                                        gu = g_f * df_du[j]
+                                        g_u[j] += gu
+                                        if ti.abs(t[j]) > floor:
+                                            gt = gu / t[j]
+                                            g_t[j] += gt
+                                            for k in ti.static(range(3)):
+                                                g_r[j, k] += gt * d[k]
+                                    g_e1 += g_f * (-(g * lse * e2 + 2.0 * h * u[2]) / (e1 * e1))
+                                    g_e2 += g_f * (g * lse / e1 - g * (e2 / e1) * (s_a * u[0] + s_b * u[1]) * 2.0 / (e2 * e2))
+                g_m = -(R.transpose() @ g_t)  # t = R (x - m)
+                for k in ti.static(range(3)):
+                    g_tab[b, p, k] = g_m[k]
+                for j in ti.static(range(3)):
+                    for k in ti.static(range(3)):
+                        g_tab[b, p, 3 + 3 * j + k] = g_r[j, k]
+                    g_tab[b, p, 12 + j] = -g_u[j]  # u_j = log|t_j| - log s_j
+                g_tab[b, p, 18] = g_e1
+                g_tab[b, p, 19] = g_e2
+                g_tab[b, p, 20] = g_a
+                for k in ti.static(range(CG)):
+                    g_sem[b, p, k] = g_c[k]
+
+        return bwd
+
+    modes = (False, True) if C else (False,)
+    prep = {sg: make_prep(sg) for sg in modes}
+    bwd = {sg: make_bwd(sg) for sg in modes}
+    return fwd, prep, bwd
 
 
 # Re-exported for the backend: the kernels' numerical constants are the twin's.

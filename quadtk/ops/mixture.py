@@ -112,15 +112,22 @@ def superquadric_mixture(
         raise ValueError("dense=True is only available with backend='torch'")
     rot = world_to_local(sq.quats)
     log_scales = torch.log(sq.scales)
-    plan = plan_support(sq.means, rot, sq.scales, sq.eps1, grid, threshold)
+    plan = plan_support(sq.means, rot, sq.scales, sq.eps1, grid, threshold, eps2=sq.eps2)
     sem_in = sq.semantics if semantics else None
     args = (sq.means, rot, log_scales, sq.eps1, sq.eps2, sq.opacity, sem_in, plan)
     if backend == "taichi":
         from . import taichi_backend
 
-        log_free, weight, votes = taichi_backend.accumulate(*args)
-    else:
-        log_free, weight, votes = reference.accumulate(*args, dense=dense)
+        # the kernels also do the per-voxel assembly (occupancy, probs) and its backward
+        log_free, weight, occ, probs = taichi_backend.mixture(*args)
+        B, shape = log_free.shape[0], (log_free.shape[0], *grid.shape)
+        return MixtureOutput(
+            occupancy=occ.reshape(shape),
+            probs=None if probs is None else probs.reshape(B, probs.shape[1], *grid.shape),
+            log_free=log_free.reshape(shape),
+            weight=weight.reshape(shape),
+        )
+    log_free, weight, votes = reference.accumulate(*args, dense=dense)
     return assemble(log_free, weight, votes, grid)
 
 

@@ -13,8 +13,20 @@ support) and exactly zero wherever ``q <= tau``, i.e. ``f >= F = 2 ln(1 / tau)``
 axis j: the support lies inside the oriented box with half-extents ``s * F^(eps1 / 2)``,
 which depends on the scales, the rotation and ``eps1`` (it is tight along the axes). The
 kernels visit the voxels of that box's axis-aligned hull, test the box first (cheap), and
-evaluate ``f`` only inside it. Since ``q_cut = 0`` outside the box, the truncated result is
+evaluate ``f`` only inside it (and inside the ellipsoid below). Since ``q_cut = 0`` outside the box, the truncated result is
 *exactly* the cut function evaluated everywhere; no approximation beyond the cut itself.
+
+**The ellipsoid bound** (cheaper rejection before any logarithm). With ``X = t_x/s_x`` etc.,
+``a = ||(X, Y)||_p`` (``p = 2/eps2``) and ``k = 2/eps1``, ``f = a^k + |Z|^k``. Norm inequalities
+give ``a >= c rho`` with ``rho^2 = X^2 + Y^2`` and ``c = 2^min(0, (eps2 - 1)/2)``, and power means
+give ``a^k + b^k >= c' (a^2 + b^2)^(k/2)`` with ``c' = 2^min(0, 1 - 1/eps1)``. So ``f < F`` needs
+
+    c^2 (X^2 + Y^2) + Z^2 < L = (F / c')^eps1,
+
+an ellipsoid in local coordinates (exact for eps1 = eps2 = 1). ``plan_support`` stores its
+coefficients ``w = (c^2 / (s_x^2 L), c^2 / (s_y^2 L), 1 / (s_z^2 L))`` (``L`` padded by a relative
+``1e-3`` against rounding; ``w = 0`` for ``tau = 0``); the kernels intersect each voxel column
+with it analytically and skip voxels where ``sum_j w_j t_j^2 >= 1``.
 
 **Error against the uncut mixture** (``tau = 0``). Per primitive ``|q_cut - q| <=
 min(q, tau)``, and ``p_occ = 1 - prod(1 - q_i)`` is 1-Lipschitz in each ``q_i``, so at every
@@ -34,6 +46,7 @@ from ..core.grid import GridSpec
 
 DEFAULT_THRESHOLD = 0.01
 _BOX_MARGIN = 1e-4  # relative padding of the oriented box against rounding
+_ELLIPSOID_MARGIN = 1e-3  # relative padding of the ellipsoid bound's level L
 DEFAULT_TILE = (8, 8, 4)
 
 
@@ -62,6 +75,8 @@ class SupportPlan:
         ranges: ``(B, P, 6)`` int32 inclusive voxel index ranges ``x0, x1, y0, y1, z0, z1`` of the
             box's axis-aligned hull, clamped to the grid (``x0 > x1`` when it misses the grid).
         means, rot: ``(B, P, 3)``, ``(B, P, 3, 3)`` detached copies the boxes were built from.
+        ellipsoid: ``(B, P, 3)`` coefficients ``w`` of the ellipsoid bound ``sum_j w_j t_j^2 < 1``
+            (local axes; zeros when ``threshold = 0``).
     """
 
     grid: GridSpec
@@ -70,6 +85,7 @@ class SupportPlan:
     ranges: torch.Tensor
     means: torch.Tensor
     rot: torch.Tensor
+    ellipsoid: torch.Tensor | None = None
 
     @property
     def candidate_voxels(self) -> torch.Tensor:
@@ -80,23 +96,36 @@ class SupportPlan:
 
 
 @torch.no_grad()
-def plan_support(means, rot, scales, eps1, grid: GridSpec, threshold: float) -> SupportPlan:
-    """Oriented support boxes and their voxel ranges.
+def plan_support(means, rot, scales, eps1, grid: GridSpec, threshold: float, eps2=None) -> SupportPlan:
+    """Oriented support boxes, ellipsoid bounds and voxel ranges.
 
     Args:
         means: ``(B, P, 3)``; rot: ``(B, P, 3, 3)`` world-to-local; scales: ``(B, P, 3)``;
-        eps1: ``(B, P)``; grid: the voxel grid; threshold: ``tau`` in ``[0, 0.5)``.
+        eps1: ``(B, P)``; grid: the voxel grid; threshold: ``tau`` in ``[0, 0.5)``;
+        eps2: ``(B, P)`` or ``None``, for the ellipsoid bound (``None``: a bound valid for every ``eps2``).
     """
     means, rot, scales, eps1 = (t.detach() for t in (means, rot, scales, eps1))
     level = cutoff_level(threshold)
     if math.isinf(level):
         half = torch.full_like(scales, math.inf)
         hull = torch.full_like(scales, math.inf)
+        ell = torch.zeros_like(scales)
     else:
         radius = torch.exp(0.5 * eps1 * math.log(level))  # F^(eps1/2)
         half = scales * radius[..., None] * (1 + _BOX_MARGIN) + 1e-6
         # world half-widths of the box: sum_j |R_jk| e_j (R maps world to local)
         hull = (rot.abs() * half[..., :, None]).sum(-2)
+        # ellipsoid bound (module docstring), in float64 for the powers
+        e1 = eps1.double()
+        log2 = math.log(2.0)
+        log_c1 = log2 * torch.clamp(1.0 - 1.0 / e1, max=0.0)  # log c'
+        log_l = e1 * (math.log(level) - log_c1) + math.log1p(_ELLIPSOID_MARGIN)  # log L
+        if eps2 is None:  # c >= 2^(-1/2) for every eps2 > 0
+            log_c = torch.full_like(e1, -0.5 * log2)
+        else:
+            log_c = 0.5 * log2 * torch.clamp(eps2.detach().double() - 1.0, max=0.0)
+        log_cc = torch.stack([2 * log_c, 2 * log_c, torch.zeros_like(log_c)], -1)
+        ell = torch.exp(log_cc - 2.0 * scales.double().log() - log_l[..., None]).to(scales.dtype)
     origin = torch.tensor(grid.origin, dtype=means.dtype, device=means.device)
     voxel = torch.tensor(grid.voxel_size, dtype=means.dtype, device=means.device)
     shape = torch.tensor(grid.shape, dtype=torch.int64, device=means.device)
@@ -110,7 +139,8 @@ def plan_support(means, rot, scales, eps1, grid: GridSpec, threshold: float) -> 
     lo = torch.where(empty, shape, lo)  # canonical empty range: lo = n > hi
     hi = torch.where(empty, shape - 1, hi)
     ranges = torch.stack([lo, hi], dim=-1).reshape(*lo.shape[:-1], 6).to(torch.int32).contiguous()
-    return SupportPlan(grid=grid, threshold=threshold, half_extent=half.contiguous(), ranges=ranges, means=means, rot=rot)
+    return SupportPlan(grid=grid, threshold=threshold, half_extent=half.contiguous(), ranges=ranges, means=means,
+                       rot=rot, ellipsoid=ell.contiguous())
 
 
 @torch.no_grad()

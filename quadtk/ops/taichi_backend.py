@@ -1,4 +1,9 @@
-"""The Taichi backend: a ``torch.autograd.Function`` around the kernels of :mod:`.kernels`."""
+"""The Taichi backend: a ``torch.autograd.Function`` around the kernels of :mod:`.kernels`.
+
+Unlike the twin, which returns per-voxel sums for :func:`quadtk.ops.mixture.assemble`, the
+kernels finish the per-voxel assembly themselves (occupancy, class distribution, ``probs``
+channel-first) and its backward, so no ``(B, N, C + 1)`` torch temporaries are made.
+"""
 
 from __future__ import annotations
 
@@ -6,10 +11,16 @@ import torch
 from torch.autograd.function import once_differentiable
 
 from . import runtime
-from .kernels import CONSTANTS, TABLE_WIDTH, build
-from .support import DEFAULT_TILE, SupportPlan, bin_tiles, cutoff_level
+from .kernels import CONSTANTS, GRAD_WIDTH, ZC, build
+from .support import SupportPlan, bin_tiles, cutoff_level
 
 _DTYPES = {torch.float32: "f32", torch.float64: "f64"}
+TILE_XY = {"cpu": (8, 8), "cuda": (8, 8)}  # columns per tile; a tile is TILE_XY x ZC voxels
+
+
+def tile_for(device_type: str, grid_z: int) -> tuple[int, int, int]:
+    tx, ty = TILE_XY.get(device_type, TILE_XY["cpu"])
+    return (tx, ty, ZC)
 
 
 def _level(plan: SupportPlan) -> float:
@@ -17,9 +28,13 @@ def _level(plan: SupportPlan) -> float:
     return min(cutoff_level(plan.threshold), 1e30)
 
 
-def _grid_args(plan: SupportPlan, dtype):
+def _grid_args(plan: SupportPlan):
     g = plan.grid
     return [*g.origin, *g.voxel_size]
+
+
+def _dummy(**kw):
+    return torch.zeros(1, 1, 1, **kw)
 
 
 class _MixtureFunction(torch.autograd.Function):
@@ -39,47 +54,61 @@ class _MixtureFunction(torch.autograd.Function):
                 eps1[..., None],
                 eps2[..., None],
                 opacity[..., None],
+                plan.ellipsoid.to(means.dtype),
             ],
             dim=-1,
         ).detach().contiguous()
-        sem = semantics.detach().contiguous() if C else torch.zeros(1, 1, 1, **kw)
-        log_free = torch.zeros(B, N, **kw)
-        weight = torch.zeros(B, N, **kw)
-        votes = torch.zeros(B, N, C, **kw) if C else torch.zeros(1, 1, 1, **kw)
-        if P:
-            runtime.ensure(means.device.type)
-            fwd, _ = build(_DTYPES[means.dtype], C)
-            tiles, start, prims = bin_tiles(plan, tile)
-            fwd(
-                table, sem, plan.ranges, start, prims, log_free, weight, votes,
-                *_grid_args(plan, means.dtype), X, Y, Z, *tile, *tiles,
-                plan.threshold, CONSTANTS["floor"], CONSTANTS["cap"], _level(plan),
-            )
-        ctx.save_for_backward(table, sem)
+        sem = semantics.detach().contiguous() if C else _dummy(**kw)
+        runtime.ensure(means.device.type)
+        fwd, _, _ = build(_DTYPES[means.dtype], C)
+        log_free = torch.empty(B, N, **kw)
+        weight = torch.empty(B, N, **kw)
+        occ = torch.empty(B, N, **kw)
+        probs = torch.empty(B, C + 1, N, **kw) if C else _dummy(**kw)
+        sem_out = torch.empty(B, N, C, **kw) if C else _dummy(**kw)
+        tiles, start, prims = bin_tiles(plan, tile)
+        ranges = plan.ranges
+        if not P:  # Taichi wants non-empty arrays; no tile lists anything, so these stay unread
+            table_k = torch.zeros(B, 1, table.shape[-1], **kw)
+            sem, ranges = (_dummy(**kw) if C else sem), torch.zeros(B, 1, 6, dtype=torch.int32, device=means.device)
+        else:
+            table_k = table
+        fwd(
+            table_k, sem, ranges, start, prims, log_free, weight, occ, probs, sem_out,
+            *_grid_args(plan), X, Y, Z, tile[0], tile[1], *tiles,
+            plan.threshold, CONSTANTS["floor"], CONSTANTS["cap"], _level(plan),
+        )
+        ctx.save_for_backward(table, sem, log_free, weight, occ, sem_out)
         ctx.plan = plan
         ctx.num_classes = C
-        return log_free, weight, (votes if C else None)
+        ctx.mark_non_differentiable(sem_out)
+        return log_free, weight, occ, (probs if C else None)
 
     @staticmethod
     @once_differentiable
-    def backward(ctx, g_log_free, g_weight, g_votes):
-        table, sem = ctx.saved_tensors
+    def backward(ctx, g_log_free, g_weight, g_occ, g_probs):
+        table, sem, log_free, weight, occ, sem_s = ctx.saved_tensors
         plan, C = ctx.plan, ctx.num_classes
         B, P = table.shape[:2]
         N = plan.grid.num_voxels
         kw = dict(dtype=table.dtype, device=table.device)
-        g_tab = torch.zeros(B, P, TABLE_WIDTH, **kw)
-        g_sem = torch.zeros(B, P, C, **kw) if C else torch.zeros(1, 1, 1, **kw)
-        if P:
-            zero = lambda g, *shape: torch.zeros(*shape, **kw) if g is None else g.contiguous()  # noqa: E731
-            g_log_free = zero(g_log_free, B, N)
-            g_weight = zero(g_weight, B, N)
-            g_votes = zero(g_votes, B, N, C) if C else torch.zeros(1, 1, 1, **kw)
-            _, bwd = build(_DTYPES[table.dtype], C)
+        g_tab = torch.zeros(B, P, GRAD_WIDTH, **kw)
+        sem_grad = bool(C) and g_probs is not None
+        g_sem = torch.zeros(B, P, C, **kw) if C else None
+        if P and (g_log_free is not None or g_weight is not None or g_occ is not None or sem_grad):
+            zero = lambda g: torch.zeros(B, N, **kw) if g is None else g.contiguous()  # noqa: E731
+            _, prep, bwd = build(_DTYPES[table.dtype], C)
+            prep_k, gw = prep[sem_grad]
+            G = torch.empty(B, N, gw, **kw)
+            prep_k(
+                log_free.detach(), weight.detach(), occ.detach(), sem_s if C else _dummy(**kw),
+                zero(g_log_free), zero(g_weight), zero(g_occ),
+                g_probs.contiguous() if sem_grad else _dummy(**kw), G,
+            )
             X, Y, Z = plan.grid.shape
-            bwd(
-                table, sem, plan.ranges, g_log_free, g_weight, g_votes, g_tab, g_sem,
-                *_grid_args(plan, table.dtype), Y, Z, plan.threshold, CONSTANTS["floor"], CONSTANTS["cap"], _level(plan),
+            bwd[sem_grad](
+                table, sem, plan.ranges, G, g_tab, g_sem if sem_grad else _dummy(**kw),
+                *_grid_args(plan), Y, Z, plan.threshold, CONSTANTS["floor"], CONSTANTS["cap"], _level(plan),
             )
         return (
             g_tab[..., 0:3],
@@ -88,16 +117,22 @@ class _MixtureFunction(torch.autograd.Function):
             g_tab[..., 18],
             g_tab[..., 19],
             g_tab[..., 20],
-            g_sem if C else None,
+            g_sem,
             None,
             None,
         )
 
 
-def accumulate(means, rot, log_scales, eps1, eps2, opacity, semantics, plan: SupportPlan, tile=DEFAULT_TILE):
-    """Taichi counterpart of :func:`quadtk.ops.reference.accumulate` (same arguments and results)."""
+def mixture(means, rot, log_scales, eps1, eps2, opacity, semantics, plan: SupportPlan, tile=None):
+    """Per-voxel ``log_free``, ``weight`` ``(B, N)``, ``occupancy`` ``(B, N)`` and ``probs``
+    ``(B, C + 1, N)`` (``None`` without semantics), as :func:`quadtk.ops.mixture.assemble` makes
+    them from the twin's sums; differentiable with respect to every attribute."""
     if means.dtype not in _DTYPES:
         raise ValueError(f"the Taichi backend supports float32 and float64, not {means.dtype}")
+    if tile is None:
+        tile = tile_for(means.device.type, plan.grid.shape[2])
+    if tuple(tile)[2] != ZC:
+        raise ValueError(f"the Taichi forward needs tiles {ZC} voxels tall, got {tile}")
     args = [t.contiguous() for t in (means, rot, log_scales, eps1, eps2, opacity)]
     sem = None if semantics is None else semantics.contiguous()
     return _MixtureFunction.apply(*args, sem, plan, tuple(tile))
