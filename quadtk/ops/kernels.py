@@ -185,22 +185,32 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
                     if ranges[b, p, 0] <= ix and ix <= ranges[b, p, 1] and ranges[b, p, 2] <= iy and iy <= ranges[b, p, 3]:
                         m, R, ls, e, w, e1, e2, a = load(tab, b, p)
                         av, r, lo, hi = column(m, R, e, w, x, y, oz, vz, ti.max(bz, ranges[b, p, 4]), ti.min(zt, ranges[b, p, 5]))
+                        qv = ti.Vector.zero(dt, ZC)  # this primitive's cut occupancy along the chunk
+                        hit = False
                         for iz in range(lo, hi + 1):
                             t = av + r * (oz + (iz + 0.5) * vz)
                             if inside(t, e, w):
                                 _, _, _, _, _, g, h = shape_terms(t, ls, e1, e2, floor, level)
                                 qc = (ti.exp(-0.5 * (g + h)) - tau) * inv
                                 if g + h < level and qc > 0:
-                                    k = iz - bz
-                                    pk = pr[k] * (1.0 - ti.min(qc, cap))
-                                    if pk < _FOLD:
-                                        lf[k] += ti.log(pk)
-                                        pk = 1.0
-                                    pr[k] = pk
-                                    aq = a * qc
-                                    wt[k] += aq
-                                    for c in ti.static(range(C)):
-                                        vt[k, c] += aq * sem[b, p, c]
+                                    qv[iz - bz] = qc
+                                    hit = True
+                        if hit:
+                            # static indices from here (vectorisable); a zero q changes nothing:
+                            # the factor 1 - 0 and the terms a * 0 are exact
+                            cp = ti.Vector.zero(dt, CV)
+                            for c in ti.static(range(C)):
+                                cp[c] = sem[b, p, c]
+                            for k in ti.static(range(ZC)):
+                                pk = pr[k] * (1.0 - ti.min(qv[k], cap))
+                                if pk < _FOLD:
+                                    lf[k] += ti.log(pk)
+                                    pk = 1.0
+                                pr[k] = pk
+                                aq = a * qv[k]
+                                wt[k] += aq
+                                for c in ti.static(range(C)):
+                                    vt[k, c] += aq * cp[c]
                 for k in range(zt - bz + 1):
                     n = (ix * Y + iy) * Z + bz + k
                     L = lf[k] + ti.log(pr[k])
