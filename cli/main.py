@@ -14,8 +14,9 @@ app = typer.Typer(
 
 
 def _register() -> None:
-    from . import export, render
+    from . import export, fit, render
 
+    fit.register(app)
     export.register(app)
     render.register(app)
     __import__("cli.synth", fromlist=["register"]).register(app)

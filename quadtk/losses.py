@@ -79,36 +79,110 @@ def lovasz_softmax(probs: torch.Tensor, target: torch.Tensor, classes: list[int]
     return torch.stack(losses).mean()
 
 
-def flatten(probs: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None):
-    """``(B, C, X, Y, Z)`` probabilities and ``(B, X, Y, Z)`` labels → ``(N, C)``, ``(N,)``, valid."""
+def _per_voxel(out, target: torch.Tensor, mask: torch.Tensor | None):
+    """Channels-first views ``(C, N)`` of the probabilities and ``(N,)`` labels, log_free, valid."""
+    probs = out.probs
     C = probs.shape[1]
-    p = probs.permute(0, 2, 3, 4, 1).reshape(-1, C)
+    p = probs.transpose(0, 1).reshape(C, -1)  # a view for B = 1
     t = target.reshape(-1).long()
-    valid = None if mask is None else mask.reshape(-1).bool()
-    return p, t, valid
+    valid = t != NOISE
+    if mask is not None:
+        valid = valid & mask.reshape(-1).bool()
+    return p, t, out.log_free.reshape(-1), out.occupancy.reshape(-1), valid
 
 
-def head_loss(probs, target, mask=None, weights=None) -> torch.Tensor:
-    """The reference head loss: ``10 * weighted NLL + Lovász on non-empty ground truth``."""
-    p, t, valid = flatten(probs, target, mask)
-    w = weights if weights is not None else torch.tensor(REFERENCE_CLASS_WEIGHTS, dtype=p.dtype, device=p.device)
-    nll = occupancy_nll(p, t, w, valid)
-    keep = (t != NOISE) & (t != EMPTY)
-    if valid is not None:
-        keep = keep & valid
-    return 10.0 * nll + lovasz_softmax(p[keep], t[keep])
+def _weights(weights, like):
+    if weights is None:
+        return torch.tensor(REFERENCE_CLASS_WEIGHTS, dtype=like.dtype, device=like.device)
+    return weights
 
 
-def fit_loss(probs, target, mask=None, weights=None, skip_below: float = 1e-3) -> torch.Tensor:
-    """The fitting loss: ``weighted NLL + Lovász over every non-noise voxel, empty included``."""
-    p, t, valid = flatten(probs, target, mask)
-    w = weights if weights is not None else torch.tensor(REFERENCE_CLASS_WEIGHTS, dtype=p.dtype, device=p.device)
-    nll = occupancy_nll(p, t, w, valid)
-    keep = t != NOISE
-    if valid is not None:
-        keep = keep & valid
-    return nll + lovasz_softmax(p[keep], t[keep], skip_below=skip_below)
+def _nll(p, t, log_free, valid, idx, w):
+    """Weighted NLL over every valid voxel; valid voxels outside ``idx`` (active) are empty with
+    (almost) no occupancy and use ``-log(1 - p_occ) = -log_free`` directly."""
+    ta = t[idx]
+    pick = p.index_select(1, idx).gather(0, ta[None])[0]
+    num = (w[ta] * -torch.log(pick.clamp(PROB_EPS, 1 - PROB_EPS))).sum()
+    rest = valid.clone()
+    rest[idx] = False
+    num = num + w[EMPTY] * (-log_free[rest]).sum()
+    den = w[ta].sum() + w[EMPTY] * rest.sum()
+    return num / den.clamp_min(1e-12), int(rest.sum())
+
+
+def lovasz_softmax_batched(probs: torch.Tensor, target: torch.Tensor, classes: list[int],
+                           extra_fg: dict[int, float] | None = None, skip_below: float = 0.0) -> torch.Tensor:
+    """Lovász-softmax over ``(C, N)`` probabilities for several classes with one sort.
+
+    For each class, items with an error below ``skip_below`` are left out of its sort (they
+    would add at most that much each); ``extra_fg[c]`` foreground voxels of class c not in
+    ``probs`` at all (error ~0) still count in its Jaccard index. All classes' items are
+    sorted together by (class, descending error) and the Jaccard increments are computed
+    with segmented cumulative sums.
+    """
+    K = len(classes)
+    cls = torch.tensor(classes, device=probs.device)
+    fg = target[None, :] == cls[:, None]  # (K, N)
+    err = (fg.to(probs.dtype) - probs.index_select(0, cls)).abs()
+    kk, ii = torch.nonzero(err.detach() >= skip_below, as_tuple=True)
+    if kk.numel() == 0:
+        return probs.sum() * 0
+    e = err[kk, ii]
+    key = kk.double() * 2.0 + (1.0 - e.detach().double())
+    order = torch.argsort(key)
+    kk, e, f = kk[order], e[order], fg[kk, ii][order].to(probs.dtype)
+    counts = torch.bincount(kk, minlength=K)
+    start = torch.cumsum(counts, 0) - counts
+    cf = torch.cumsum(f, 0)
+    cf = cf - (cf[start.clamp_max(cf.numel() - 1)] - f[start.clamp_max(cf.numel() - 1)])[kk]  # within-class
+    pos = torch.arange(kk.numel(), device=probs.device) - start[kk] + 1
+    total = fg.sum(1).to(probs.dtype)
+    if extra_fg:
+        total = total + torch.tensor([extra_fg.get(c, 0.0) for c in classes], dtype=probs.dtype, device=probs.device)
+    tk = total[kk]
+    jac = 1.0 - (tk - cf) / (tk + (pos - cf)).clamp_min(1e-12)
+    prev = torch.cat([jac.new_zeros(1), jac[:-1]])
+    prev = torch.where(pos == 1, torch.zeros_like(prev), prev)
+    per_class = torch.zeros(K, dtype=probs.dtype, device=probs.device).index_add(0, kk, e * (jac - prev))
+    present = counts > 0
+    return per_class[present].mean()
+
+
+def head_loss(out, target, mask=None, weights=None) -> torch.Tensor:
+    """The reference head loss: ``10 * weighted NLL + Lovász on non-empty ground truth``.
+
+    Args:
+        out: a :class:`quadtk.ops.MixtureOutput` with ``probs`` (B, 18, X, Y, Z).
+        target: ``(B, X, Y, Z)`` labels; mask: optional ``(B, X, Y, Z)`` bool.
+    """
+    p, t, log_free, occ, valid = _per_voxel(out, target, mask)
+    w = _weights(weights, p)
+    nll = occupancy_nll(p.T, t, w, valid)
+    keep = valid & (t != EMPTY)
+    return 10.0 * nll + lovasz_softmax(p[:, keep].T, t[keep])
+
+
+def fit_loss(out, target, mask=None, weights=None, active_above: float = 1e-3, skip_below: float = 1e-2) -> torch.Tensor:
+    """The fitting loss: ``weighted NLL + Lovász over every non-noise voxel, empty included``.
+
+    Only *active* voxels — occupied in the ground truth, or with predicted occupancy of at
+    least ``active_above`` — are gathered; every other valid voxel is empty with (almost) no
+    predicted occupancy: it enters the NLL through ``log_free`` and the Lovász term as
+    foreground of ``empty`` with an error below ``active_above``. In the Lovász sort, items
+    with an error below ``skip_below`` are left out (each would add less than that).
+    """
+    p, t, log_free, occ, valid = _per_voxel(out, target, mask)
+    w = _weights(weights, p)
+    idx = torch.nonzero(valid & ((t != EMPTY) | (occ >= active_above))).reshape(-1)
+    nll, n_rest = _nll(p, t, log_free, valid, idx, w)
+    if idx.numel() == 0:
+        return nll
+    ta = t[idx]
+    classes = torch.nonzero(torch.bincount(ta, minlength=NUM_CLASSES)).reshape(-1).tolist()
+    if EMPTY not in classes and n_rest:
+        classes.append(EMPTY)
+    lov = lovasz_softmax_batched(p.index_select(1, idx), ta, classes, {EMPTY: float(n_rest)}, skip_below)
+    return nll + lov
 
 
 LOSSES = {"fit": fit_loss, "head": head_loss}
-assert NUM_CLASSES == 18

@@ -6,8 +6,8 @@ the loss against the grid's labels, step Adam. Every ``densify_every`` iteration
 
 1. each primitive's mass ``sum_v q_i(v)`` and error mass ``sum_v q_i(v) [v mispredicted]``
    are read off the kernels' backward (gradients with respect to the opacities);
-2. up to ``k = densify_fraction * P`` primitives whose mass is below a fifth of their class's
-   median are removed (judged within the class, so small classes keep their primitives);
+2. up to ``k = densify_fraction * P`` primitives whose mass is below half of their class's
+   median are removed (``PRUNE_RATIO``; judged within the class, so small classes keep their primitives);
 3. half of the freed slots split the worst-fitting primitives (largest error mass) in two
    along their longest axis (two halves of half the extent, offset by half of it);
 4. the other half are re-seeded, small, at ground-truth voxels that the fit currently gets
@@ -33,6 +33,8 @@ from ..metrics import OccupancyMetrics, occupancy_metrics
 from ..ops import superquadric_mixture
 from .config import FitConfig
 from .init import initialize
+
+PRUNE_RATIO = 0.5  # prune below this fraction of the class's median mass
 
 
 @dataclass
@@ -162,7 +164,7 @@ def densify(model: _Model, pred: torch.Tensor, target: torch.Tensor, valid: torc
             gen: torch.Generator) -> dict:
     """One prune-and-split step; returns counts for the log.
 
-    Prune: primitives whose mass is below ``0.2 x`` the median mass of their class (at most
+    Prune: primitives whose mass is below ``PRUNE_RATIO x`` the median mass of their class (at most
     ``densify_fraction * P``) — judged within the class, so the few small primitives of small
     classes (pedestrians, cones) are not sacrificed to large road slabs. Half of the freed
     slots split the primitives with the largest error mass along their longest axis; the rest
@@ -184,8 +186,10 @@ def densify(model: _Model, pred: torch.Tensor, target: torch.Tensor, valid: torc
     for c in cls.unique().tolist():
         sel = cls == c
         ratio[sel] = mass[sel] / mass[sel].median().clamp_min(1e-6)
+    # as many splits as there are primitives with real error mass (> 2 voxels), at most k
+    k = min(k, int((err_mass > 2.0).sum()))
     order = torch.argsort(ratio)
-    pruned = order[: k][ratio[order[:k]] < 0.2]
+    pruned = order[:k][ratio[order[:k]] < PRUNE_RATIO]
     n = pruned.numel()
     if n < 2:
         return {"pruned": 0, "split": 0, "reseeded": 0}
@@ -277,7 +281,7 @@ def fit(
     it = 0
     for it in range(1, cfg.iters + 1):
         out = superquadric_mixture(model.superquadrics(), grid, threshold=cfg.threshold, check=False)
-        loss = loss_fn(out.probs, target_d, valid_d)
+        loss = loss_fn(out, target_d, valid_d)
         model.opt.zero_grad(set_to_none=True)
         loss.backward()
         model.step()

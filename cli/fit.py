@@ -1,0 +1,159 @@
+"""``quadtk fit``: fit semantic superquadrics to a voxel grid, a folder of grids or an infos pickle."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from ._common import console, fail
+
+HELP = (
+    "Fit semantic superquadrics to ground-truth voxel occupancy.\n\n"
+    "GRID is a SurroundOcc .npy, an Occ3D labels.npz, a dense .npy/.npz volume, a folder of such files, "
+    "or an infos pickle (dataset mode: resumable, shardable). Without GRID the built-in procedural "
+    "driving scene is fitted. Writes primitives.safetensors and metrics.json to the output folder."
+)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("fit", help=HELP)(fit_command)
+
+
+def fit_command(
+    grid: Annotated[Optional[Path], typer.Argument(help="Grid file, folder of grids or infos pickle; default: built-in scene.")] = None,
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output folder (default out/fit/<name>).")] = None,
+    primitives: Annotated[Optional[int], typer.Option("--primitives", "-p", help="Number of primitives P.")] = None,
+    shape: Annotated[Optional[str], typer.Option(help="superquadric, or gaussian (eps fixed to 1).")] = None,
+    iters: Annotated[Optional[int], typer.Option(help="Maximum Adam steps.")] = None,
+    loss: Annotated[Optional[str], typer.Option(help="fit (default: penalises false positives) or head (reference).")] = None,
+    device: Annotated[Optional[str], typer.Option(help="cpu or cuda.")] = None,
+    seed: Annotated[Optional[int], typer.Option(help="Random seed.")] = None,
+    scale_min: Annotated[Optional[float], typer.Option(help="Smallest semi-axis in metres.")] = None,
+    scale_max: Annotated[Optional[float], typer.Option(help="Largest semi-axis in metres.")] = None,
+    config: Annotated[Optional[Path], typer.Option(help="JSON or TOML file of settings (options given here win).")] = None,
+    origin: Annotated[Optional[str], typer.Option(help="Grid origin x,y,z for dense volumes without one.")] = None,
+    voxel_size: Annotated[Optional[float], typer.Option(help="Voxel size for dense volumes without one.")] = None,
+    save_prediction: Annotated[bool, typer.Option("--save-prediction", help="Also write the predicted grid.")] = False,
+    shard: Annotated[Optional[str], typer.Option(help="Dataset mode: this process's share i/n (default torchrun's RANK/WORLD_SIZE).")] = None,
+    threads: Annotated[Optional[int], typer.Option(help="CPU threads (default QUADTK_THREADS or all cores).")] = None,
+    force: Annotated[bool, typer.Option("--force", help="Replace existing outputs.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar or table.")] = False,
+) -> None:
+    from quadtk.fit import FitConfig
+    from quadtk.fit.run import FitInput, builtin_scene, fit_one, set_threads
+    from quadtk.io import GridFormatError, load_grid
+
+    try:
+        cfg = FitConfig.from_file(config) if config else FitConfig()
+        overrides = dict(primitives=primitives, shape=shape, iters=iters, loss=loss, device=device, seed=seed,
+                         scale_min=scale_min, scale_max=scale_max)
+        d = cfg.to_dict()
+        d.update({k: v for k, v in overrides.items() if v is not None})
+        cfg = FitConfig.from_dict(d)
+        grid_kw = {}
+        if origin is not None:
+            try:
+                grid_kw["origin"] = tuple(float(v) for v in origin.split(","))
+            except ValueError:
+                raise ValueError(f"--origin must be three numbers x,y,z, got {origin!r}") from None
+        if voxel_size is not None:
+            grid_kw["voxel_size"] = voxel_size
+    except ValueError as e:
+        fail(str(e), code=2)
+    n_threads = set_threads(threads)
+
+    if grid is not None and (grid.is_dir() or grid.suffix == ".pkl"):
+        _dataset(grid, out, cfg, shard, force, save_prediction, quiet)
+        return
+    try:
+        item = builtin_scene() if grid is None else FitInput(grid.stem, load_grid(grid, **grid_kw))
+    except GridFormatError as e:
+        fail(str(e))
+    target = out or Path("out") / "fit" / item.name
+    if not quiet:
+        occ = item.occupancy
+        console.print(f"fitting {cfg.primitives} {cfg.shape}s to {occ.source} "
+                      f"({occ.num_occupied} occupied voxels, grid {occ.grid.shape}) on {cfg.device}, {n_threads} threads")
+    try:
+        with _Progress(cfg.iters, quiet) as bar:
+            result, summary = fit_one(item, target, cfg, overwrite=force, save_prediction=save_prediction,
+                                      progress=bar.update)
+    except (FileExistsError, ValueError, FloatingPointError) as e:
+        fail(str(e))
+    if not quiet:
+        _print_table(summary)
+        console.print(f"wrote {target}/primitives.safetensors and metrics.json")
+
+
+def _dataset(source, out, cfg, shard, force, save_prediction, quiet):
+    from quadtk.fit.run import fit_dataset, parse_shard
+
+    try:
+        sh = parse_shard(shard)
+    except ValueError as e:
+        fail(str(e), code=2)
+    if out is None:
+        fail("dataset mode needs --out FOLDER", code=2)
+    out.mkdir(parents=True, exist_ok=True)
+
+    def on_frame(name, status, metrics):
+        if quiet:
+            return
+        extra = f" IoU {metrics['iou']:.4f} mIoU {metrics['miou']:.4f} {metrics['seconds']:.1f}s" if metrics else ""
+        console.print(f"[{sh[0]}/{sh[1]}] {name}: {status}{extra}")
+
+    try:
+        report = fit_dataset(source, out, cfg, shard=sh, overwrite=force, save_prediction=save_prediction,
+                             on_frame=on_frame)
+    except ValueError as e:
+        fail(str(e))
+    console.print(f"shard {sh[0]}/{sh[1]}: {len(report.done)} fitted, {len(report.skipped)} already done, "
+                  f"{len(report.failed)} failed; mean IoU {report.mean('iou'):.4f}, mean mIoU {report.mean('miou'):.4f}")
+    if report.failed:
+        raise typer.Exit(1)
+
+
+class _Progress:
+    """A rich progress bar showing loss, IoU and mIoU while the fit runs."""
+
+    def __init__(self, total: int, quiet: bool):
+        self.total, self.quiet = total, quiet
+
+    def __enter__(self):
+        if not self.quiet:
+            from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self.bar = Progress(TextColumn("fit"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                                TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=console)
+            self.bar.__enter__()
+            self.task = self.bar.add_task("fit", total=self.total, info="")
+        return self
+
+    def update(self, rec: dict) -> None:
+        if self.quiet:
+            return
+        info = f"loss {rec['loss']:.4f}  IoU {rec['iou']:.4f}  mIoU {rec['miou']:.4f}"
+        self.bar.update(self.task, completed=rec["iteration"], info=info)
+
+    def __exit__(self, *exc):
+        if not self.quiet:
+            self.bar.__exit__(*exc)
+        return False
+
+
+def _print_table(summary: dict) -> None:
+    from rich.table import Table
+
+    t = Table(title=f"{summary['primitives']} {summary['shape']}s, {summary['iterations']} iterations, "
+                    f"{summary['seconds']:.1f} s ({summary['stopped']})")
+    t.add_column("class")
+    t.add_column("IoU", justify="right")
+    for name, v in summary["per_class_iou"].items():
+        if v is not None:
+            t.add_row(name, f"{v:.4f}")
+    t.add_section()
+    t.add_row("[b]IoU (occupied)[/b]", f"[b]{summary['iou']:.4f}[/b]")
+    t.add_row("[b]mIoU (classes present)[/b]", f"[b]{summary['miou']:.4f}[/b]")
+    console.print(t)
