@@ -11,7 +11,7 @@ setup:
 	@bash scripts/setup.sh
 
 fit: setup
-	$(VENV)/bin/quadtk fit $(ARGS)
+	$(VENV)/bin/quadtk fit --out out/default --force $(ARGS)
 
 test: setup
 	$(VENV)/bin/python -m pytest -q $(ARGS)

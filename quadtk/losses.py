@@ -5,8 +5,8 @@
   2018), averaged over the classes present in the ground truth.
 - :func:`head_loss`: the reference network's loss, ``10 * NLL + Lovász`` with the Lovász term
   on non-empty ground-truth voxels only (it never sees false positives in empty space).
-- :func:`fit_loss`: the default for fitting: ``NLL + Lovász`` over every non-noise voxel,
-  empty included, so false positives around objects are penalised as much as misses.
+- :func:`fit_loss`: the default for fitting: unweighted ``NLL + Lovász`` over every non-noise
+  voxel, empty included, so false positives around objects are penalised as much as misses.
 """
 
 from __future__ import annotations
@@ -97,11 +97,12 @@ def _weights(weights, like):
     return weights
 
 
-def _nll(p, t, log_free, valid, idx, w):
-    """Weighted NLL over every valid voxel; valid voxels outside ``idx`` (active) are empty with
-    (almost) no occupancy and use ``-log(1 - p_occ) = -log_free`` directly."""
+def _nll(pa, t, log_free, valid, idx, w):
+    """Weighted NLL over every valid voxel. ``pa`` ``(C, M)`` are the probabilities of the active
+    voxels ``idx``; the other valid voxels are empty with (almost) no occupancy and use
+    ``-log(1 - p_occ) = -log_free`` directly."""
     ta = t[idx]
-    pick = p.index_select(1, idx).gather(0, ta[None])[0]
+    pick = pa.gather(0, ta[None])[0]
     num = (w[ta] * -torch.log(pick.clamp(PROB_EPS, 1 - PROB_EPS))).sum()
     rest = valid.clone()
     rest[idx] = False
@@ -162,8 +163,30 @@ def head_loss(out, target, mask=None, weights=None) -> torch.Tensor:
     return 10.0 * nll + lovasz_softmax(p[:, keep].T, t[keep])
 
 
-def fit_loss(out, target, mask=None, weights=None, active_above: float = 1e-3, skip_below: float = 1e-2) -> torch.Tensor:
-    """The fitting loss: ``weighted NLL + Lovász over every non-noise voxel, empty included``.
+def sharpen(probs_a: torch.Tensor, occ_a: torch.Tensor, log_free_a: torch.Tensor, k: float) -> torch.Tensor:
+    """Sharpen the occupancy of ``(C+1, M)`` probabilities: ``p' = sigmoid(k * logit(p_occ))``.
+
+    The class split of the occupied part is kept (``P'_c = P_c p'/p_occ``) and ``P'_empty = 1 -
+    p'``. The decision ``p_occ > 0.5`` is unchanged, but the losses see a profile ``k`` times
+    steeper in log-odds, so their optimum moves towards the argmax optimum.
+    """
+    if k == 1.0:
+        return probs_a
+    log_p = torch.log(occ_a.clamp_min(1e-12))
+    z = log_p - log_free_a  # logit(p_occ)
+    log_p2 = -torch.nn.functional.softplus(-k * z)
+    p2 = torch.exp(log_p2)
+    ratio = torch.exp(log_p2 - log_p)
+    return torch.cat([probs_a[:-1] * ratio[None], (1.0 - p2)[None]], dim=0)
+
+
+def fit_loss(out, target, mask=None, weights=None, active_above: float = 1e-3, skip_below: float = 1e-2,
+             sharpness: float = 1.0) -> torch.Tensor:
+    """The fitting loss: ``NLL + Lovász over every non-noise voxel, empty included``.
+
+    The NLL is unweighted by default: the reference weights give empty 0.5, which makes a
+    false positive half as costly as a miss and grows halos around every object. With
+    ``sharpness > 1`` both terms see :func:`sharpen`-ed probabilities.
 
     Only *active* voxels — occupied in the ground truth, or with predicted occupancy of at
     least ``active_above`` — are gathered; every other valid voxel is empty with (almost) no
@@ -172,16 +195,20 @@ def fit_loss(out, target, mask=None, weights=None, active_above: float = 1e-3, s
     with an error below ``skip_below`` are left out (each would add less than that).
     """
     p, t, log_free, occ, valid = _per_voxel(out, target, mask)
-    w = _weights(weights, p)
+    w = torch.ones(p.shape[0], dtype=p.dtype, device=p.device) if weights is None else weights
     idx = torch.nonzero(valid & ((t != EMPTY) | (occ >= active_above))).reshape(-1)
-    nll, n_rest = _nll(p, t, log_free, valid, idx, w)
+    if sharpness != 1.0:
+        # inactive empty voxels: -log(1 - p') = softplus(k * logit(p_occ))
+        log_free = -torch.nn.functional.softplus(sharpness * (torch.log(occ.clamp_min(1e-12)) - log_free))
+    pa = sharpen(p.index_select(1, idx), occ[idx], out.log_free.reshape(-1)[idx], sharpness)
+    nll, n_rest = _nll(pa, t, log_free, valid, idx, w)
     if idx.numel() == 0:
         return nll
     ta = t[idx]
     classes = torch.nonzero(torch.bincount(ta, minlength=NUM_CLASSES)).reshape(-1).tolist()
     if EMPTY not in classes and n_rest:
         classes.append(EMPTY)
-    lov = lovasz_softmax_batched(p.index_select(1, idx), ta, classes, {EMPTY: float(n_rest)}, skip_below)
+    lov = lovasz_softmax_batched(pa, ta, classes, {EMPTY: float(n_rest)}, skip_below)
     return nll + lov
 
 

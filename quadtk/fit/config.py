@@ -46,6 +46,9 @@ class FitConfig:
         seed: seeds the initialisation and every random choice.
         device: ``cpu`` or ``cuda``.
         init_eps: initial exponents of superquadrics (boxy shapes fit voxels better).
+        sharpness: final occupancy sharpening of the ``fit`` loss (:func:`quadtk.losses.sharpen`),
+            ramped up linearly from 1 over the first ``sharpen_until`` of the run; it moves the
+            loss's optimum towards the argmax (IoU) optimum without changing the primitives.
     """
 
     primitives: int = 1600
@@ -66,6 +69,8 @@ class FitConfig:
     seed: int = 0
     device: str = "cpu"
     init_eps: float = 0.5
+    sharpness: float = 16.0
+    sharpen_until: float = 0.3
     lr: LearningRates = field(default_factory=LearningRates)
 
     def __post_init__(self) -> None:
@@ -85,6 +90,8 @@ class FitConfig:
             raise ValueError(f"need 0 < eps_min < eps_max <= 4, got {self.eps_min}, {self.eps_max}")
         if not 0 <= self.densify_fraction < 0.5:
             raise ValueError(f"densify_fraction must be in [0, 0.5), got {self.densify_fraction}")
+        if self.sharpness < 1:
+            raise ValueError(f"sharpness must be >= 1, got {self.sharpness}")
         if self.device not in ("cpu", "cuda"):
             raise ValueError(f"device must be cpu or cuda, got {self.device!r}")
 

@@ -281,7 +281,11 @@ def fit(
     it = 0
     for it in range(1, cfg.iters + 1):
         out = superquadric_mixture(model.superquadrics(), grid, threshold=cfg.threshold, check=False)
-        loss = loss_fn(out, target_d, valid_d)
+        if cfg.loss == "fit":
+            ramp = min(1.0, it / max(1.0, cfg.sharpen_until * cfg.iters))
+            loss = loss_fn(out, target_d, valid_d, sharpness=1.0 + (cfg.sharpness - 1.0) * ramp)
+        else:
+            loss = loss_fn(out, target_d, valid_d)
         model.opt.zero_grad(set_to_none=True)
         loss.backward()
         model.step()

@@ -1,0 +1,208 @@
+"""Fitting: metrics, losses, initialisation, recovery of a known scene, the CLI and dataset mode."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from quadtk import GridSpec, Superquadrics, superquadric_mixture
+from quadtk.fit import FitConfig, fit, initialize
+from quadtk.fit.init import allocate
+from quadtk.io import OccupancyGrid, save_grid
+from quadtk.losses import fit_loss, head_loss, lovasz_softmax, lovasz_softmax_batched
+from quadtk.metrics import occupancy_metrics
+
+GRID = GridSpec((-4.0, -4.0, -1.5), 0.25, (32, 32, 12))
+
+
+def known_scene():
+    """Five superquadrics of four classes, rendered to labels by the mixture op itself.
+
+    Their eps1 are small (boxes, cylinders, rounded slabs: the shapes of a driving scene). An
+    ellipsoid (eps1 = 1) has a soft occupancy profile, and the fitting losses, which reward
+    confident probabilities, prefer a sharper box-like stand-in for it.
+    """
+    sq = Superquadrics.create(
+        [[-2.0, -2.0, 0.0], [1.5, -1.0, -0.5], [0.0, 2.0, 0.2], [2.0, 2.2, 0.0], [-1.8, 1.5, -0.6]],
+        [[1.2, 0.6, 0.5], [0.8, 0.8, 0.8], [1.5, 0.4, 0.6], [0.5, 0.5, 1.0], [0.6, 1.2, 0.4]],
+        quats=[[1, 0, 0, 0], [0.92, 0, 0, 0.38], [0.97, 0.1, 0, 0.2], [1, 0, 0, 0], [0.9, 0, 0.3, 0]],
+        eps1=[0.3, 0.5, 0.4, 0.2, 0.3], eps2=[0.3, 1.0, 0.8, 1.0, 0.4],
+        semantics=[4, 15, 10, 16, 4], dtype=torch.float64,
+    )
+    labels = superquadric_mixture(sq, GRID, threshold=0.0).labels()[0].to(torch.uint8)
+    return sq, labels
+
+
+def test_metrics_conventions():
+    gt = torch.tensor([1, 1, 2, 17, 17, 0, 3])
+    pred = torch.tensor([1, 2, 2, 17, 1, 5, 17])
+    m = occupancy_metrics(pred, gt)
+    # class 1: tp 1, fp 1 (from empty), fn 1 -> 1/3; class 2: tp 1, fp 1 -> 1/2; class 3: fn -> 0
+    assert m.per_class["barrier"] == pytest.approx(1 / 3)
+    assert m.per_class["bicycle"] == pytest.approx(1 / 2)
+    assert m.per_class["bus"] == 0.0
+    assert m.per_class["car"] is None  # absent from both
+    assert m.miou == pytest.approx((1 / 3 + 1 / 2 + 0) / 3)
+    # binary: occupied gt {0,1,2,6}, predicted occupied {0,1,2,4}; noise voxel ignored
+    assert m.iou == pytest.approx(3 / 5)
+    masked = occupancy_metrics(pred, gt, mask=torch.tensor([1, 1, 1, 1, 0, 1, 0]).bool())
+    assert masked.iou == 1.0
+    assert (m + m).confusion.sum() == 2 * m.confusion.sum()
+
+
+def test_batched_lovasz_matches_reference():
+    gen = torch.Generator().manual_seed(0)
+    p = torch.softmax(torch.randn(400, 5, generator=gen, dtype=torch.float64) * 2, -1).requires_grad_(True)
+    t = torch.randint(0, 5, (400,), generator=gen)
+    for skip in (0.0, 0.05):
+        a = lovasz_softmax(p, t, classes=[0, 1, 3], skip_below=skip)
+        b = lovasz_softmax_batched(p.T, t, [0, 1, 3], skip_below=skip)
+        torch.testing.assert_close(a, b)
+        ga, gb = torch.autograd.grad(a, p)[0], torch.autograd.grad(b, p)[0]
+        torch.testing.assert_close(ga, gb)
+
+
+def test_losses_prefer_the_truth():
+    sq, labels = known_scene()
+    good = superquadric_mixture(sq, GRID)
+    bad = superquadric_mixture(sq.replace(means=sq.means + 0.7), GRID)
+    target = labels.long()[None]
+    for loss in (fit_loss, head_loss):
+        assert loss(good, target) < loss(bad, target)
+    # false positives alone (everything inflated, nothing missed) still cost the fit loss
+    fat = superquadric_mixture(sq.replace(scales=sq.scales * 1.6), GRID)
+    assert fit_loss(fat, target) > 1.5 * fit_loss(good, target)
+
+
+def test_allocation():
+    counts = torch.tensor([0, 500, 3, 0, 10000, 1])
+    a = allocate(counts, 40)
+    assert int(a.sum()) == 40 and (a[counts > 0] >= 1).all() and (a[counts == 0] == 0).all()
+    assert a[4] > a[1] > a[2]
+    assert int(allocate(counts, 2).sum()) == 2
+    assert (allocate(torch.tensor([0, 2, 1]), 10) <= torch.tensor([0, 2, 1])).all()
+
+
+def test_initialisation_covers_every_class():
+    _, labels = known_scene()
+    init = initialize(labels, GRID, 12, seed=0)
+    assert init.num_primitives == 12
+    assert set(init.semantics[0].argmax(-1).tolist()) == {4, 10, 15, 16}
+    init.validate()
+
+
+def test_recovers_a_scene_of_known_superquadrics():
+    _, labels = known_scene()
+    cfg = FitConfig(primitives=8, iters=150, eval_every=50, scale_max=4.0, patience=0, seed=1)
+    res = fit(labels, GRID, cfg)
+    assert res.metrics.iou >= 0.98, res.metrics.to_dict()
+    assert res.metrics.miou >= 0.97, res.metrics.to_dict()
+    assert res.superquadrics.num_primitives == 8
+    assert torch.isfinite(res.superquadrics.means).all()
+
+
+def test_fit_is_reproducible_and_gaussians_keep_eps_one():
+    _, labels = known_scene()
+    cfg = FitConfig(primitives=6, iters=15, shape="gaussian", eval_every=5, seed=3)
+    a = fit(labels, GRID, cfg)
+    b = fit(labels, GRID, cfg)
+    for name, t in a.superquadrics.tensors().items():
+        assert torch.equal(t, getattr(b.superquadrics, name)), name
+    assert torch.all(a.superquadrics.eps1 == 1) and torch.all(a.superquadrics.eps2 == 1)
+
+
+def test_bad_input_to_fit():
+    labels = torch.full(GRID.shape, 17, dtype=torch.uint8)
+    with pytest.raises(ValueError, match="no occupied voxel"):
+        fit(labels, GRID, FitConfig(primitives=4, iters=2))
+    with pytest.raises(ValueError, match="shape"):
+        fit(labels[:5], GRID, FitConfig(primitives=4, iters=2))
+    with pytest.raises(ValueError, match="0..17"):
+        fit(labels.long() + 3, GRID, FitConfig(primitives=4, iters=2))
+    with pytest.raises(ValueError, match="shape must be one of"):
+        FitConfig(shape="blob")
+
+
+def test_config_files(tmp_path):
+    p = tmp_path / "fit.toml"
+    p.write_text("[fit]\nprimitives = 64\nshape = 'gaussian'\n[fit.lr]\nmeans = 0.02\n")
+    cfg = FitConfig.from_file(p)
+    assert cfg.primitives == 64 and cfg.shape == "gaussian" and cfg.lr.means == 0.02
+    (tmp_path / "bad.json").write_text('{"primitive": 3}')
+    with pytest.raises(ValueError, match="unknown fit setting"):
+        FitConfig.from_file(tmp_path / "bad.json")
+
+
+# --- CLI -------------------------------------------------------------------------------
+
+
+def _app():
+    from cli.main import app
+
+    return app
+
+
+def _grid_file(path, labels):
+    save_grid(path, OccupancyGrid(labels=labels.numpy().astype(np.uint8), grid=GRID, format="dense"), format="dense")
+    return path
+
+
+def test_cli_fit_writes_outputs_and_refuses_to_overwrite(tmp_path):
+    _, labels = known_scene()
+    src = _grid_file(tmp_path / "scene.npz", labels)
+    out = tmp_path / "out"
+    args = ["fit", str(src), "--out", str(out), "-p", "8", "--iters", "20", "--scale-max", "4", "--quiet"]
+    runner = CliRunner()
+    res = runner.invoke(_app(), args + ["--save-prediction"])
+    assert res.exit_code == 0, res.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["primitives"] == 8 and metrics["iterations"] == 20 and 0 < metrics["iou"] <= 1
+    assert set(metrics["per_class_iou"]) >= {"car", "manmade"}
+    from quadtk.io import load_grid, load_primitives
+
+    sq, grid, info = load_primitives(out / "primitives.safetensors")
+    assert grid == GRID and sq.num_primitives == 8 and info["extra"]["metrics"]["iterations"] == 20
+    assert load_grid(out / "prediction.npz").labels.shape == GRID.shape
+    before = (out / "metrics.json").read_bytes()
+    res = runner.invoke(_app(), args)
+    assert res.exit_code == 1 and "exists" in res.output and len(res.output.strip().splitlines()) == 1
+    assert (out / "metrics.json").read_bytes() == before
+    assert runner.invoke(_app(), args + ["--force"]).exit_code == 0
+
+
+def test_cli_fit_bad_input(tmp_path):
+    runner = CliRunner()
+    (tmp_path / "junk.npy").write_bytes(b"not numpy at all")
+    for args, code in [
+        (["fit", str(tmp_path / "missing.npy")], 1),
+        (["fit", str(tmp_path / "junk.npy")], 1),
+        (["fit", "--shape", "blob"], 2),
+        (["fit", "--config", str(tmp_path / "nope.toml")], 2),
+    ]:
+        res = runner.invoke(_app(), args + ["--out", str(tmp_path / "o"), "--quiet"])
+        assert res.exit_code == code, (args, res.output)
+        assert res.output.startswith("error:") and len(res.output.strip().splitlines()) == 1, res.output
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_dataset_mode_resumes_shards_and_reports_failures(tmp_path):
+    _, labels = known_scene()
+    data = tmp_path / "grids"
+    data.mkdir()
+    for name in ("a", "b"):
+        _grid_file(data / f"{name}.npz", labels)
+    (data / "c.npy").write_bytes(b"corrupt")
+    out = tmp_path / "fits"
+    runner = CliRunner()
+    base = ["fit", str(data), "--out", str(out), "-p", "6", "--iters", "5", "--scale-max", "4"]
+    res = runner.invoke(_app(), base)
+    assert res.exit_code == 1, res.output  # one frame failed
+    assert "2 fitted" in res.output and "1 failed" in res.output
+    assert (out / "a" / "metrics.json").exists() and (out / "b" / "metrics.json").exists()
+    assert "c:" in (out / "failures.log").read_text()
+    res = runner.invoke(_app(), base + ["--shard", "0/2"])
+    assert "already done" in res.output and "0 fitted" in res.output
+    res = runner.invoke(_app(), base + ["--shard", "3/2"])
+    assert res.exit_code == 2 and "shard" in res.output
