@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from quadtk.core import CLASS_NAMES, PALETTE, GridSpec, Superquadrics, quat_to_matrix
+import quadtk
+from quadtk.core import CLASS_NAMES, PALETTE, GridSpec, Superquadrics, quat_to_matrix, world_to_local
 from quadtk.export import mesh as M
 from quadtk.export import writers as W
 
@@ -332,3 +333,65 @@ def test_cli_export_errors(tmp_path):
         assert res.output.startswith("error:") and needle in res.output, res.output
         assert len(res.output.strip().splitlines()) == 1 and "Traceback" not in res.output
     assert not (tmp_path / "a.ply").exists() and not list(tmp_path.glob(".*"))
+
+
+# ---------------------------------------------------------------------------------------
+# The mesh against the mixture op (not only the closed-form f)
+# ---------------------------------------------------------------------------------------
+
+_OP_CASES = [  # (eps1, eps2): box-like, ellipsoid, pointy / pinched
+    (0.3, 1.5), (1.0, 1.0), (1.7, 0.4),
+]
+_OP_MEAN, _OP_SCALE, _OP_QUAT = (0.4, -0.3, 0.2), (1.2, 0.6, 0.8), (0.8, 0.3, -0.4, 0.33)
+
+
+def _one_primitive(eps1, eps2):
+    return Superquadrics.create([_OP_MEAN], [_OP_SCALE], quats=[_OP_QUAT], eps1=[eps1], eps2=[eps2],
+                                semantics=[4], dtype=torch.float64)
+
+
+@pytest.mark.parametrize("eps1,eps2", _OP_CASES)
+def test_mesh_vertices_have_half_occupancy_under_the_ops_pair_function(eps1, eps2):
+    """``pair_occupancy`` (what both backends of the op evaluate per primitive-voxel pair) is
+    0.5 at every mesh vertex: same rotation convention (quats local -> world, the op uses the
+    transpose), same iso-level."""
+    from quadtk.ops.reference import pair_occupancy
+
+    sq = _one_primitive(eps1, eps2)
+    m = M.scene_mesh(sq, resolution=32, min_opacity=0)
+    d = torch.from_numpy(m.vertices) - sq.means[0]
+    K = len(d)
+    rot = world_to_local(sq.quats)[0].expand(K, 3, 3)
+    q = pair_occupancy(d, rot, torch.log(sq.scales[0]).expand(K, 3), sq.eps1[0].expand(K), sq.eps2[0].expand(K), 0.0)
+    np.testing.assert_allclose(q.numpy(), 0.5, atol=1e-6)
+    # a mesh built with the wrong rotation convention (the transpose) would miss the level set
+    wrong = M.superquadric_mesh(_OP_MEAN, _OP_SCALE, np.asarray(_OP_QUAT) * [1, -1, -1, -1], eps1, eps2, 32)
+    dw = torch.from_numpy(wrong.vertices) - sq.means[0]
+    qw = pair_occupancy(dw, rot, torch.log(sq.scales[0]).expand(K, 3), sq.eps1[0].expand(K), sq.eps2[0].expand(K), 0.0)
+    assert float((qw - 0.5).abs().max()) > 0.1
+
+
+@pytest.mark.parametrize("eps1,eps2", _OP_CASES)
+def test_mesh_separates_op_occupancy_at_half(backend, eps1, eps2):
+    """On a grid around one rotated primitive, ``superquadric_mixture`` (threshold 0: every
+    voxel, no cut) gives occupancy >= 0.5 at voxel centres inside the exported mesh and < 0.5
+    outside it; only centres within one voxel of the surface are not judged (the mesh is an
+    inscribed polygon). Inside/outside and distances come from Open3D's RaycastingScene."""
+    sq = _one_primitive(eps1, eps2)
+    grid = GridSpec((-2.0, -2.0, -2.0), 0.125, (32, 32, 32))
+    occ = quadtk.superquadric_mixture(sq, grid, threshold=0.0, semantics=False, backend=backend).occupancy[0]
+    occ = occ.reshape(-1).numpy()
+    mesh = M.scene_mesh(sq, resolution=48, min_opacity=0)
+    assert mesh.vertices.min() > -2.0 and mesh.vertices.max() < 2.0  # the grid holds the whole primitive
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh.to_open3d()))
+    centres = o3d.core.Tensor(grid.centers().reshape(-1, 3).numpy().astype(np.float32))
+    inside = scene.compute_occupancy(centres).numpy().astype(bool)
+    dist = scene.compute_distance(centres).numpy()
+    far = dist > grid.voxel_size[0]
+    assert (inside & far).sum() > 200 and (~inside & far).sum() > 10000
+    assert np.all(occ[inside & far] >= 0.5), occ[inside & far].min()
+    assert np.all(occ[~inside & far] < 0.5), occ[~inside & far].max()
+    # and the band is really where the op crosses 0.5
+    near = ~far
+    assert occ[near].min() < 0.5 < occ[near].max()

@@ -136,3 +136,25 @@ def test_cli_render_errors(tmp_path, monkeypatch):
     W.write_primitives_json(_boxes(), tmp_path / "p.json")
     res = runner.invoke(_app(), ["view", str(tmp_path / "p.json")])
     assert res.exit_code == 2 and "no display" in res.output and len(res.output.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("aspect", [4 / 3, 480 / 720, 2.5])
+def test_default_camera_fills_the_frame_with_the_box(aspect):
+    """The eight corners of a flat 100 m x 100 m x 8 m scene box project inside the frame, the
+    projected box is centred and touches the frame (within the margin) on at least one axis."""
+    grid = GridSpec.surroundocc()
+    lo, hi = np.asarray(grid.origin), np.asarray(grid.upper)
+    cam = R.default_camera(lo, hi, fov_deg=50.0, aspect=aspect, margin=0.03)
+    eye, center = np.asarray(cam.eye), np.asarray(cam.center)
+    fwd = (center - eye) / np.linalg.norm(center - eye)
+    right = np.cross(fwd, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, fwd)
+    assert eye[0] < lo[0] and eye[1] < 0 and eye[2] > hi[2]  # behind, right of and above the scene
+    tan_v = np.tan(np.radians(25.0))
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    x, y, depth = R._project(corners, eye, fwd, right, up, tan_v, tan_v * aspect)
+    assert depth.min() > 0
+    assert np.abs(x).max() <= 0.97 + 1e-6 and np.abs(y).max() <= 0.97 + 1e-6
+    assert max(np.abs(x).max(), np.abs(y).max()) > 0.96  # not the old bounding-sphere framing
+    assert abs(x.max() + x.min()) < 0.01 and abs(y.max() + y.min()) < 0.01  # centred

@@ -64,19 +64,66 @@ class VoxelScene:
     grid: object
 
 
-def default_camera(lower, upper, fov_deg: float = 50.0) -> Camera:
-    """A three-quarter view from behind-left and above that frames the box ``[lower, upper]``.
+_VIEW_DIRECTION = (-0.75, -0.45, 0.85)
+
+
+def _project(points: np.ndarray, eye: np.ndarray, fwd: np.ndarray, right: np.ndarray, up: np.ndarray,
+             tan_v: float, tan_h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Normalised image coordinates ``(x, y)`` in [-1, 1] at the frame edges, and depths, of ``points``."""
+    rel = points - eye
+    depth = rel @ fwd
+    z = np.maximum(depth, 1e-12)
+    return (rel @ right) / (z * tan_h), (rel @ up) / (z * tan_v), depth
+
+
+def default_camera(lower, upper, fov_deg: float = 50.0, aspect: float = 4.0 / 3.0, margin: float = 0.03) -> Camera:
+    """A three-quarter view from behind-right and above that fills the frame with the box ``[lower, upper]``.
 
     For the LiDAR/ego frame (+x forward, +z up) the eye sits behind the scene (-x), to its
-    right (-y) and above, looking at the box centre.
+    right (-y) and about 45 degrees above it. The eye is placed along that direction at the
+    smallest distance where the eight corners of the box project inside the frame (vertical
+    field of view ``fov_deg``, width / height ``aspect``, ``margin`` of the half-size left on
+    each side), and the camera is shifted parallel to the image plane so that the projected box
+    is centred. (Framing the box's bounding sphere instead leaves a flat 100 m x 100 m driving
+    scene in the middle third of the picture.)
     """
     lo, hi = np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64)
     center = (lo + hi) / 2
     radius = max(float(np.linalg.norm(hi - lo)) / 2, 1e-3)
-    direction = np.array([-0.75, -0.45, 0.85])
+    direction = np.asarray(_VIEW_DIRECTION, dtype=np.float64)
     direction /= np.linalg.norm(direction)
-    dist = radius / np.tan(np.radians(fov_deg) / 2) * 1.05
-    return Camera(tuple(center + direction * dist), tuple(center), (0.0, 0.0, 1.0), fov_deg)
+    world_up = np.array([0.0, 0.0, 1.0])
+    fwd = -direction
+    right = np.cross(fwd, world_up)
+    right /= np.linalg.norm(right)
+    up = np.cross(right, fwd)
+    tan_v = float(np.tan(np.radians(fov_deg) / 2))
+    tan_h = tan_v * float(aspect)
+    limit = 1.0 - float(margin)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    target = center.copy()
+
+    def extent(dist: float) -> float:
+        x, y, depth = _project(corners, target + direction * dist, fwd, right, up, tan_v, tan_h)
+        if depth.min() <= 1e-6 * radius:
+            return np.inf
+        return float(max(np.abs(x).max(), np.abs(y).max()))
+
+    dist = radius / min(tan_v, tan_h) * 1.05
+    for _ in range(4):  # fit the distance, then centre the projected box; repeat (converges fast)
+        near, far = radius * 1.0001, radius * (2.0 + 4.0 / min(tan_v, tan_h))
+        while extent(far) > limit:  # pragma: no cover - only for extreme boxes
+            far *= 2.0
+        for _ in range(60):
+            mid = 0.5 * (near + far)
+            near, far = (near, mid) if extent(mid) <= limit else (mid, far)
+        dist = far
+        x, y, _ = _project(corners, target + direction * dist, fwd, right, up, tan_v, tan_h)
+        cx, cy = (x.max() + x.min()) / 2, (y.max() + y.min()) / 2
+        if max(abs(cx), abs(cy)) < 1e-3:
+            break
+        target = target + right * (cx * tan_h * dist) + up * (cy * tan_v * dist)
+    return Camera(tuple(target + direction * dist), tuple(target), (0.0, 0.0, 1.0), fov_deg)
 
 
 def shade(normals: np.ndarray, colors: np.ndarray, ambient: float = 0.5, diffuse: float = 0.6) -> np.ndarray:
@@ -119,9 +166,9 @@ def render_meshes(
     mesh = Mesh.concatenate([m for m in meshes if m.num_triangles])
     if camera is None:
         if mesh.num_vertices:
-            camera = default_camera(mesh.vertices.min(axis=0), mesh.vertices.max(axis=0))
+            camera = default_camera(mesh.vertices.min(axis=0), mesh.vertices.max(axis=0), aspect=width / height)
         else:
-            camera = default_camera((-1, -1, -1), (1, 1, 1))
+            camera = default_camera((-1, -1, -1), (1, 1, 1), aspect=width / height)
     if mesh.num_triangles:
         v, t, c = _mesh_for_render(mesh)
     else:
@@ -224,7 +271,9 @@ def _item_mesh(item, resolution: int, min_opacity: float):
     from .mesh import scene_mesh, voxel_mesh
 
     if isinstance(item, Superquadrics):
-        return scene_mesh(item, resolution=resolution, min_opacity=min_opacity)
+        # noise (class 0) is not drawn, as in voxel meshes and BEV maps: it is ignored by the
+        # loss and the metric, so a fit's noise primitives are arbitrary (they showed up black)
+        return scene_mesh(item, resolution=resolution, min_opacity=min_opacity, skip_noise=True)
     if isinstance(item, VoxelScene):
         return voxel_mesh(item.labels, item.grid)
     raise TypeError(f"cannot render a {type(item).__name__}; pass Superquadrics or VoxelScene")
@@ -249,24 +298,28 @@ def render_item(
     """
     mesh = _item_mesh(item, resolution, min_opacity)
     if camera is None:
-        camera = default_camera(*_item_bounds(item, mesh, grid))
+        camera = default_camera(*_item_bounds(item, mesh, grid), aspect=width / height)
     return render_meshes([mesh], width, height, camera, isolate=isolate)
 
 
 def compose_side_by_side(images: list[np.ndarray], titles: list[str] | None = None, gap: int = 8) -> np.ndarray:
     """Images ``(H, W_i, 3)`` side by side on white, with optional titles above (PIL's default font)."""
-    from PIL import Image, ImageDraw
+    from PIL import Image, ImageDraw, ImageFont
 
     h = max(im.shape[0] for im in images)
     title_h = 24 if titles else 0
     w = sum(im.shape[1] for im in images) + gap * (len(images) - 1)
     canvas = Image.new("RGB", (w, h + title_h), (255, 255, 255))
     draw = ImageDraw.Draw(canvas)
+    try:  # Pillow >= 10.1 with FreeType: a legible 15 px font; else the bitmap default (~11 px)
+        font = ImageFont.load_default(size=15)
+    except (TypeError, OSError, ImportError):
+        font = ImageFont.load_default()
     x = 0
     for i, im in enumerate(images):
         canvas.paste(Image.fromarray(np.ascontiguousarray(im, dtype=np.uint8)), (x, title_h))
         if titles:
-            draw.text((x + 8, 5), titles[i], fill=(0, 0, 0))
+            draw.text((x + 8, 4), titles[i], fill=(0, 0, 0), font=font)
         x += im.shape[1] + gap
     return np.asarray(canvas)
 
@@ -367,8 +420,8 @@ def render_to_png(
         meshes = [_item_mesh(it, resolution, min_opacity) for it in items]
         lo = np.min([_item_bounds(it, m, grid)[0] for it, m in zip(items, meshes)], axis=0)
         hi = np.max([_item_bounds(it, m, grid)[1] for it, m in zip(items, meshes)], axis=0)
-        cam = default_camera(lo, hi)
         w = width if compare is None else max(16, width // 2)
+        cam = default_camera(lo, hi, aspect=w / height)
         images = [render_meshes([m], w, height, cam) for m in meshes]
     elif view == "bev":
         scale = max(1, min(4, 800 // max(1, (grid.shape[0] if grid is not None else 200))))
@@ -383,7 +436,7 @@ def render_to_png(
 def render_file(src, out, compare=None, view: str = "perspective", titles=None, **kwargs) -> Path:
     """Load ``src`` (and ``compare``) with ``writers.load_scene_file`` and :func:`render_to_png` them.
 
-    ``titles`` default to the two file names; other keyword arguments go to :func:`render_to_png`.
+    ``titles`` default to the two paths as given; other keyword arguments go to :func:`render_to_png`.
     """
     from .writers import load_scene_file
 
@@ -393,7 +446,7 @@ def render_file(src, out, compare=None, view: str = "perspective", titles=None, 
         other, grid2 = load_scene_file(compare)
         grid = grid or grid2
     if titles is None:
-        titles = (Path(src).name, Path(compare).name if compare is not None else "")
+        titles = (str(src), str(compare) if compare is not None else "")
     return render_to_png(item, out, compare=other, view=view, grid=grid, titles=tuple(titles), **kwargs)
 
 

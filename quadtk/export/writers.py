@@ -182,17 +182,20 @@ def _write_obj_groups(prims: list[PrimitiveMesh], tmp: Path) -> None:
 
 def _write_gltf(parts: list[tuple[str, Mesh, dict | None]], tmp: Path, binary: bool) -> None:
     """glTF 2.0 with one node + mesh per part (POSITION, NORMAL, COLOR_0, uint32 indices)."""
-    blobs: list[bytes] = []
+    blobs: list = []  # arrays and padding bytes, in buffer order
     offset = 0
     views, accessors, meshes, nodes = [], [], [], []
 
     def add(arr: np.ndarray, target: int, comp: int, typ: str, minmax: bool = False) -> int:
         nonlocal offset
-        data = np.ascontiguousarray(arr).tobytes()
-        pad = (-len(data)) % 4
-        views.append({"buffer": 0, "byteOffset": offset, "byteLength": len(data), "target": target})
-        blobs.append(data + b"\0" * pad)
-        offset += len(data) + pad
+        data = np.ascontiguousarray(arr)  # kept as an array: written to the file without copies
+        nbytes = int(data.nbytes)
+        pad = (-nbytes) % 4
+        views.append({"buffer": 0, "byteOffset": offset, "byteLength": nbytes, "target": target})
+        blobs.append(data)
+        if pad:
+            blobs.append(b"\0" * pad)
+        offset += nbytes + pad
         acc = {"bufferView": len(views) - 1, "componentType": comp, "count": int(arr.shape[0]), "type": typ}
         if minmax:
             acc["min"] = [float(v) for v in arr.min(axis=0)]
@@ -217,7 +220,6 @@ def _write_gltf(parts: list[tuple[str, Mesh, dict | None]], tmp: Path, binary: b
             node["extras"] = extras
         meshes.append(m)
         nodes.append(node)
-    blob = b"".join(blobs)
     doc = {
         "asset": {"version": "2.0", "generator": "quadtk"},
         "scene": 0,
@@ -228,7 +230,7 @@ def _write_gltf(parts: list[tuple[str, Mesh, dict | None]], tmp: Path, binary: b
                                                                        "metallicFactor": 0.0, "roughnessFactor": 0.9}}],
         "accessors": accessors,
         "bufferViews": views,
-        "buffers": [{"byteLength": len(blob)}],
+        "buffers": [{"byteLength": offset}],
     }
     if not nodes:  # glTF forbids empty arrays
         for key in ("nodes", "meshes", "accessors", "bufferViews", "buffers"):
@@ -237,14 +239,17 @@ def _write_gltf(parts: list[tuple[str, Mesh, dict | None]], tmp: Path, binary: b
     if binary:
         js = json.dumps(doc, separators=(",", ":")).encode("utf-8")
         js += b" " * ((-len(js)) % 4)
-        chunks = struct.pack("<I4s", len(js), b"JSON") + js
-        if blob:
-            chunks += struct.pack("<I4s", len(blob), b"BIN\0") + blob
+        total = 12 + 8 + len(js) + (8 + offset if offset else 0)
         with open(tmp, "wb") as fh:
-            fh.write(struct.pack("<4sII", b"glTF", 2, 12 + len(chunks)))
-            fh.write(chunks)
+            fh.write(struct.pack("<4sII", b"glTF", 2, total))
+            fh.write(struct.pack("<I4s", len(js), b"JSON") + js)
+            if offset:
+                fh.write(struct.pack("<I4s", offset, b"BIN\0"))
+                for piece in blobs:
+                    fh.write(memoryview(piece).cast("B") if isinstance(piece, np.ndarray) else piece)
     else:
         if nodes:
+            blob = b"".join(p.tobytes() if isinstance(p, np.ndarray) else p for p in blobs)
             doc["buffers"][0]["uri"] = "data:application/octet-stream;base64," + base64.b64encode(blob).decode("ascii")
         with open(tmp, "w", encoding="utf-8") as fh:
             json.dump(doc, fh, separators=(",", ":"))
