@@ -256,7 +256,7 @@ def benchmark(sizes, repeats: int, grid_spec, *, mem_limit_mb: float, timeout: f
             twin = run_worker({**base, "kind": "time", "backend": "torch", "backward": False},
                               mem_limit_mb=mem_limit_mb, timeout=timeout)
             if "error" in twin:
-                twin_note = f"twin stopped ({twin['error']}) in fwd+bwd and in fwd alone"
+                twin_note = f"twin stopped ({twin['error']}) in fwd+bwd and in fwd alone: no twin figures"
         rows.append({"P": P, "count": count, "taichi": tai, "torch": twin, "note": twin_note})
     first = None
     if first_call:
@@ -300,7 +300,7 @@ def notes(rows, first, info):
         if r["note"]:
             lines.append(f"- P={r['P']}: {r['note']}.")
         for b in ("taichi", "torch"):
-            if "error" in r[b]:
+            if "error" in r[b] and not (b == "torch" and r["note"]):
                 lines.append(f"- P={r['P']} {b}: {r[b]['error']}.")
         if "error" not in r["taichi"]:
             t = r["taichi"]
@@ -327,7 +327,7 @@ def render_markdown(rows, first, info, args_line, grid_desc, repeats):
     date = _dt.datetime.now().strftime("%Y-%m-%d %H:%M")
     text = [
         MARK_START,
-        f"### Mixture op: Taichi vs PyTorch twin ({date})",
+        f"## Mixture op: Taichi vs PyTorch twin (`benchmarks/bench_mixture.py`, {date})",
         "",
         f"Machine: {info['model']}, {info['cores']} cores; threads used: {info['threads']} (Taichi and torch); "
         f"load average at start {info['load']}; torch {info['torch']}, Taichi {info['taichi']}, "
