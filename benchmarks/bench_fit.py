@@ -1,0 +1,612 @@
+"""Fitting benchmark (``quadtk fit``): superquadrics vs Gaussians across primitive budgets.
+
+    TI_SKIP_VERSION_CHECK=ON QUADTK_THREADS=2 .venv/bin/python -m benchmarks.bench_fit [--iters 150]
+
+Measures IoU, mIoU, fit time and primitive-voxel pairs of :func:`quadtk.fit.fit` for
+``shape="superquadric"`` and ``shape="gaussian"`` (eps1 = eps2 = 1 fixed), in one run:
+
+1. **Losses.** At one budget (``--loss-p``, default P=64 on the crop) both losses, ``fit`` and
+   ``head``, for both shapes on every scene; the better loss of each shape (mean mIoU over the
+   scenes, then IoU) is the one its sweep uses.
+2. **Driving scenes.** 64x64x16 crops around the ego (``grid.crop((68, 68, 0), (64, 64, 16))``)
+   of ``generate_scene(seed)`` on the SurroundOcc grid, seeds ``--seeds`` (default 1..5),
+   P in {16, 64, 256} on the crop: the primitive density of P in {160, 640, 2560} on the full
+   200x200x16 grid (the crop covers 64*64 of 200*200 columns, 1/9.77 of the area).
+3. **Objects.** Binary 64^3 grids (0.5 m voxels, one class: 15 manmade) voxelised from Open3D
+   meshes by inside/outside tests at voxel centres (``open3d.t.geometry.RaycastingScene``), each
+   with a thin part 2 voxels thick: a torus tyre with a disc, a capsule (cylinder + two spheres)
+   with a fin, a box with a hole through it (box minus cylinder) and a handle. P in {1, 4, 16}
+   (P=1: one primitive per object). Reported: IoU, the thin part's recall (fraction of its
+   voxels predicted occupied) and a thin-part IoU (binary IoU restricted to the thin part and
+   its 1-voxel neighbourhood outside the main body, so fattening counts as false positives).
+4. ``--full``: also the full 200x200x16 grid of the default scene (seed 0) with P in
+   ``--full-p`` (default 400, 1600, 6400), both shapes, each with its loss from step 1.
+
+Every fit runs ``--iters`` iterations at most (patience as in :class:`quadtk.fit.FitConfig`;
+the iterations taken are reported); all other settings are the ``FitConfig`` defaults except
+``scale_max`` for the objects (``--object-scale-max``, 16 m: the objects are up to 28 m long).
+One untimed warm-up fit per shape and loss compiles the kernels first. Times are wall-clock
+seconds of ``fit`` (``FitResult.seconds``) plus process CPU seconds.
+
+The results go between ``<!-- bench_fit:start -->`` and ``<!-- bench_fit:end -->`` in
+``BENCHMARKS.md`` (re-read right before writing; the rest of the file is kept) and the plot to
+``docs/fit_miou_vs_p.png``, unless ``--no-write``. ``--quick`` is a tiny run for the smoke test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import math
+import os
+import platform
+import shlex
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
+os.environ.setdefault("QUADTK_THREADS", "2")
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, os.environ["QUADTK_THREADS"])
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from quadtk.core.classes import CLASS_NAMES, EMPTY  # noqa: E402
+from quadtk.core.grid import GridSpec  # noqa: E402
+from quadtk.data.scenes import default_scene, generate_scene  # noqa: E402
+from quadtk.fit import FitConfig, fit  # noqa: E402
+from quadtk.io.atomic import atomic_path  # noqa: E402
+from quadtk.metrics import OccupancyMetrics, occupancy_metrics  # noqa: E402
+
+MARK_START = "<!-- bench_fit:start -->"
+MARK_END = "<!-- bench_fit:end -->"
+SHAPES = ("superquadric", "gaussian")
+LOSSES = ("fit", "head")
+FULL_GRID = GridSpec.surroundocc()
+OBJECT_CLASS = 15  # manmade
+THIN = 2  # thickness of the objects' thin parts, voxels
+
+
+# ---------------------------------------------------------------------------------------------
+# machine
+# ---------------------------------------------------------------------------------------------
+def _cpu_model() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
+        for line in out.splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _loadavg() -> str:
+    p = Path("/proc/loadavg")
+    return " ".join(p.read_text().split()[:3]) if p.exists() else "?"
+
+
+# ---------------------------------------------------------------------------------------------
+# data
+# ---------------------------------------------------------------------------------------------
+def crop_scene(seed: int, lo: tuple[int, int, int], size: tuple[int, int, int]):
+    """``(labels, grid)`` of a crop of ``generate_scene(seed)`` on the SurroundOcc grid."""
+    labels = generate_scene(seed, FULL_GRID)
+    grid = FULL_GRID.crop(lo, size)
+    sl = tuple(slice(a, a + n) for a, n in zip(lo, size))
+    return np.ascontiguousarray(labels[sl]), grid
+
+
+def _occupancy(mesh, centres: np.ndarray) -> np.ndarray:
+    """Inside/outside of a watertight legacy Open3D mesh at ``centres`` ``(..., 3)`` (bool)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    occ = scene.compute_occupancy(o3d.core.Tensor(centres.astype(np.float32)), nthreads=0, nsamples=3)
+    return occ.numpy().astype(bool)
+
+
+def build_objects(n: int = 64) -> list[dict]:
+    """Binary object grids ``n^3`` voxelised from Open3D meshes (coordinates in voxel units).
+
+    Each mesh is tested on its own (overlapping meshes break the ray-parity test) and the
+    occupancies are combined with boolean operations. Every object has a thin part exactly
+    ``THIN`` voxels thick: its faces lie on voxel boundaries (integers), 0.5 voxel away from
+    the voxel centres that are tested.
+    """
+    import open3d as o3d
+
+    G = o3d.geometry.TriangleMesh
+    s = n / 64.0
+    c = n / 2.0
+    idx = np.arange(n) + 0.5
+    centres = np.stack(np.meshgrid(idx, idx, idx, indexing="ij"), axis=-1)
+
+    def box(lo, hi):
+        lo = np.round(np.asarray(lo, float))
+        hi = np.round(np.asarray(hi, float))
+        m = G.create_box(*(hi - lo))
+        m.translate(lo)
+        return m
+
+    def cylinder(radius, height, centre, axis="z"):
+        m = G.create_cylinder(radius=radius, height=height, resolution=96, split=1)
+        if axis == "x":
+            m.rotate(m.get_rotation_matrix_from_xyz((0.0, math.pi / 2, 0.0)), center=(0, 0, 0))
+        m.translate(centre)
+        return m
+
+    def sphere(radius, centre):
+        m = G.create_sphere(radius=radius, resolution=48)
+        m.translate(centre)
+        return m
+
+    objs = []
+    # 1. wheel: a torus tyre around z with a disc THIN voxels thick filling its hole
+    R, r = 18 * s, 7 * s
+    torus = G.create_torus(torus_radius=R, tube_radius=r, radial_resolution=96, tubular_resolution=48)
+    torus.translate((c, c, c))
+    body = _occupancy(torus, centres)
+    z0 = round(c) - THIN // 2
+    disc = cylinder(R, THIN, (c, c, z0 + THIN / 2))
+    thin = _occupancy(disc, centres) & ~body
+    objs.append({"name": "torus + disc", "body": body, "thin": thin,
+                 "what": f"torus R={R:g}, r={r:g} voxels, disc radius {R:g} in its plane, {THIN} voxels thick"})
+    # 2. capsule along x (cylinder + two spheres) with a fin THIN voxels thick on top
+    rc, half = 8 * s, 16 * s
+    zc = round(0.4 * n)
+    parts = [cylinder(rc, 2 * half, (c, c, zc), axis="x"), sphere(rc, (c - half, c, zc)), sphere(rc, (c + half, c, zc))]
+    body = np.zeros(centres.shape[:3], bool)
+    for m in parts:
+        body |= _occupancy(m, centres)
+    y0 = round(c) - THIN // 2
+    fin = box((c - 10 * s, y0, zc), (c + 10 * s, y0 + THIN, zc + rc + 16 * s))
+    thin = _occupancy(fin, centres) & ~body
+    objs.append({"name": "capsule + fin", "body": body, "thin": thin,
+                 "what": f"cylinder r={rc:g}, length {2 * half:g} + two spheres r={rc:g}; fin {round(20 * s)}x{THIN} voxels"})
+    # 3. box with a hole through it (box minus cylinder) and a U-shaped handle of THIN x THIN bars
+    blo, bhi = np.round(np.array([12, 16, 8]) * s), np.round(np.array([44, 48, 40]) * s)
+    hole_c = ((blo[0] + bhi[0]) / 2, (blo[1] + bhi[1]) / 2, (blo[2] + bhi[2]) / 2)
+    body = _occupancy(box(blo, bhi), centres) & ~_occupancy(
+        cylinder(9 * s, (bhi[2] - blo[2]) + 4, hole_c), centres)
+    x0, x1 = bhi[0], bhi[0] + round(10 * s)
+    za, zb = round(blo[2] + 8 * s), round(bhi[2] - 8 * s)
+    bars = [box((x0 - 1, y0, za), (x1, y0 + THIN, za + THIN)), box((x0 - 1, y0, zb - THIN), (x1, y0 + THIN, zb)),
+            box((x1 - THIN, y0, za), (x1, y0 + THIN, zb))]
+    handle = np.zeros_like(body)
+    for m in bars:
+        handle |= _occupancy(m, centres)
+    thin = handle & ~body
+    objs.append({"name": "box with hole + handle", "body": body, "thin": thin,
+                 "what": f"box {int(bhi[0] - blo[0])}x{int(bhi[1] - blo[1])}x{int(bhi[2] - blo[2])} minus cylinder r={9 * s:g}; "
+                         f"U handle of {THIN}x{THIN} bars"})
+    grid = GridSpec((0.0, 0.0, 0.0), (0.5, 0.5, 0.5), (n, n, n))
+    for o in objs:
+        occ = o["body"] | o["thin"]
+        labels = np.full((n, n, n), EMPTY, np.uint8)
+        labels[occ] = OBJECT_CLASS
+        o.update(labels=labels, grid=grid, occupied=int(occ.sum()), thin_voxels=int(o["thin"].sum()),
+                 thin_thickness=_thickness(o["thin"]))
+        # the thin part and its 1-voxel neighbourhood outside the main body
+        t = torch.from_numpy(o["thin"])[None, None].float()
+        near = torch.nn.functional.max_pool3d(t, 3, stride=1, padding=1)[0, 0].bool().numpy()
+        o["thin_region"] = near & ~o["body"]
+    return objs
+
+
+def _thickness(mask: np.ndarray) -> int:
+    """Smallest extent of ``mask`` along x, y or z counted in one column (max over columns)."""
+    best = None
+    for a in range(3):
+        cnt = int(mask.sum(axis=a).max()) if mask.any() else 0
+        best = cnt if best is None else min(best, cnt)
+    return best or 0
+
+
+# ---------------------------------------------------------------------------------------------
+# fitting
+# ---------------------------------------------------------------------------------------------
+def run_fit(labels, grid, shape: str, loss: str, P: int, iters: int, **extra) -> dict:
+    cfg = FitConfig(primitives=P, shape=shape, iters=iters, loss=loss, **extra)
+    c0 = time.process_time()
+    res = fit(labels, grid, cfg)
+    cpu = time.process_time() - c0
+    return {"shape": shape, "loss": loss, "P": P, "iou": res.metrics.iou, "miou": res.metrics.miou,
+            "seconds": res.seconds, "cpu": cpu, "pairs": res.pairs, "iterations": res.iterations,
+            "stopped": res.stopped, "confusion": res.metrics.confusion.clone(), "prediction": res.prediction}
+
+
+def _strip(r: dict) -> dict:
+    return {k: v for k, v in r.items() if k not in ("confusion", "prediction")}
+
+
+def _mean(rows, key):
+    vals = [r[key] for r in rows if r[key] is not None and not (isinstance(r[key], float) and math.isnan(r[key]))]
+    return statistics.fmean(vals) if vals else float("nan")
+
+
+def summarise(rows: list[dict]) -> dict:
+    """Mean over scenes plus the pooled (confusion-summed, SurroundOcc dataset-style) scores."""
+    pooled = OccupancyMetrics(sum(r["confusion"] for r in rows))
+    return {
+        "n": len(rows),
+        "iou": _mean(rows, "iou"), "miou": _mean(rows, "miou"),
+        "iou_min": min(r["iou"] for r in rows), "iou_max": max(r["iou"] for r in rows),
+        "miou_min": min(r["miou"] for r in rows), "miou_max": max(r["miou"] for r in rows),
+        "pooled_iou": pooled.iou, "pooled_miou": pooled.miou, "per_class": pooled.per_class,
+        "seconds": _mean(rows, "seconds"), "cpu": _mean(rows, "cpu"), "pairs": _mean(rows, "pairs"),
+        "iterations": _mean(rows, "iterations"),
+    }
+
+
+def _log(console, msg: str) -> None:
+    console.print(f"[dim]{time.strftime('%H:%M:%S')} load {_loadavg()}[/dim] {msg}")
+
+
+def bench(args, console) -> dict:
+    seeds = [int(s) for s in str(args.seeds).split(",") if s.strip()]
+    crop_lo, crop_size = tuple(args.crop_lo), tuple(args.crop_size)
+    budgets = [int(p) for p in str(args.p).split(",")]
+    obj_budgets = [int(p) for p in str(args.object_p).split(",")]
+    scenes = {s: crop_scene(s, crop_lo, crop_size) for s in seeds}
+    area = (FULL_GRID.shape[0] * FULL_GRID.shape[1]) / (crop_size[0] * crop_size[1])
+    out = {"seeds": seeds, "crop_lo": crop_lo, "crop_size": crop_size, "budgets": budgets, "area_ratio": area,
+           "iters": args.iters, "loss_p": args.loss_p, "object_p": obj_budgets, "object_size": args.object_size,
+           "object_iters": args.object_iters}
+
+    # warm-up: compile every kernel the fits use (untimed)
+    t = time.perf_counter()
+    lab0, g0 = scenes[seeds[0]]
+    for shape in SHAPES:
+        for loss in LOSSES:
+            run_fit(lab0, g0, shape, loss, 4, 2)
+    out["warmup_s"] = time.perf_counter() - t
+    _log(console, f"warm-up fits {out['warmup_s']:.1f} s")
+
+    # 1. losses at one budget
+    loss_rows = []
+    for shape in SHAPES:
+        for loss in LOSSES:
+            for s in seeds:
+                r = run_fit(*scenes[s], shape, loss, args.loss_p, args.iters)
+                r["seed"] = s
+                loss_rows.append(r)
+                _log(console, f"loss study {shape:12s} {loss:4s} P={args.loss_p} seed {s}: IoU {r['iou']:.3f} "
+                              f"mIoU {r['miou']:.3f} {r['seconds']:.1f} s")
+    loss_table, best_loss = {}, {}
+    for shape in SHAPES:
+        for loss in LOSSES:
+            loss_table[(shape, loss)] = summarise([r for r in loss_rows if r["shape"] == shape and r["loss"] == loss])
+        best_loss[shape] = max(LOSSES, key=lambda l: (round(loss_table[(shape, l)]["miou"], 4),
+                                                       loss_table[(shape, l)]["iou"]))
+    out.update(loss_rows=loss_rows, loss_table=loss_table, best_loss=best_loss)
+
+    # 2. sweep on the crops, each shape with its better loss
+    sweep_rows = []
+    for shape in SHAPES:
+        for P in budgets:
+            for s in seeds:
+                if P == args.loss_p:
+                    r = next(x for x in loss_rows if x["shape"] == shape and x["loss"] == best_loss[shape]
+                             and x["seed"] == s)
+                else:
+                    r = run_fit(*scenes[s], shape, best_loss[shape], P, args.iters)
+                    r["seed"] = s
+                    _log(console, f"sweep {shape:12s} {best_loss[shape]:4s} P={P} seed {s}: IoU {r['iou']:.3f} "
+                                  f"mIoU {r['miou']:.3f} {r['seconds']:.1f} s")
+                sweep_rows.append(r)
+    sweep = {(shape, P): summarise([r for r in sweep_rows if r["shape"] == shape and r["P"] == P])
+             for shape in SHAPES for P in budgets}
+    out.update(sweep_rows=sweep_rows, sweep=sweep)
+
+    # 3. objects
+    t = time.perf_counter()
+    objects = build_objects(args.object_size)
+    out["object_build_s"] = time.perf_counter() - t
+    obj_rows = []
+    for o in objects:
+        for shape in SHAPES:
+            for P in obj_budgets:
+                r = run_fit(o["labels"], o["grid"], shape, best_loss[shape], P, args.object_iters,
+                            scale_max=args.object_scale_max)
+                pred_occ = (r["prediction"] >= 1) & (r["prediction"] <= 16)
+                thin = torch.from_numpy(o["thin"])
+                r["thin_recall"] = float(pred_occ[thin].float().mean())
+                r["thin_iou"] = occupancy_metrics(r["prediction"], torch.from_numpy(o["labels"]),
+                                                  torch.from_numpy(o["thin_region"])).iou
+                r["object"] = o["name"]
+                obj_rows.append(r)
+                _log(console, f"object {o['name']:24s} {shape:12s} P={P}: IoU {r['iou']:.3f} thin recall "
+                              f"{r['thin_recall']:.3f} thin IoU {r['thin_iou']:.3f} {r['seconds']:.1f} s")
+    out.update(objects=[{k: o[k] for k in ("name", "what", "occupied", "thin_voxels", "thin_thickness")}
+                        for o in objects], object_rows=obj_rows)
+
+    # 4. full grid
+    full_rows = []
+    if args.full:
+        labels, grid = default_scene()
+        for P in [int(p) for p in str(args.full_p).split(",")]:
+            for shape in SHAPES:
+                r = run_fit(labels, grid, shape, best_loss[shape], P, args.iters)
+                r["seed"] = 0
+                full_rows.append(r)
+                _log(console, f"full grid {shape:12s} {best_loss[shape]:4s} P={P}: IoU {r['iou']:.3f} "
+                              f"mIoU {r['miou']:.3f} {r['seconds']:.1f} s")
+    out["full_rows"] = full_rows
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# reporting
+# ---------------------------------------------------------------------------------------------
+def _f(x, d=3):
+    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{d}f}"
+
+
+def _pairs(x):
+    return f"{x / 1e6:.2f} M" if x >= 1e5 else f"{x / 1e3:.1f} k"
+
+
+def tables(res: dict) -> dict[str, tuple[list[str], list[list[str]]]]:
+    """Name -> (header, rows) of every table (strings), shared by rich and Markdown."""
+    T = {}
+    area = res["area_ratio"]
+    n = len(res["seeds"])
+    hdr = ["shape", "loss", "P crop", "IoU (mean)", "mIoU (mean)", "IoU pooled", "mIoU pooled", "fit s", "CPU s",
+           "pairs", "iters"]
+    rows = []
+    for (shape, loss), s in res["loss_table"].items():
+        mark = " (used)" if res["best_loss"][shape] == loss else ""
+        rows.append([shape, loss + mark, str(res["loss_p"]), _f(s["iou"]), _f(s["miou"]), _f(s["pooled_iou"]),
+                     _f(s["pooled_miou"]), _f(s["seconds"], 1), _f(s["cpu"], 1), _pairs(s["pairs"]),
+                     _f(s["iterations"], 0)])
+    T["losses"] = (hdr, rows)
+    hdr = ["shape (loss)", "P crop", "≙ P full grid", "IoU mean [min, max]", "mIoU mean [min, max]", "IoU pooled",
+           "mIoU pooled", "fit s", "CPU s", "pairs", "iters"]
+    rows = []
+    for (shape, P), s in res["sweep"].items():
+        rows.append([f"{shape} ({res['best_loss'][shape]})", str(P), f"{P * area:.0f}",
+                     f"{_f(s['iou'])} [{_f(s['iou_min'])}, {_f(s['iou_max'])}]",
+                     f"{_f(s['miou'])} [{_f(s['miou_min'])}, {_f(s['miou_max'])}]",
+                     _f(s["pooled_iou"]), _f(s["pooled_miou"]), _f(s["seconds"], 1), _f(s["cpu"], 1),
+                     _pairs(s["pairs"]), _f(s["iterations"], 0)])
+    T["sweep"] = (hdr, rows)
+    # superquadric minus gaussian, per budget
+    hdr = ["P crop", "ΔIoU mean (SQ − G)", "ΔmIoU mean (SQ − G)", "scenes where SQ mIoU > G", "fit time ratio SQ / G"]
+    rows = []
+    for P in res["budgets"]:
+        a, b = res["sweep"][("superquadric", P)], res["sweep"][("gaussian", P)]
+        sq = {r["seed"]: r for r in res["sweep_rows"] if r["shape"] == "superquadric" and r["P"] == P}
+        ga = {r["seed"]: r for r in res["sweep_rows"] if r["shape"] == "gaussian" and r["P"] == P}
+        wins = sum(sq[s]["miou"] > ga[s]["miou"] for s in sq)
+        rows.append([str(P), f"{a['iou'] - b['iou']:+.3f}", f"{a['miou'] - b['miou']:+.3f}", f"{wins} / {n}",
+                     _f(a["seconds"] / b["seconds"], 2)])
+    T["delta"] = (hdr, rows)
+    # per-class, largest budget, pooled
+    Pm = max(res["budgets"])
+    a, b = res["sweep"][("superquadric", Pm)]["per_class"], res["sweep"][("gaussian", Pm)]["per_class"]
+    hdr = ["class", f"superquadric P={Pm}", f"gaussian P={Pm}"]
+    rows = [[c, _f(a[c]), _f(b[c])] for c in CLASS_NAMES[1:17] if a[c] is not None or b[c] is not None]
+    T["per_class"] = (hdr, rows)
+    hdr = ["object", "occupied voxels", "thin voxels", "shape (loss)", "P", "IoU", "thin recall", "thin IoU",
+           "thin recovered", "fit s", "pairs", "iters"]
+    rows = []
+    objs = {o["name"]: o for o in res["objects"]}
+    for r in res["object_rows"]:
+        o = objs[r["object"]]
+        rows.append([r["object"], str(o["occupied"]), str(o["thin_voxels"]), f"{r['shape']} ({r['loss']})", str(r["P"]),
+                     _f(r["iou"]), _f(r["thin_recall"]), _f(r["thin_iou"]),
+                     "yes" if r["thin_recall"] >= 0.5 and r["thin_iou"] >= 0.5 else "no", _f(r["seconds"], 1),
+                     _pairs(r["pairs"]), str(r["iterations"])])
+    T["objects"] = (hdr, rows)
+    if res["full_rows"]:
+        hdr = ["shape (loss)", "P", "IoU", "mIoU", "fit s", "CPU s", "pairs", "iters"]
+        T["full"] = (hdr, [[f"{r['shape']} ({r['loss']})", str(r["P"]), _f(r["iou"]), _f(r["miou"]),
+                            _f(r["seconds"], 1), _f(r["cpu"], 1), _pairs(r["pairs"]), str(r["iterations"])]
+                           for r in res["full_rows"]])
+    return T
+
+
+def _md(hdr, rows) -> list[str]:
+    return ["| " + " | ".join(hdr) + " |", "|" + "---|" * len(hdr)] + ["| " + " | ".join(r) + " |" for r in rows]
+
+
+def section(res: dict, T: dict, meta: dict) -> str:
+    area = res["area_ratio"]
+    cs, cl = res["crop_size"], res["crop_lo"]
+    L = [MARK_START,
+         f"## Fitting: superquadrics vs Gaussians (`benchmarks/bench_fit.py`, {meta['date']})",
+         "",
+         f"Machine: {meta['cpu']}, {meta['cores']} cores visible, shared with other jobs (load average "
+         f"{meta['load_before']} before, {meta['load_after']} after); threads: {meta['threads']} (Taichi and torch); "
+         f"torch {torch.__version__}, Python {platform.python_version()}. Total run {meta['total_s'] / 60:.1f} min.",
+         "",
+         f"Command: `{meta['command']}`",
+         "",
+         f"Settings: at most {res['iters']} iterations per fit (patience as in `FitConfig`; mean iterations taken in "
+         f"the tables), every other setting the `FitConfig` default. `gaussian` = ε1 = ε2 = 1 fixed. Driving scenes: "
+         f"{cs[0]}x{cs[1]}x{cs[2]} crops `GridSpec.surroundocc().crop({cl}, {cs})` around the ego of "
+         f"`generate_scene(seed)`, seeds {', '.join(map(str, res['seeds']))}. The crop covers 1/{area:.2f} of the "
+         f"200x200 area, so P on the crop has the primitive density of {area:.2f}·P on the full grid (column "
+         f"'≙ P full grid'). 'mean' = mean of the per-scene scores [min, max over scenes]; 'pooled' = confusion "
+         f"matrices summed over the scenes (SurroundOcc dataset-style mIoU over classes 1..16). fit s = wall-clock "
+         f"`FitResult.seconds`, CPU s = process CPU time of the fit (both threads), pairs = primitive-voxel pairs "
+         f"evaluated (inside the support boxes) by the final primitives. Kernels compiled by untimed warm-up fits "
+         f"({res['warmup_s']:.0f} s) first.",
+         "",
+         f"### Loss, at P={res['loss_p']} on the crop (≙ {res['loss_p'] * area:.0f} on the full grid)",
+         ""]
+    L += _md(*T["losses"])
+    L += ["", f"Each shape's sweep uses its better loss (mean mIoU, then IoU): superquadric `{res['best_loss']['superquadric']}`, "
+              f"gaussian `{res['best_loss']['gaussian']}`.", "",
+          "### Primitive budget on the crops", ""]
+    L += _md(*T["sweep"])
+    L += ["", "Superquadric minus Gaussian, per budget:", ""]
+    L += _md(*T["delta"])
+    L += ["", f"Per-class IoU (pooled over the scenes) at P={max(res['budgets'])} on the crop:", ""]
+    L += _md(*T["per_class"])
+    n = res["object_size"]
+    L += ["", f"### Objects ({n}³ binary grids, 0.5 m voxels, class 15 manmade)", "",
+          f"Voxelised from Open3D meshes by inside/outside tests at voxel centres (`RaycastingScene.compute_occupancy`, "
+          f"3 rays, one mesh at a time, combined with voxel booleans). At most {res['object_iters']} iterations, "
+          f"`scale_max` = {meta['object_scale_max']:g} m, each shape with its loss from above. Thin recall = fraction "
+          f"of the thin part's voxels predicted occupied; thin IoU = binary IoU restricted to the thin part and its "
+          f"1-voxel neighbourhood outside the main body (a fattened plate costs false positives there); "
+          f"'recovered' = both ≥ 0.5. Build of the grids {res['object_build_s']:.1f} s.", ""]
+    for o in res["objects"]:
+        L.append(f"- {o['name']}: {o['what']}; {o['occupied']} occupied voxels, thin part {o['thin_voxels']} voxels, "
+                 f"measured thickness {o['thin_thickness']} voxels.")
+    L += [""] + _md(*T["objects"])
+    if "full" in T:
+        L += ["", "### Full grid (200x200x16), default scene (seed 0)", ""] + _md(*T["full"])
+    else:
+        L += ["", "Full grid (`--full`: 200x200x16 default scene, P ∈ {400, 1600, 6400}): not run in this run."]
+    L += ["", "Plot: `docs/fit_miou_vs_p.png` (mean over the scenes, band = min..max; objects' IoU on the right).",
+          "", *meta.get("notes", []), MARK_END]
+    return "\n".join(L).replace("\n\n\n", "\n\n")
+
+
+def write_section(path: Path, text_section: str) -> None:
+    """Replace (or append) the bench_fit section of ``path``, re-reading the file just before."""
+    text = path.read_text() if path.exists() else (
+        "# Benchmarks\n\nMeasured figures of quadtk; each section says its machine, threads and command.\n\n")
+    if MARK_START in text and MARK_END in text:
+        pre, rest = text.split(MARK_START, 1)
+        _, post = rest.split(MARK_END, 1)
+        text = pre + text_section + post
+    else:
+        text = text.rstrip("\n") + "\n\n" + text_section + "\n"
+    with atomic_path(path, overwrite=True) as tmp:
+        tmp.write_text(text)
+
+
+def plot(res: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    area = res["area_ratio"]
+    Ps = res["budgets"]
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
+    colours = {"superquadric": "tab:blue", "gaussian": "tab:orange"}
+    for ax, key, title in ((axes[0], "miou", "mIoU"), (axes[1], "iou", "IoU")):
+        for shape in SHAPES:
+            s = [res["sweep"][(shape, P)] for P in Ps]
+            y = [v[key] for v in s]
+            ax.plot(Ps, y, "o-", color=colours[shape], label=f"{shape} ({res['best_loss'][shape]} loss)")
+            ax.fill_between(Ps, [v[f"{key}_min"] for v in s], [v[f"{key}_max"] for v in s], color=colours[shape],
+                            alpha=0.15)
+            ax.plot(Ps, [v[f"pooled_{key}"] for v in s], "x--", color=colours[shape], alpha=0.6,
+                    label=f"{shape}, pooled")
+        ax.set_xscale("log")
+        ax.set_xticks(Ps)
+        ax.set_xticklabels([f"{P}\n(≙{P * area:.0f})" for P in Ps])
+        ax.set_xlabel(f"P on the {res['crop_size'][0]}x{res['crop_size'][1]}x{res['crop_size'][2]} crop "
+                      f"(≙ P on the full grid)")
+        ax.set_ylabel(title)
+        ax.set_title(f"{title} vs P, {len(res['seeds'])} scenes, ≤ {res['iters']} iters")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+    ax = axes[2]
+    for o in res["objects"]:
+        for shape, ls in (("superquadric", "-"), ("gaussian", "--")):
+            rows = [r for r in res["object_rows"] if r["object"] == o["name"] and r["shape"] == shape]
+            ax.plot([r["P"] for r in rows], [r["iou"] for r in rows], "o" + ls, label=f"{o['name']}, {shape}")
+    ax.set_xscale("log")
+    ax.set_xticks(res["object_p"])
+    ax.set_xticklabels([str(p) for p in res["object_p"]])
+    ax.set_xlabel("P per object")
+    ax.set_ylabel("IoU")
+    ax.set_title(f"objects ({res['object_size']}³), ≤ {res['object_iters']} iters")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    with atomic_path(path, overwrite=True) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="tiny run (one scene, 16x16x16 crop, 16^3 objects, 4 iters)")
+    ap.add_argument("--no-write", action="store_true", help="do not update BENCHMARKS.md or the plot")
+    ap.add_argument("--seeds", default="1,2,3,4,5", help="scene seeds, comma-separated")
+    ap.add_argument("--iters", type=int, default=150, help="iterations per fit (at most)")
+    ap.add_argument("--p", default="16,64,256", help="primitive budgets on the crop")
+    ap.add_argument("--loss-p", type=int, default=64, help="budget of the loss comparison (must be in --p)")
+    ap.add_argument("--crop-lo", type=int, nargs=3, default=(68, 68, 0))
+    ap.add_argument("--crop-size", type=int, nargs=3, default=(64, 64, 16))
+    ap.add_argument("--object-size", type=int, default=64)
+    ap.add_argument("--object-p", default="1,4,16")
+    ap.add_argument("--object-iters", type=int, default=None, help="iterations for the objects (default --iters)")
+    ap.add_argument("--object-scale-max", type=float, default=16.0)
+    ap.add_argument("--full", action="store_true", help="also fit the full 200x200x16 default scene")
+    ap.add_argument("--full-p", default="400,1600,6400")
+    ap.add_argument("--output", type=Path, default=ROOT / "BENCHMARKS.md")
+    ap.add_argument("--plot", type=Path, default=ROOT / "docs" / "fit_miou_vs_p.png")
+    ap.add_argument("--json", type=Path, default=None, help="also write the per-fit results as JSON")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.seeds, args.p, args.loss_p = "1", "4,8", 4
+        args.crop_lo, args.crop_size = (92, 92, 0), (16, 16, 16)
+        args.object_size, args.object_p = 24, "1,2"
+        args.iters = min(args.iters, 4)
+    if args.object_iters is None:
+        args.object_iters = args.iters
+    if args.loss_p not in [int(p) for p in str(args.p).split(",")]:
+        ap.error("--loss-p must be one of --p")
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from quadtk.fit.run import set_threads
+
+    console = Console(width=200)
+    threads = set_threads(int(os.environ["QUADTK_THREADS"]))
+    meta = {"cpu": _cpu_model(), "cores": os.cpu_count(), "threads": threads,
+            "date": _dt.datetime.now().strftime("%Y-%m-%d %H:%M"), "load_before": _loadavg(),
+            "command": "TI_SKIP_VERSION_CHECK=ON QUADTK_THREADS=%d .venv/bin/python -m benchmarks.bench_fit%s" % (
+                threads, "".join(" " + shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv))),
+            "object_scale_max": args.object_scale_max}
+    console.print(f"[bold]bench_fit[/bold] on {meta['cpu']} ({meta['cores']} cores, shared), {threads} threads, "
+                  f"load {meta['load_before']}, {meta['date']}")
+    t0 = time.perf_counter()
+    res = bench(args, console)
+    meta["total_s"] = time.perf_counter() - t0
+    meta["load_after"] = _loadavg()
+    T = tables(res)
+    for name, (hdr, rows) in T.items():
+        tab = Table(title=name)
+        for h in hdr:
+            tab.add_column(h)
+        for r in rows:
+            tab.add_row(*r)
+        console.print(tab)
+    text = section(res, T, meta)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"meta": meta, "loss_rows": [_strip(r) for r in res["loss_rows"]],
+                                         "sweep_rows": [_strip(r) for r in res["sweep_rows"]],
+                                         "object_rows": [_strip(r) for r in res["object_rows"]],
+                                         "full_rows": [_strip(r) for r in res["full_rows"]]}, indent=1))
+    if not args.no_write:
+        plot(res, args.plot)
+        write_section(args.output, text)
+        console.print(f"wrote the bench_fit section of {args.output} and {args.plot}")
+    console.print(f"total {meta['total_s'] / 60:.1f} min; load average after {meta['load_after']}")
+    return {"results": res, "tables": T, "markdown": text, "meta": meta}
+
+
+if __name__ == "__main__":
+    main()
