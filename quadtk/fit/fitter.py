@@ -35,6 +35,7 @@ from .config import FitConfig
 from .init import initialize
 
 PRUNE_RATIO = 0.5  # prune below this fraction of the class's median mass
+PRUNE_OPACITY = 0.1  # ... or below this opacity
 
 
 @dataclass
@@ -188,6 +189,9 @@ def densify(model: _Model, pred: torch.Tensor, target: torch.Tensor, valid: torc
         ratio[sel] = mass[sel] / mass[sel].median().clamp_min(1e-6)
     # as many splits as there are primitives with real error mass (> 2 voxels), at most k
     k = min(k, int((err_mass > 2.0).sum()))
+    # faded primitives (opacity < PRUNE_OPACITY: their class vote no longer matters, and their
+    # geometry has usually collapsed into a sliver between voxel centres) go first
+    ratio = torch.where(sq.opacity[0] < PRUNE_OPACITY, torch.full_like(ratio, -1.0), ratio)
     order = torch.argsort(ratio)
     pruned = order[:k][ratio[order[:k]] < PRUNE_RATIO]
     n = pruned.numel()

@@ -2,7 +2,7 @@
 
 Primitives are shared out among the classes present in proportion to ``count^0.75`` (small
 classes get relatively more, every present class at least one), then each class's occupied
-voxels are split into that many clusters by k-means. A cluster becomes a primitive of its
+voxels are split into that many clusters by k-means (k-means++ seeding). A cluster becomes a primitive of its
 class with the cluster's mean, the principal axes of its covariance as rotation, and
 semi-axes from the spread along them (a uniform box of half-width ``a`` has variance
 ``a^2 / 3``), scaled so that the primitive's own q = 0.5 level meets the cluster's extent.
@@ -53,11 +53,23 @@ def allocate(counts: torch.Tensor, total: int) -> torch.Tensor:
 
 
 def kmeans(points: torch.Tensor, k: int, gen: torch.Generator, iters: int = 10) -> torch.Tensor:
-    """Cluster labels ``(M,)`` of ``(M, 3)`` points into ``k`` clusters (k-means++ seeding light)."""
+    """Cluster labels ``(M,)`` of ``(M, 3)`` points into ``k`` clusters (k-means++ seeding)."""
     M = points.shape[0]
     if k >= M:
         return torch.arange(M)
-    centres = points[torch.randperm(M, generator=gen)[:k]].clone()
+    # k-means++ seeding: each new centre drawn with probability ∝ squared distance to the
+    # nearest chosen one, so separate objects of a class each get a centre
+    centres = torch.empty(k, 3, dtype=points.dtype)
+    centres[0] = points[torch.randint(M, (1,), generator=gen)]
+    d2 = ((points - centres[0]) ** 2).sum(-1)
+    for j in range(1, k):
+        total = d2.sum()
+        if total <= 0:
+            centres[j:] = points[torch.randint(M, (k - j,), generator=gen)]
+            break
+        i = torch.multinomial(d2 / total, 1, generator=gen)
+        centres[j] = points[i[0]]
+        d2 = torch.minimum(d2, ((points - centres[j]) ** 2).sum(-1))
     assign = torch.zeros(M, dtype=torch.long)
     chunk = max(1, (1 << 24) // max(k, 1))
     for _ in range(iters):
