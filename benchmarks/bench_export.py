@@ -49,8 +49,9 @@ from quadtk.export import writers as W  # noqa: E402
 from quadtk.io import OccupancyGrid, save_grid, save_primitives  # noqa: E402
 from quadtk.io.atomic import atomic_path  # noqa: E402
 
-MARK_START = "<!-- bench_export:start -->"
-MARK_END = "<!-- bench_export:end -->"
+from benchmarks._report import markers, write_section  # noqa: E402
+
+MARK_START, MARK_END = markers("bench_export")
 TARGET_S = 5.0
 
 
@@ -146,20 +147,6 @@ def section(rows: list[tuple], threads: int, repeats: int, load_before: str, loa
     return "\n".join(lines)
 
 
-def write_section(path: Path, text_section: str) -> None:
-    """Replace (or append) the bench_export section of ``path``, re-reading the file just before."""
-    text = path.read_text() if path.exists() else (
-        "# Benchmarks\n\nMeasured figures of quadtk; each section says its machine, threads and command.\n\n")
-    if MARK_START in text and MARK_END in text:
-        pre, rest = text.split(MARK_START, 1)
-        _, post = rest.split(MARK_END, 1)
-        text = pre + text_section + post
-    else:
-        text = text.rstrip("\n") + "\n\n" + text_section + "\n"
-    with atomic_path(path, overwrite=True) as tmp:
-        tmp.write_text(text)
-
-
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--primitives", type=int, default=6400, help="superquadrics in the exported scene")
@@ -177,7 +164,7 @@ def main(argv=None) -> dict:
     text = section(rows, threads, args.repeats, load_before, load_after)
     print(text)
     if not args.no_write:
-        write_section(args.output, text)
+        write_section(args.output, "bench_export", text)
         print(f"wrote the bench_export section of {args.output}")
     return {"rows": rows, "markdown": text}
 

@@ -38,8 +38,11 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-MARK_START = "<!-- bench_mixture:start -->"
-MARK_END = "<!-- bench_mixture:end -->"
+if str(ROOT) not in sys.path:  # run as a script: make the project importable
+    sys.path.insert(0, str(ROOT))
+from benchmarks._report import markers, write_section  # noqa: E402
+
+MARK_START, MARK_END = markers("bench_mixture")
 DEFAULT_SIZES = (1600, 6400, 12800)
 QUICK_SIZES = (40, 120)
 QUICK_GRID = ((-8.0, -8.0, -2.0), 0.5, (32, 32, 8))
@@ -347,20 +350,6 @@ def render_markdown(rows, first, info, args_line, grid_desc, repeats):
     return "\n".join(text)
 
 
-def write_section(path: Path, section: str) -> None:
-    if path.exists():
-        text = path.read_text()
-    else:
-        text = "# Benchmarks\n\nMeasured figures of quadtk; each section says its machine, threads and command.\n\n"
-    if MARK_START in text and MARK_END in text:
-        pre, rest = text.split(MARK_START, 1)
-        _, post = rest.split(MARK_END, 1)
-        text = pre + section + post
-    else:
-        text = text.rstrip("\n") + "\n\n" + section + "\n"
-    path.write_text(text)
-
-
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sizes", type=lambda s: tuple(int(v) for v in s.split(",")), default=None,
@@ -405,7 +394,7 @@ def main(argv=None) -> dict:
         info["threads"], "" if argv is None and len(sys.argv) < 2 else " " + " ".join(argv if argv is not None else sys.argv[1:]))
     section = render_markdown(rows, first, info, args_line, grid_desc, repeats)
     if not args.no_write:
-        write_section(args.output, section)
+        write_section(args.output, "bench_mixture", section)
         console.print(f"wrote {args.output}")
     return {"rows": rows, "first": first, "table": table_rows(rows), "markdown": section}
 

@@ -47,8 +47,9 @@ from quadtk.data.synth import SynthConfig, encode_image, generate_dataset, scene
 from quadtk.io.atomic import atomic_path  # noqa: E402
 from quadtk.io.grids import OccupancyGrid, save_grid  # noqa: E402
 
-MARK_START = "<!-- bench_synth:start -->"
-MARK_END = "<!-- bench_synth:end -->"
+from benchmarks._report import markers, write_section  # noqa: E402
+
+MARK_START, MARK_END = markers("bench_synth")
 #: Display order of the mosaic (nuScenes viewer layout): front row, then back row.
 MOSAIC_ORDER = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"), ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"))
 
@@ -160,20 +161,6 @@ def section(render: dict, pieces: dict, e2e: dict, threads: int, load_before: st
     return "\n".join(lines)
 
 
-def write_section(path: Path, text_section: str) -> None:
-    """Replace (or append) the bench_synth section of ``path``, re-reading the file just before."""
-    text = path.read_text() if path.exists() else (
-        "# Benchmarks\n\nMeasured figures of quadtk; each section says its machine, threads and command.\n\n")
-    if MARK_START in text and MARK_END in text:
-        pre, rest = text.split(MARK_START, 1)
-        _, post = rest.split(MARK_END, 1)
-        text = pre + text_section + post
-    else:
-        text = text.rstrip("\n") + "\n\n" + text_section + "\n"
-    with atomic_path(path, overwrite=True) as tmp:
-        tmp.write_text(text)
-
-
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames", type=int, default=20, help="frames of the end-to-end run")
@@ -200,7 +187,7 @@ def main(argv=None) -> dict:
         with atomic_path(docs / "synth_views.png", overwrite=True) as tmp:
             mosaic(views).save(tmp, format="PNG")
         print(f"docs/synth_views.png: frame {index} of seed 0")
-        write_section(args.output, text)
+        write_section(args.output, "bench_synth", text)
         print(f"wrote {args.output} and {docs / 'synth_views.png'}")
     return {"render": render, "pieces": pieces, "e2e": e2e}
 

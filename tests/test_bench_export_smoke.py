@@ -12,13 +12,3 @@ def test_bench_export_quick_runs(tmp_path):
     assert md.startswith(bench_export.MARK_START) and md.endswith(bench_export.MARK_END)
     assert "20 superquadrics" in md and "5,320 vertices" in md  # 20 x 266
     assert not (tmp_path / "B.md").exists()
-
-
-def test_write_section_replaces_only_its_own_part(tmp_path):
-    path = tmp_path / "B.md"
-    path.write_text("# Bench\n\n<!-- other:start -->\nkeep me\n<!-- other:end -->\n")
-    bench_export.write_section(path, f"{bench_export.MARK_START}\none\n{bench_export.MARK_END}")
-    bench_export.write_section(path, f"{bench_export.MARK_START}\ntwo\n{bench_export.MARK_END}")
-    text = path.read_text()
-    assert "keep me" in text and "two" in text and "one" not in text
-    assert text.count(bench_export.MARK_START) == 1

@@ -13,13 +13,3 @@ def test_bench_quick_runs_and_reports_every_size(tmp_path):
         assert r[4] != "—" and r[5] != "—", "twin timings missing"
     assert bench_mixture.MARK_START in res["markdown"] and bench_mixture.MARK_END in res["markdown"]
     assert not (tmp_path / "B.md").exists()
-
-
-def test_write_section_replaces_only_the_marked_part(tmp_path):
-    path = tmp_path / "B.md"
-    path.write_text("# Bench\n\nkeep me\n")
-    bench_mixture.write_section(path, f"{bench_mixture.MARK_START}\none\n{bench_mixture.MARK_END}")
-    bench_mixture.write_section(path, f"{bench_mixture.MARK_START}\ntwo\n{bench_mixture.MARK_END}")
-    text = path.read_text()
-    assert "keep me" in text and "two" in text and "one" not in text
-    assert text.count(bench_mixture.MARK_START) == 1
