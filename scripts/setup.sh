@@ -33,6 +33,11 @@ fi
 [ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"
 echo "setup: installing quadtk and its dependencies into $VENV (first run takes a few minutes)"
 "$VENV/bin/python" -m pip install -q --upgrade pip >/dev/null 2>&1 || true
-"$VENV/bin/python" -m pip install -q -c constraints.txt -e ".[dev]"
+log="$VENV/setup.log"
+if ! "$VENV/bin/python" -m pip install -q -c constraints.txt -e ".[dev]" >"$log" 2>&1; then
+  tail -n 30 "$log" >&2
+  echo "setup: pip install failed (full log: $log)" >&2
+  exit 1
+fi
 echo "$want" > "$stamp"
 echo "setup: done"
