@@ -97,18 +97,17 @@ def _weights(weights, like):
     return weights
 
 
-def _nll(pa, t, log_free, valid, idx, w):
+def _nll(pa, t, rest_nll, valid, idx, w):
     """Weighted NLL over every valid voxel. ``pa`` ``(C, M)`` are the probabilities of the active
-    voxels ``idx``; the other valid voxels are empty with (almost) no occupancy and use
-    ``-log(1 - p_occ) = -log_free`` directly."""
+    voxels ``idx`` (a subset of ``valid``); the other valid voxels are empty with (almost) no
+    occupancy, and ``rest_nll`` is the sum of their ``-log P_empty`` (a tensor or 0)."""
     ta = t[idx]
     pick = pa.gather(0, ta[None])[0]
     num = (w[ta] * -torch.log(pick.clamp(PROB_EPS, 1 - PROB_EPS))).sum()
-    rest = valid.clone()
-    rest[idx] = False
-    num = num + w[EMPTY] * (-log_free[rest]).sum()
-    den = w[ta].sum() + w[EMPTY] * rest.sum()
-    return num / den.clamp_min(1e-12), int(rest.sum())
+    n_rest = int(valid.sum()) - idx.numel()
+    num = num + w[EMPTY] * rest_nll
+    den = w[ta].sum() + w[EMPTY] * n_rest
+    return num / den.clamp_min(1e-12), n_rest
 
 
 def lovasz_softmax_batched(probs: torch.Tensor, target: torch.Tensor, classes: list[int],
@@ -196,12 +195,19 @@ def fit_loss(out, target, mask=None, weights=None, active_above: float = 1e-3, s
     """
     p, t, log_free, occ, valid = _per_voxel(out, target, mask)
     w = torch.ones(p.shape[0], dtype=p.dtype, device=p.device) if weights is None else weights
-    idx = torch.nonzero(valid & ((t != EMPTY) | (occ >= active_above))).reshape(-1)
-    if sharpness != 1.0:
-        # inactive empty voxels: -log(1 - p') = softplus(k * logit(p_occ))
-        log_free = -torch.nn.functional.softplus(sharpness * (torch.log(occ.clamp_min(1e-12)) - log_free))
-    pa = sharpen(p.index_select(1, idx), occ[idx], out.log_free.reshape(-1)[idx], sharpness)
-    nll, n_rest = _nll(pa, t, log_free, valid, idx, w)
+    active = valid & ((t != EMPTY) | (occ >= active_above))
+    idx = torch.nonzero(active).reshape(-1)
+    # inactive (empty, p_occ < active_above) voxels: -log(1 - p') with p' = sigmoid(k logit p).
+    # Unsharpened that is -log_free; from k >= 2 on it is below (active_above / (1 -
+    # active_above))^k ~ 1e-6 per voxel, and left out.
+    if sharpness < 2.0:
+        z = torch.log(occ.clamp_min(1e-12)) - log_free
+        rest = torch.nn.functional.softplus(sharpness * z) if sharpness != 1.0 else -log_free
+        rest_nll = rest[valid & ~active].sum()
+    else:
+        rest_nll = 0.0
+    pa = sharpen(p.index_select(1, idx), occ[idx], log_free[idx], sharpness)
+    nll, n_rest = _nll(pa, t, rest_nll, valid, idx, w)
     if idx.numel() == 0:
         return nll
     ta = t[idx]
