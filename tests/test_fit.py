@@ -206,3 +206,42 @@ def test_cli_dataset_mode_resumes_shards_and_reports_failures(tmp_path):
     assert "already done" in res.output and "0 fitted" in res.output
     res = runner.invoke(_app(), base + ["--shard", "3/2"])
     assert res.exit_code == 2 and "shard" in res.output
+
+
+def test_cli_fits_surroundocc_and_occ3d_files(tmp_path):
+    """The real formats end to end: SurroundOcc rows and Occ3D labels.npz with its camera mask."""
+    from quadtk.data import dense_to_sparse
+
+    _, labels = known_scene()
+    runner = CliRunner()
+    # SurroundOcc: (M, 4) rows on the SurroundOcc grid; put the known scene near the ego
+    full = np.full((200, 200, 16), 17, np.uint8)
+    full[84:116, 84:116, 2:14] = labels.numpy()
+    np.save(tmp_path / "frame.npy", dense_to_sparse(full))
+    out = tmp_path / "so"
+    res = runner.invoke(_app(), ["fit", str(tmp_path / "frame.npy"), "--out", str(out), "-p", "8", "--iters", "3",
+                                 "--quiet", "--save-prediction"])
+    assert res.exit_code == 0, res.output
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["format"] == "surroundocc" and m["grid"]["shape"] == [200, 200, 16]
+    assert (out / "prediction.npy").exists()
+    # Occ3D: semantics + masks; voxels outside the camera mask do not count
+    sem = np.full((200, 200, 16), 17, np.uint8)
+    sem[84:116, 84:116, 2:14] = labels.numpy()
+    cam = np.ones_like(sem)
+    cam[:, :100] = 0
+    occ3d = tmp_path / "gts" / "scene-0001" / "tok" / "labels.npz"
+    occ3d.parent.mkdir(parents=True)
+    np.savez_compressed(occ3d, semantics=sem, mask_lidar=np.ones_like(sem), mask_camera=cam)
+    out = tmp_path / "o3"
+    res = runner.invoke(_app(), ["fit", str(occ3d), "--out", str(out), "-p", "8", "--iters", "3", "--quiet"])
+    assert res.exit_code == 0, res.output
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["format"] == "occ3d" and m["grid"]["voxel_size"] == [0.4, 0.4, 0.4]
+    # the camera mask is honoured by the metric: only voxels inside it are counted
+    from quadtk.io import load_grid
+
+    g = load_grid(occ3d)
+    assert g.mask is not None and g.mask.mean() == 0.5
+    res = fit(g.labels, g.grid, FitConfig(primitives=8, iters=2, eval_every=1), valid=g.mask)
+    assert int(res.metrics.confusion.sum()) == int((g.mask & (g.labels != 0)).sum())
