@@ -95,7 +95,9 @@ def test_initialisation_covers_every_class():
 
 def test_recovers_a_scene_of_known_superquadrics():
     _, labels = known_scene()
-    cfg = FitConfig(primitives=8, iters=150, eval_every=50, scale_max=4.0, patience=0, seed=1)
+    # sharper than the default (4, best on driving scenes with small objects): these clean
+    # box-like shapes on a fine grid profit from a loss closer to the argmax
+    cfg = FitConfig(primitives=8, iters=150, eval_every=50, scale_max=4.0, patience=0, seed=1, sharpness=16.0)
     res = fit(labels, GRID, cfg)
     assert res.metrics.iou >= 0.98, res.metrics.to_dict()
     assert res.metrics.miou >= 0.97, res.metrics.to_dict()

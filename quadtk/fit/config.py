@@ -69,7 +69,7 @@ class FitConfig:
     seed: int = 0
     device: str = "cpu"
     init_eps: float = 0.5
-    sharpness: float = 16.0
+    sharpness: float = 4.0
     sharpen_until: float = 0.3
     lr: LearningRates = field(default_factory=LearningRates)
 
