@@ -26,3 +26,24 @@ def write_section(path: Path, name: str, section: str) -> None:
         text = text.rstrip("\n") + "\n\n" + section + "\n"
     with atomic_path(path, overwrite=True) as tmp:
         tmp.write_text(text)
+
+
+def cpu_model() -> str:
+    """The CPU's model name from ``lscpu`` (or what platform knows)."""
+    import platform
+    import subprocess
+
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
+        for line in out.splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return platform.processor() or platform.machine()
+
+
+def loadavg() -> str:
+    """The 1, 5 and 15 minute load averages, as text."""
+    p = Path("/proc/loadavg")
+    return " ".join(p.read_text().split()[:3]) if p.exists() else "?"

@@ -25,7 +25,6 @@ import argparse
 import os
 import platform
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -49,7 +48,7 @@ from quadtk.export import writers as W  # noqa: E402
 from quadtk.io import OccupancyGrid, save_grid, save_primitives  # noqa: E402
 from quadtk.io.atomic import atomic_path  # noqa: E402
 
-from benchmarks._report import markers, write_section  # noqa: E402
+from benchmarks._report import cpu_model, loadavg, markers, write_section  # noqa: E402
 
 MARK_START, MARK_END = markers("bench_export")
 TARGET_S = 5.0
@@ -63,22 +62,6 @@ def _median_time(fn, repeats: int) -> tuple[float, float, object]:
         out = fn()
         times.append(time.perf_counter() - t)
     return statistics.median(times), min(times), out
-
-
-def _cpu_model() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
-        for line in out.splitlines():
-            if line.lower().startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except (OSError, subprocess.SubprocessError):
-        pass
-    return platform.processor() or platform.machine()
-
-
-def _loadavg() -> str:
-    p = Path("/proc/loadavg")
-    return " ".join(p.read_text().split()[:3]) if p.exists() else "?"
 
 
 def bench_superquadrics(tmp: Path, primitives: int, repeats: int, resolution: int = M.DEFAULT_RESOLUTION) -> list[tuple]:
@@ -131,7 +114,7 @@ def section(rows: list[tuple], threads: int, repeats: int, load_before: str, loa
         MARK_START,
         "## Mesh export (`quadtk export`, `benchmarks/bench_export.py`)",
         "",
-        f"Machine: {_cpu_model()} ({platform.machine()}), {os.cpu_count()} cores visible, shared with other "
+        f"Machine: {cpu_model()} ({platform.machine()}), {os.cpu_count()} cores visible, shared with other "
         f"jobs (load average {load_before} before, {load_after} after); {threads} threads (torch, BLAS); "
         f"Python {platform.python_version()}, numpy meshing, writers of `quadtk.export.writers`. "
         f"Median and min of {repeats} run(s) after a warm-up; file sizes as written.",
@@ -156,11 +139,11 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
     threads = int(os.environ["QUADTK_THREADS"])
     torch.set_num_threads(threads)
-    load_before = _loadavg()
+    load_before = loadavg()
     with tempfile.TemporaryDirectory(prefix="quadtk-bench-export-") as tmp:
         rows = bench_superquadrics(Path(tmp), args.primitives, args.repeats)
         rows += bench_voxels(Path(tmp), args.repeats)
-    load_after = _loadavg()
+    load_after = loadavg()
     text = section(rows, threads, args.repeats, load_before, load_after)
     print(text)
     if not args.no_write:
