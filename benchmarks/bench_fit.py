@@ -555,6 +555,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--full-p", default="400,1600,6400")
     ap.add_argument("--output", type=Path, default=ROOT / "BENCHMARKS.md")
     ap.add_argument("--plot", type=Path, default=ROOT / "docs" / "fit_miou_vs_p.png")
+    ap.add_argument("--note", action="append", default=[], help="a line added to the section (e.g. why settings were cut)")
     ap.add_argument("--json", type=Path, default=None, help="also write the per-fit results as JSON")
     args = ap.parse_args(argv)
     if args.quick:
@@ -578,7 +579,7 @@ def main(argv=None) -> dict:
             "date": _dt.datetime.now().strftime("%Y-%m-%d %H:%M"), "load_before": _loadavg(),
             "command": "TI_SKIP_VERSION_CHECK=ON QUADTK_THREADS=%d .venv/bin/python -m benchmarks.bench_fit%s" % (
                 threads, "".join(" " + shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv))),
-            "object_scale_max": args.object_scale_max}
+            "object_scale_max": args.object_scale_max, "notes": list(args.note)}
     console.print(f"[bold]bench_fit[/bold] on {meta['cpu']} ({meta['cores']} cores, shared), {threads} threads, "
                   f"load {meta['load_before']}, {meta['date']}")
     t0 = time.perf_counter()
