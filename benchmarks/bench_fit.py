@@ -43,7 +43,6 @@ import os
 import platform
 import shlex
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -67,8 +66,9 @@ from quadtk.fit import FitConfig, fit  # noqa: E402
 from quadtk.io.atomic import atomic_path  # noqa: E402
 from quadtk.metrics import OccupancyMetrics, occupancy_metrics  # noqa: E402
 
-MARK_START = "<!-- bench_fit:start -->"
-MARK_END = "<!-- bench_fit:end -->"
+from benchmarks._report import cpu_model, loadavg, markers, write_section  # noqa: E402
+
+MARK_START, MARK_END = markers("bench_fit")
 SHAPES = ("superquadric", "gaussian")
 LOSSES = ("fit", "head")
 FULL_GRID = GridSpec.surroundocc()
@@ -78,25 +78,6 @@ THIN = 2  # thickness of the objects' thin parts, voxels
 
 # ---------------------------------------------------------------------------------------------
 # machine
-# ---------------------------------------------------------------------------------------------
-def _cpu_model() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
-        for line in out.splitlines():
-            if line.lower().startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except (OSError, subprocess.SubprocessError):
-        pass
-    return platform.processor() or platform.machine()
-
-
-def _loadavg() -> str:
-    p = Path("/proc/loadavg")
-    return " ".join(p.read_text().split()[:3]) if p.exists() else "?"
-
-
-# ---------------------------------------------------------------------------------------------
-# data
 # ---------------------------------------------------------------------------------------------
 def crop_scene(seed: int, lo: tuple[int, int, int], size: tuple[int, int, int]):
     """``(labels, grid)`` of a crop of ``generate_scene(seed)`` on the SurroundOcc grid."""
@@ -250,7 +231,7 @@ def summarise(rows: list[dict]) -> dict:
 
 
 def _log(console, msg: str) -> None:
-    console.print(f"[dim]{time.strftime('%H:%M:%S')} load {_loadavg()}[/dim] {msg}")
+    console.print(f"[dim]{time.strftime('%H:%M:%S')} load {loadavg()}[/dim] {msg}")
 
 
 def bench(args, console) -> dict:
@@ -476,20 +457,6 @@ def section(res: dict, T: dict, meta: dict) -> str:
     return "\n".join(L).replace("\n\n\n", "\n\n")
 
 
-def write_section(path: Path, text_section: str) -> None:
-    """Replace (or append) the bench_fit section of ``path``, re-reading the file just before."""
-    text = path.read_text() if path.exists() else (
-        "# Benchmarks\n\nMeasured figures of quadtk; each section says its machine, threads and command.\n\n")
-    if MARK_START in text and MARK_END in text:
-        pre, rest = text.split(MARK_START, 1)
-        _, post = rest.split(MARK_END, 1)
-        text = pre + text_section + post
-    else:
-        text = text.rstrip("\n") + "\n\n" + text_section + "\n"
-    with atomic_path(path, overwrite=True) as tmp:
-        tmp.write_text(text)
-
-
 def plot(res: dict, path: Path) -> None:
     import matplotlib
 
@@ -575,8 +542,8 @@ def main(argv=None) -> dict:
 
     console = Console(width=200)
     threads = set_threads(int(os.environ["QUADTK_THREADS"]))
-    meta = {"cpu": _cpu_model(), "cores": os.cpu_count(), "threads": threads,
-            "date": _dt.datetime.now().strftime("%Y-%m-%d %H:%M"), "load_before": _loadavg(),
+    meta = {"cpu": cpu_model(), "cores": os.cpu_count(), "threads": threads,
+            "date": _dt.datetime.now().strftime("%Y-%m-%d %H:%M"), "load_before": loadavg(),
             "command": "TI_SKIP_VERSION_CHECK=ON QUADTK_THREADS=%d .venv/bin/python -m benchmarks.bench_fit%s" % (
                 threads, "".join(" " + shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv))),
             "object_scale_max": args.object_scale_max, "notes": list(args.note)}
@@ -585,7 +552,7 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     res = bench(args, console)
     meta["total_s"] = time.perf_counter() - t0
-    meta["load_after"] = _loadavg()
+    meta["load_after"] = loadavg()
     T = tables(res)
     for name, (hdr, rows) in T.items():
         tab = Table(title=name)
@@ -603,7 +570,7 @@ def main(argv=None) -> dict:
                                          "full_rows": [_strip(r) for r in res["full_rows"]]}, indent=1))
     if not args.no_write:
         plot(res, args.plot)
-        write_section(args.output, text)
+        write_section(args.output, "bench_fit", text)
         console.print(f"wrote the bench_fit section of {args.output} and {args.plot}")
     console.print(f"total {meta['total_s'] / 60:.1f} min; load average after {meta['load_after']}")
     return {"results": res, "tables": T, "markdown": text, "meta": meta}

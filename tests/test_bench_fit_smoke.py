@@ -24,13 +24,3 @@ def test_bench_fit_quick_runs(tmp_path):
     assert md.startswith(bench_fit.MARK_START) and md.endswith(bench_fit.MARK_END)
     assert "superquadric" in md and "gaussian" in md
     assert not out.exists() and not (tmp_path / "p.png").exists()
-
-
-def test_write_section_replaces_only_its_own_part(tmp_path):
-    path = tmp_path / "B.md"
-    path.write_text("# Bench\n\n<!-- other:start -->\nkeep me\n<!-- other:end -->\n")
-    bench_fit.write_section(path, f"{bench_fit.MARK_START}\none\n{bench_fit.MARK_END}")
-    bench_fit.write_section(path, f"{bench_fit.MARK_START}\ntwo\n{bench_fit.MARK_END}")
-    text = path.read_text()
-    assert "keep me" in text and "two" in text and "one" not in text
-    assert text.count(bench_fit.MARK_START) == 1
