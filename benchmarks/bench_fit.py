@@ -462,6 +462,7 @@ def plot(res: dict, path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter
 
     area = res["area_ratio"]
     Ps = res["budgets"]
@@ -479,6 +480,7 @@ def plot(res: dict, path: Path) -> None:
         ax.set_xscale("log")
         ax.set_xticks(Ps)
         ax.set_xticklabels([f"{P}\n(≙{P * area:.0f})" for P in Ps])
+        ax.xaxis.set_minor_formatter(NullFormatter())  # only the budgets are labelled
         ax.set_xlabel(f"P on the {res['crop_size'][0]}x{res['crop_size'][1]}x{res['crop_size'][2]} crop "
                       f"(≙ P on the full grid)")
         ax.set_ylabel(title)
@@ -493,6 +495,7 @@ def plot(res: dict, path: Path) -> None:
     ax.set_xscale("log")
     ax.set_xticks(res["object_p"])
     ax.set_xticklabels([str(p) for p in res["object_p"]])
+    ax.xaxis.set_minor_formatter(NullFormatter())
     ax.set_xlabel("P per object")
     ax.set_ylabel("IoU")
     ax.set_title(f"objects ({res['object_size']}³), ≤ {res['object_iters']} iters")
