@@ -247,3 +247,15 @@ def test_cli_fits_surroundocc_and_occ3d_files(tmp_path):
     assert g.mask is not None and g.mask.mean() == 0.5
     res = fit(g.labels, g.grid, FitConfig(primitives=8, iters=2, eval_every=1), valid=g.mask)
     assert int(res.metrics.confusion.sum()) == int((g.mask & (g.labels != 0)).sum())
+
+
+def test_balanced_class_weights():
+    from quadtk.fit.fitter import nll_weights
+
+    t = torch.tensor([4] * 1000 + [8] * 10 + [11] * 4000 + [17] * 50 + [0] * 5)
+    w = nll_weights("balanced", t, None)
+    assert w[8] > w[4] >= 1.0 and w[11] == 1.0 and w[17] == 1.0 and w[8] <= 8.0
+    assert nll_weights("uniform", t, None) is None
+    assert nll_weights("reference", t, None)[17] == 0.5
+    with pytest.raises(ValueError, match="class_weights"):
+        FitConfig(class_weights="heavy")

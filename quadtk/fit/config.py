@@ -9,6 +9,7 @@ from pathlib import Path
 
 SHAPES = ("superquadric", "gaussian")
 LOSS_KINDS = ("fit", "head")
+CLASS_WEIGHTS = ("uniform", "reference", "balanced")
 
 
 @dataclass
@@ -46,6 +47,9 @@ class FitConfig:
         seed: seeds the initialisation and every random choice.
         device: ``cpu`` or ``cuda``.
         init_eps: initial exponents of superquadrics (boxy shapes fit voxels better).
+        class_weights: NLL weights of the ``fit`` loss: ``uniform``, ``reference`` (the head
+            loss's table, empty 0.5) or ``balanced`` (``sqrt(median count / count)`` per
+            class present, clipped to [1, 8]: rare, small classes weigh more).
         sharpness: final occupancy sharpening of the ``fit`` loss (:func:`quadtk.losses.sharpen`),
             ramped up linearly from 1 over the first ``sharpen_until`` of the run; it moves the
             loss's optimum towards the argmax (IoU) optimum without changing the primitives.
@@ -71,6 +75,7 @@ class FitConfig:
     init_eps: float = 0.5
     sharpness: float = 4.0
     sharpen_until: float = 0.3
+    class_weights: str = "uniform"
     lr: LearningRates = field(default_factory=LearningRates)
 
     def __post_init__(self) -> None:
@@ -90,6 +95,8 @@ class FitConfig:
             raise ValueError(f"need 0 < eps_min < eps_max <= 4, got {self.eps_min}, {self.eps_max}")
         if not 0 <= self.densify_fraction < 0.5:
             raise ValueError(f"densify_fraction must be in [0, 0.5), got {self.densify_fraction}")
+        if self.class_weights not in CLASS_WEIGHTS:
+            raise ValueError(f"class_weights must be one of {', '.join(CLASS_WEIGHTS)}, got {self.class_weights!r}")
         if self.sharpness < 1:
             raise ValueError(f"sharpness must be >= 1, got {self.sharpness}")
         if self.device not in ("cpu", "cuda"):

@@ -275,6 +275,8 @@ def fit(
         raise ValueError(f"init has {start.num_primitives} primitives, config asks for {cfg.primitives}")
     model = _Model(start, grid, cfg, device)
     loss_fn = LOSSES[cfg.loss]
+    weights = nll_weights(cfg.class_weights, target, valid_t)
+    weights = None if weights is None else weights.to(device)
     target_d = target.to(device)[None]
     valid_d = None if valid_t is None else valid_t.to(device)[None]
 
@@ -287,7 +289,7 @@ def fit(
         out = superquadric_mixture(model.superquadrics(), grid, threshold=cfg.threshold, check=False)
         if cfg.loss == "fit":
             ramp = min(1.0, it / max(1.0, cfg.sharpen_until * cfg.iters))
-            loss = loss_fn(out, target_d, valid_d, sharpness=1.0 + (cfg.sharpness - 1.0) * ramp)
+            loss = loss_fn(out, target_d, valid_d, weights=weights, sharpness=1.0 + (cfg.sharpness - 1.0) * ramp)
         else:
             loss = loss_fn(out, target_d, valid_d)
         model.opt.zero_grad(set_to_none=True)
@@ -338,6 +340,25 @@ def fit(
         pairs=pairs,
         stopped=stopped,
     )
+
+
+def nll_weights(kind: str, target: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor | None:
+    """``(18,)`` NLL class weights of the fit loss (``None`` = uniform); see ``FitConfig.class_weights``."""
+    if kind == "uniform":
+        return None
+    if kind == "reference":
+        from ..core.classes import REFERENCE_CLASS_WEIGHTS
+
+        return torch.tensor(REFERENCE_CLASS_WEIGHTS)
+    t = target if valid is None else target[valid]
+    counts = torch.bincount(t.reshape(-1).long(), minlength=18).double()
+    w = torch.ones(18, dtype=torch.float64)
+    sem = counts[1:17]
+    present = sem > 0
+    if present.any():
+        med = sem[present].median()
+        w[1:17] = torch.where(present, (med / sem.clamp_min(1)).sqrt().clamp(1.0, 8.0), torch.ones_like(sem))
+    return w.float()
 
 
 @torch.no_grad()
