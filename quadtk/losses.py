@@ -183,8 +183,9 @@ def fit_loss(out, target, mask=None, weights=None, active_above: float = 1e-3, s
              sharpness: float = 1.0) -> torch.Tensor:
     """The fitting loss: ``NLL + Lovász over every non-noise voxel, empty included``.
 
-    The NLL is unweighted by default: the reference weights give empty 0.5, which makes a
-    false positive half as costly as a miss and grows halos around every object. With
+    The NLL is unweighted unless ``weights`` are given (the fitter passes frequency-balanced
+    ones by default); the reference weights give empty 0.5, which makes a false positive half
+    as costly as a miss and grows halos around every object. With
     ``sharpness > 1`` both terms see :func:`sharpen`-ed probabilities.
 
     Only *active* voxels — occupied in the ground truth, or with predicted occupancy of at

@@ -75,7 +75,7 @@ class FitConfig:
     init_eps: float = 0.5
     sharpness: float = 4.0
     sharpen_until: float = 0.3
-    class_weights: str = "uniform"
+    class_weights: str = "balanced"
     lr: LearningRates = field(default_factory=LearningRates)
 
     def __post_init__(self) -> None:
