@@ -50,6 +50,9 @@ class FitConfig:
         class_weights: NLL weights of the ``fit`` loss: ``uniform``, ``reference`` (the head
             loss's table, empty 0.5) or ``balanced`` (``sqrt(median count / count)`` per
             class present, clipped to [1, 8]: rare, small classes weigh more).
+        adam_eps: Adam's epsilon. Larger than torch's 1e-8 so that primitives whose gradients
+            have faded (a single-voxel cone that already fits) are not pushed around by
+            full-size, sign-like steps (default scene: traffic-cone IoU 0.31 -> 0.54).
         sharpness: final occupancy sharpening of the ``fit`` loss (:func:`quadtk.losses.sharpen`),
             ramped up linearly from 1 over the first ``sharpen_until`` of the run; it moves the
             loss's optimum towards the argmax (IoU) optimum without changing the primitives.
@@ -57,7 +60,7 @@ class FitConfig:
 
     primitives: int = 1600
     shape: str = "superquadric"
-    iters: int = 300
+    iters: int = 250
     loss: str = "fit"
     scale_min: float = 0.1
     scale_max: float = 12.0
@@ -76,6 +79,7 @@ class FitConfig:
     sharpness: float = 4.0
     sharpen_until: float = 0.3
     class_weights: str = "balanced"
+    adam_eps: float = 1e-6
     lr: LearningRates = field(default_factory=LearningRates)
 
     def __post_init__(self) -> None:
@@ -97,6 +101,8 @@ class FitConfig:
             raise ValueError(f"densify_fraction must be in [0, 0.5), got {self.densify_fraction}")
         if self.class_weights not in CLASS_WEIGHTS:
             raise ValueError(f"class_weights must be one of {', '.join(CLASS_WEIGHTS)}, got {self.class_weights!r}")
+        if not self.adam_eps > 0:
+            raise ValueError(f"adam_eps must be positive, got {self.adam_eps}")
         if self.sharpness < 1:
             raise ValueError(f"sharpness must be >= 1, got {self.sharpness}")
         if self.device not in ("cpu", "cuda"):

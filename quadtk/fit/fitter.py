@@ -93,7 +93,8 @@ class _Model:
                  "semantics": lr.semantics}
         if cfg.shape == "superquadric":
             rates["eps"] = lr.eps
-        self.opt = torch.optim.Adam([{"params": [self.params[k]], "lr": r} for k, r in rates.items()])
+        self.opt = torch.optim.Adam([{"params": [self.params[k]], "lr": r} for k, r in rates.items()],
+                                    eps=cfg.adam_eps)
         steps = max(cfg.iters, 1)
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, lambda i: 0.1 ** min(i / steps, 1.0))
 
