@@ -88,6 +88,18 @@ EGO_FRAME_GROUND_Z = 0.0
 _REFERENCE_AREA_M2 = 100.0 * 100.0  # counts in SceneConfig are per SurroundOcc-sized area
 
 
+# (length, width, height) ranges in metres of the vehicles the generator places
+VEHICLE_SIZES = {
+    CAR: ((4.1, 5.0), (1.75, 2.0), (1.45, 1.9)),
+    TRUCK: ((6.5, 10.0), (2.3, 2.6), (2.8, 3.6)),
+    BUS: ((11.0, 13.0), (2.5, 2.7), (3.0, 3.4)),
+    TRAILER: ((10.0, 13.0), (2.4, 2.6), (3.4, 4.0)),
+    CONSTRUCTION_VEHICLE: ((5.5, 7.0), (2.5, 3.0), (2.8, 3.4)),
+    MOTORCYCLE: ((1.9, 2.3), (0.7, 0.9), (1.3, 1.6)),
+    BICYCLE: ((1.6, 1.8), (0.55, 0.7), (1.1, 1.3)),
+}
+
+
 # ---------------------------------------------------------------------------------------------
 # configuration and results
 # ---------------------------------------------------------------------------------------------
@@ -776,22 +788,12 @@ class _Builder:
         return True
 
     def jitter_size(self, label) -> tuple[float, float, float]:
-        u = self.uniform
-        if label == CAR:
-            return u(4.1, 5.0), u(1.75, 2.0), u(1.45, 1.9)
-        if label == TRUCK:
-            return u(6.5, 10.0), u(2.3, 2.6), u(2.8, 3.6)
-        if label == BUS:
-            return u(11.0, 13.0), u(2.5, 2.7), u(3.0, 3.4)
-        if label == TRAILER:
-            return u(10.0, 13.0), u(2.4, 2.6), u(3.4, 4.0)
-        if label == CONSTRUCTION_VEHICLE:
-            return u(5.5, 7.0), u(2.5, 3.0), u(2.8, 3.4)
-        if label == MOTORCYCLE:
-            return u(1.9, 2.3), u(0.7, 0.9), u(1.3, 1.6)
-        if label == BICYCLE:
-            return u(1.6, 1.8), u(0.55, 0.7), u(1.1, 1.3)
-        raise ValueError(label)
+        """A random (length, width, height) in metres from ``VEHICLE_SIZES[label]``."""
+        try:
+            ranges = VEHICLE_SIZES[label]
+        except KeyError:
+            raise ValueError(label) from None
+        return tuple(self.uniform(lo, hi) for lo, hi in ranges)
 
     def place_traffic(self) -> None:
         cfg = self.cfg
