@@ -83,6 +83,30 @@ def test_allocation():
     assert a[4] > a[1] > a[2]
     assert int(allocate(counts, 2).sum()) == 2
     assert (allocate(torch.tensor([0, 2, 1]), 10) <= torch.tensor([0, 2, 1])).all()
+    # minimums (objects per class) are honoured when they fit in half the budget ...
+    counts = torch.tensor([10000, 13, 76])
+    a = allocate(counts, 100, minimum=torch.tensor([1, 13, 16]))
+    assert int(a.sum()) == 100 and a[1] == 13 and a[2] >= 16
+    assert allocate(counts, 100)[1] < 13  # (the count rule alone gives the 13 cones fewer)
+    # ... and otherwise served round-robin, largest class first, within half of it
+    a = allocate(counts, 20, minimum=torch.tensor([1, 13, 16]))
+    assert int(a.sum()) == 20 and (a >= 1).all() and a[1] + a[2] <= 10 + 2
+
+
+def test_initialisation_gives_every_object_a_primitive():
+    grid = GridSpec((0.0, 0.0, 0.0), 0.5, (24, 24, 4))
+    labels = torch.full(grid.shape, 17, dtype=torch.uint8)
+    labels[:, :, 0] = 11  # road
+    cones = [(2, 3), (5, 18), (9, 9), (14, 2), (20, 20), (17, 11), (3, 12)]
+    for x, y in cones:
+        labels[x, y, 1] = 8  # one-voxel traffic cones
+    init = initialize(labels, grid, 16, seed=0)  # half of it covers the 1 + 7 objects
+    cls = init.semantics[0].argmax(-1)
+    assert int((cls == 8).sum()) == len(cones)
+    # one primitive on each cone
+    centres = init.means[0, cls == 8]
+    cone_xyz = grid.centers()[tuple(torch.tensor(cones).T)][:, 1]
+    assert torch.cdist(cone_xyz, centres).min(1).values.max() < 0.01
 
 
 def test_initialisation_covers_every_class():

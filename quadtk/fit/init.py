@@ -1,11 +1,18 @@
-"""Initial superquadrics spread over the occupied voxels, class by class.
+"""Initial superquadrics spread over the occupied voxels, class by class and object by object.
 
-Primitives are shared out among the classes present in proportion to ``count^0.75`` (small
-classes get relatively more, every present class at least one), then each class's occupied
-voxels are split into that many clusters by k-means (k-means++ seeding). A cluster becomes a primitive of its
-class with the cluster's mean, the principal axes of its covariance as rotation, and
-semi-axes from the spread along them (a uniform box of half-width ``a`` has variance
-``a^2 / 3``), scaled so that the primitive's own q = 0.5 level meets the cluster's extent.
+1. Each class's occupied voxels are split into connected components (26-neighbourhood; Open3D's
+   DBSCAN on voxel indices): the objects of the class — every cone, every pedestrian.
+2. Primitives are shared out among the classes present in proportion to ``count^0.75`` (small
+   classes get relatively more), with at least one per component where the budget allows
+   (a scene with 13 one-voxel cones gives the cones 13 primitives, not the 3 their voxel count
+   would earn; without this the fit has to find the other ten by re-seeding, and mostly does not).
+3. Within a class the same rule shares its primitives among its components, and each
+   component's voxels are split into that many clusters by k-means (k-means++ seeding).
+
+A cluster becomes a primitive of its class with the cluster's mean, the principal axes of its
+covariance as rotation, and semi-axes from the spread along them (a uniform box of half-width
+``a`` has variance ``a^2 / 3``), scaled so that the primitive's own q = 0.5 level meets the
+cluster's extent.
 """
 
 from __future__ import annotations
@@ -19,24 +26,53 @@ from ..core.grid import GridSpec
 from ..core.superquadrics import ParamRanges, Superquadrics, matrix_to_quat
 
 
-def allocate(counts: torch.Tensor, total: int) -> torch.Tensor:
-    """Integers ``n_c >= 1`` (for ``counts > 0``) summing to ``total``, ``n_c ∝ counts^0.75``."""
+def allocate(counts: torch.Tensor, total: int, minimum: torch.Tensor | None = None) -> torch.Tensor:
+    """Integers ``n_c`` summing to ``total`` (as far as ``counts`` allow), ``n_c ∝ counts^0.75``.
+
+    Every entry with ``counts > 0`` gets at least ``minimum[c]`` (default 1; at least 1 and at
+    most ``counts[c]``), as long as the minimums take at most half of ``total``; otherwise the
+    minimums are served one primitive per entry per round, the largest counts first, until half
+    of ``total`` (at least one per entry, as far as ``total`` goes) is spent, and the rest is
+    shared as usual. ``n_c`` never exceeds ``counts[c]``; the excess goes to entries with room.
+    """
+    counts = counts.long()
     present = counts > 0
-    k = int(present.sum())
     out = torch.zeros_like(counts)
-    if k == 0:
+    if not present.any() or total <= 0:
         return out
-    if total < k:  # not enough for every class: the largest classes get one each
-        order = torch.argsort(counts, descending=True)[:total]
-        out[order] = 1
-        return out
+    floor = present.long() if minimum is None else torch.minimum(minimum.long().clamp_min(1), counts) * present
+    budget = max(total // 2, min(total, int(present.sum())))
+    if int(floor.sum()) > budget:  # round-robin, largest first
+        order = [c for c in torch.argsort(counts, descending=True).tolist() if floor[c] > 0]
+        served = torch.zeros_like(floor)
+        left = budget
+        while left > 0:
+            for c in order:
+                if served[c] < floor[c] and left > 0:
+                    served[c] += 1
+                    left -= 1
+        floor = served
+        present = floor > 0
     w = counts.double().clamp_min(0) ** 0.75
     w[~present] = 0
-    share = w / w.sum() * (total - k)
-    out = share.floor().long() + present.long()
+    share = w / w.sum() * total
+    # entries whose share is below their floor take the floor; the rest share what is left
+    fixed = share <= floor.double()
+    for _ in range(counts.numel()):
+        left = total - int(floor[fixed].sum())
+        free = present & ~fixed
+        if not free.any():
+            break
+        share = torch.where(free, w / w[free].sum() * left, floor.double())
+        grow = free & (share <= floor.double())
+        if not grow.any():
+            break
+        fixed |= grow
+    share = torch.where(fixed, floor.double(), share)
+    out = torch.maximum(share.floor().long(), floor)
     rest = total - int(out.sum())
     if rest > 0:
-        frac = share - share.floor()
+        frac = torch.where(present & ~fixed, share - share.floor(), torch.full_like(share, -1.0))
         out[torch.argsort(frac, descending=True)[:rest]] += 1
     # never more primitives than voxels in a class: hand the excess to classes with room
     out = torch.minimum(out, counts.long())
@@ -84,6 +120,19 @@ def kmeans(points: torch.Tensor, k: int, gen: torch.Generator, iters: int = 10) 
     return assign
 
 
+def components(points: torch.Tensor) -> torch.Tensor:
+    """Connected-component labels ``(M,)`` (0..K-1) of ``(M, 3)`` integer voxel indices,
+    26-neighbourhood (Open3D's DBSCAN with radius sqrt(3) and one point per cluster)."""
+    import numpy as np
+    import open3d as o3d
+
+    if points.shape[0] == 0:
+        return torch.zeros(0, dtype=torch.long)
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.double().numpy()))
+    lab = np.asarray(pc.cluster_dbscan(eps=1.75, min_points=1, print_progress=False))
+    return torch.from_numpy(lab.astype(np.int64))
+
+
 def cluster_primitive(points: torch.Tensor, voxel: float, eps1: float, ranges: ParamRanges):
     """Mean, scales (3,), quaternion (4,) of a primitive covering ``points`` ``(M, 3)``."""
     mean = points.mean(0)
@@ -125,22 +174,33 @@ def initialize(
         occ &= valid.bool()
     counts = torch.bincount(lab[occ].reshape(-1), minlength=NUM_SEMANTIC)
     counts[0] = 0
-    alloc = allocate(counts, num_primitives)
     centres = grid.centers(dtype=torch.float64)
+    # the objects of each class: (component labels, component sizes)
+    objects: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+    n_objects = torch.zeros_like(counts)
+    for c in torch.nonzero(counts).reshape(-1).tolist():
+        comp = components(torch.nonzero(occ & (lab == c)))
+        objects[c] = (comp, torch.bincount(comp))
+        n_objects[c] = objects[c][1].numel()
+    alloc = allocate(counts, num_primitives, minimum=n_objects)
     voxel = min(grid.voxel_size)
     means, scales, quats, classes = [], [], [], []
     for c in torch.nonzero(alloc).reshape(-1).tolist():
-        pts = centres[occ & (lab == c)]
-        assign = kmeans(pts, int(alloc[c]), gen)
-        for j in range(int(assign.max()) + 1):
-            sel = pts[assign == j]
-            if sel.numel() == 0:
-                continue
-            m, s, q = cluster_primitive(sel, voxel, eps, ranges)
-            means.append(m)
-            scales.append(s)
-            quats.append(q)
-            classes.append(c)
+        pts = centres[occ & (lab == c)]  # same order as torch.nonzero above
+        comp, sizes = objects[c]
+        per_object = allocate(sizes, int(alloc[c]))
+        for o in torch.nonzero(per_object).reshape(-1).tolist():
+            opts = pts[comp == o]
+            assign = kmeans(opts, int(per_object[o]), gen)
+            for j in range(int(assign.max()) + 1):
+                sel = opts[assign == j]
+                if sel.numel() == 0:
+                    continue
+                m, s, q = cluster_primitive(sel, voxel, eps, ranges)
+                means.append(m)
+                scales.append(s)
+                quats.append(q)
+                classes.append(c)
     n = len(means)
     if n < num_primitives:  # too few voxels: the rest start small and faint at random voxels
         extra = num_primitives - n
