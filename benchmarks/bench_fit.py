@@ -19,8 +19,10 @@ Measures IoU, mIoU, fit time and primitive-voxel pairs of :func:`quadtk.fit.fit`
    (P=1: one primitive per object). Reported: IoU, the thin part's recall (fraction of its
    voxels predicted occupied) and a thin-part IoU (binary IoU restricted to the thin part and
    its 1-voxel neighbourhood outside the main body, so fattening counts as false positives).
-4. ``--full``: also the full 200x200x16 grid of the default scene (seed 0) with P in
-   ``--full-p`` (default 400, 1600, 6400), both shapes, each with its loss from step 1.
+4. ``--full``: also the full 200x200x16 grid of the scenes ``--full-seeds`` (default 0..4; seed 0 is
+   the built-in default scene) with P in ``--full-p`` (default 400, 1600, 6400), both shapes,
+   each with its loss from step 1. This is the issue's headline sweep; with it the plot shows
+   mIoU and IoU against P on the full grid.
 
 Every fit runs ``--iters`` iterations at most (patience as in :class:`quadtk.fit.FitConfig`;
 the iterations taken are reported); all other settings are the ``FitConfig`` defaults except
@@ -314,16 +316,22 @@ def bench(args, console) -> dict:
 
     # 4. full grid
     full_rows = []
+    full_budgets = [int(p) for p in str(args.full_p).split(",")]
+    full_seeds = [int(s) for s in str(args.full_seeds).split(",") if s.strip()]
     if args.full:
-        labels, grid = default_scene()
-        for P in [int(p) for p in str(args.full_p).split(",")]:
-            for shape in SHAPES:
-                r = run_fit(labels, grid, shape, best_loss[shape], P, args.iters)
-                r["seed"] = 0
-                full_rows.append(r)
-                _log(console, f"full grid {shape:12s} {best_loss[shape]:4s} P={P}: IoU {r['iou']:.3f} "
-                              f"mIoU {r['miou']:.3f} {r['seconds']:.1f} s")
-    out["full_rows"] = full_rows
+        for s in full_seeds:
+            labels = default_scene()[0] if s == 0 else generate_scene(s)
+            for P in full_budgets:
+                for shape in SHAPES:
+                    r = run_fit(labels, FULL_GRID, shape, best_loss[shape], P, args.full_iters)
+                    r["seed"] = s
+                    del r["prediction"]
+                    full_rows.append(r)
+                    _log(console, f"full grid seed {s} {shape:12s} {best_loss[shape]:4s} P={P}: IoU {r['iou']:.3f} "
+                                  f"mIoU {r['miou']:.3f} {r['seconds']:.1f} s, {r['iterations']} iters")
+    out.update(full_rows=full_rows, full_budgets=full_budgets, full_seeds=full_seeds, full_iters=args.full_iters)
+    out["full"] = {(shape, P): summarise([r for r in full_rows if r["shape"] == shape and r["P"] == P])
+                   for shape in SHAPES for P in full_budgets} if full_rows else {}
     return out
 
 
@@ -391,10 +399,31 @@ def tables(res: dict) -> dict[str, tuple[list[str], list[list[str]]]]:
                      _pairs(r["pairs"]), str(r["iterations"])])
     T["objects"] = (hdr, rows)
     if res["full_rows"]:
-        hdr = ["shape (loss)", "P", "IoU", "mIoU", "fit s", "CPU s", "pairs", "iters"]
-        T["full"] = (hdr, [[f"{r['shape']} ({r['loss']})", str(r["P"]), _f(r["iou"]), _f(r["miou"]),
-                            _f(r["seconds"], 1), _f(r["cpu"], 1), _pairs(r["pairs"]), str(r["iterations"])]
-                           for r in res["full_rows"]])
+        hdr = ["shape (loss)", "P", "IoU mean [min, max]", "mIoU mean [min, max]", "mIoU pooled", "fit s mean",
+               "fit s max", "pairs", "iters"]
+        rows = []
+        for (shape, P), s in res["full"].items():
+            rs = [r for r in res["full_rows"] if r["shape"] == shape and r["P"] == P]
+            rows.append([f"{shape} ({res['best_loss'][shape]})", str(P),
+                         f"{_f(s['iou'])} [{_f(s['iou_min'])}, {_f(s['iou_max'])}]",
+                         f"{_f(s['miou'])} [{_f(s['miou_min'])}, {_f(s['miou_max'])}]", _f(s["pooled_miou"]),
+                         _f(s["seconds"], 1), _f(max(r["seconds"] for r in rs), 1), _pairs(s["pairs"]),
+                         _f(s["iterations"], 0)])
+        T["full"] = (hdr, rows)
+        hdr = ["seed", "shape", "P", "IoU", "mIoU", "fit s", "pairs", "iters", "lowest classes"]
+        rows = []
+        for r in res["full_rows"]:
+            pc = OccupancyMetrics(r["confusion"]).per_class
+            low = sorted((v, c) for c, v in pc.items() if v is not None)[:2]
+            rows.append([str(r["seed"]), r["shape"], str(r["P"]), _f(r["iou"]), _f(r["miou"]), _f(r["seconds"], 1),
+                         _pairs(r["pairs"]), str(r["iterations"]), ", ".join(f"{c} {v:.2f}" for v, c in low)])
+        T["full_runs"] = (hdr, rows)
+        Pm = max(res["full_budgets"])
+        a, b = res["full"][("superquadric", 1600 if 1600 in res["full_budgets"] else Pm)], res["full"][
+            ("gaussian", 1600 if 1600 in res["full_budgets"] else Pm)]
+        hdr = ["class", "superquadric", "gaussian"]
+        T["full_per_class"] = (hdr, [[c, _f(a["per_class"][c]), _f(b["per_class"][c])] for c in CLASS_NAMES[1:17]
+                                     if a["per_class"][c] is not None or b["per_class"][c] is not None])
     return T
 
 
@@ -449,12 +478,35 @@ def section(res: dict, T: dict, meta: dict) -> str:
                  f"measured thickness {o['thin_thickness']} voxels.")
     L += [""] + _md(*T["objects"])
     if "full" in T:
-        L += ["", "### Full grid (200x200x16), default scene (seed 0)", ""] + _md(*T["full"])
+        fs = ", ".join(map(str, res["full_seeds"]))
+        Pc = 1600 if 1600 in res["full_budgets"] else max(res["full_budgets"])
+        L += ["", f"### Full grid (200x200x16): {len(res['full_seeds'])} scenes (seeds {fs}; seed 0 is the built-in "
+                  f"default), at most {res['full_iters']} iterations", "",
+              "Mean over the scenes [min, max]; pooled = confusion matrices summed over the scenes.", ""]
+        L += _md(*T["full"])
+        L += ["", "Every fit:", ""] + _md(*T["full_runs"])
+        L += ["", f"Per-class IoU at P={Pc} (pooled over the scenes):", ""] + _md(*T["full_per_class"])
     else:
-        L += ["", "Full grid (`--full`: 200x200x16 default scene, P ∈ {400, 1600, 6400}): not run in this run."]
-    L += ["", "Plot: `docs/fit_miou_vs_p.png` (mean over the scenes, band = min..max; objects' IoU on the right).",
+        L += ["", "Full grid (`--full`: 200x200x16, 5 scenes, P ∈ {400, 1600, 6400}): not run in this run."]
+    L += ["", "Plot: `docs/fit_miou_vs_p.png` (full grid first when run, then the crops: mean over the scenes, band "
+              "= min..max; objects' IoU on the right).", "", "![mIoU vs P](docs/fit_miou_vs_p.png)",
           "", *meta.get("notes", []), MARK_END]
     return "\n".join(L).replace("\n\n\n", "\n\n")
+
+
+def _log_axis(ax, ticks, labels, xlabel, ylabel, title, legend_size=8) -> None:
+    """A log-x axis labelled only at the budgets, with grid and legend."""
+    from matplotlib.ticker import NullFormatter
+
+    ax.set_xscale("log")
+    ax.set_xticks(ticks)
+    ax.set_xticklabels(labels)
+    ax.xaxis.set_minor_formatter(NullFormatter())
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=legend_size)
 
 
 def plot(res: dict, path: Path) -> None:
@@ -462,12 +514,24 @@ def plot(res: dict, path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.ticker import NullFormatter
 
     area = res["area_ratio"]
     Ps = res["budgets"]
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
+    full = bool(res.get("full_rows"))
+    fig, axes = plt.subplots(1, 4 if full else 3, figsize=(20 if full else 15, 4.6))
     colours = {"superquadric": "tab:blue", "gaussian": "tab:orange"}
+    if full:
+        ax, Pf = axes[0], res["full_budgets"]
+        for shape in SHAPES:
+            s = [res["full"][(shape, P)] for P in Pf]
+            for key, ls in (("miou", "o-"), ("iou", "s:")):
+                ax.plot(Pf, [v[key] for v in s], ls, color=colours[shape],
+                        label=f"{shape} {'mIoU' if key == 'miou' else 'IoU'} ({res['best_loss'][shape]} loss)")
+                ax.fill_between(Pf, [v[f"{key}_min"] for v in s], [v[f"{key}_max"] for v in s],
+                                color=colours[shape], alpha=0.12)
+        _log_axis(ax, Pf, [str(P) for P in Pf], "P (full 200x200x16 grid)", "mIoU / IoU",
+                  f"full grid, {len(res['full_seeds'])} scenes, ≤ {res['full_iters']} iters")
+        axes = axes[1:]
     for ax, key, title in ((axes[0], "miou", "mIoU"), (axes[1], "iou", "IoU")):
         for shape in SHAPES:
             s = [res["sweep"][(shape, P)] for P in Ps]
@@ -477,30 +541,17 @@ def plot(res: dict, path: Path) -> None:
                             alpha=0.15)
             ax.plot(Ps, [v[f"pooled_{key}"] for v in s], "x--", color=colours[shape], alpha=0.6,
                     label=f"{shape}, pooled")
-        ax.set_xscale("log")
-        ax.set_xticks(Ps)
-        ax.set_xticklabels([f"{P}\n(≙{P * area:.0f})" for P in Ps])
-        ax.xaxis.set_minor_formatter(NullFormatter())  # only the budgets are labelled
-        ax.set_xlabel(f"P on the {res['crop_size'][0]}x{res['crop_size'][1]}x{res['crop_size'][2]} crop "
-                      f"(≙ P on the full grid)")
-        ax.set_ylabel(title)
-        ax.set_title(f"{title} vs P, {len(res['seeds'])} scenes, ≤ {res['iters']} iters")
-        ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=8)
+        _log_axis(ax, Ps, [f"{P}\n(≙{P * area:.0f})" for P in Ps],
+                  f"P on the {res['crop_size'][0]}x{res['crop_size'][1]}x{res['crop_size'][2]} crop "
+                  f"(≙ P on the full grid)", title,
+                  f"{title} vs P, crops of {len(res['seeds'])} scenes, ≤ {res['iters']} iters")
     ax = axes[2]
     for o in res["objects"]:
         for shape, ls in (("superquadric", "-"), ("gaussian", "--")):
             rows = [r for r in res["object_rows"] if r["object"] == o["name"] and r["shape"] == shape]
             ax.plot([r["P"] for r in rows], [r["iou"] for r in rows], "o" + ls, label=f"{o['name']}, {shape}")
-    ax.set_xscale("log")
-    ax.set_xticks(res["object_p"])
-    ax.set_xticklabels([str(p) for p in res["object_p"]])
-    ax.xaxis.set_minor_formatter(NullFormatter())
-    ax.set_xlabel("P per object")
-    ax.set_ylabel("IoU")
-    ax.set_title(f"objects ({res['object_size']}³), ≤ {res['object_iters']} iters")
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=7)
+    _log_axis(ax, res["object_p"], [str(p) for p in res["object_p"]], "P per object", "IoU",
+              f"objects ({res['object_size']}³), ≤ {res['object_iters']} iters", legend_size=7)
     fig.tight_layout()
     with atomic_path(path, overwrite=True) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
@@ -509,7 +560,8 @@ def plot(res: dict, path: Path) -> None:
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="tiny run (one scene, 16x16x16 crop, 16^3 objects, 4 iters)")
+    ap.add_argument("--quick", action="store_true", help="tiny run (one scene, 16x16x16 crop, 16^3 objects, 4 iters; "
+                    "with --full one full-grid scene, P 8 and 16, 2 iters)")
     ap.add_argument("--no-write", action="store_true", help="do not update BENCHMARKS.md or the plot")
     ap.add_argument("--seeds", default="1,2,3,4,5", help="scene seeds, comma-separated")
     ap.add_argument("--iters", type=int, default=150, help="iterations per fit (at most)")
@@ -523,6 +575,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--object-scale-max", type=float, default=16.0)
     ap.add_argument("--full", action="store_true", help="also fit the full 200x200x16 default scene")
     ap.add_argument("--full-p", default="400,1600,6400")
+    ap.add_argument("--full-seeds", default="0,1,2,3,4", help="scene seeds of the full-grid sweep (0 = built-in default)")
+    ap.add_argument("--full-iters", type=int, default=None, help="iterations of the full-grid fits (default: FitConfig's)")
     ap.add_argument("--output", type=Path, default=ROOT / "BENCHMARKS.md")
     ap.add_argument("--plot", type=Path, default=ROOT / "docs" / "fit_miou_vs_p.png")
     ap.add_argument("--note", action="append", default=[], help="a line added to the section (e.g. why settings were cut)")
@@ -533,8 +587,11 @@ def main(argv=None) -> dict:
         args.crop_lo, args.crop_size = (92, 92, 0), (16, 16, 16)
         args.object_size, args.object_p = 24, "1,2"
         args.iters = min(args.iters, 4)
+        args.full_seeds, args.full_p, args.full_iters = "1", "8,16", 2
     if args.object_iters is None:
         args.object_iters = args.iters
+    if args.full_iters is None:
+        args.full_iters = FitConfig().iters
     if args.loss_p not in [int(p) for p in str(args.p).split(",")]:
         ap.error("--loss-p must be one of --p")
 

@@ -24,3 +24,17 @@ def test_bench_fit_quick_runs(tmp_path):
     assert md.startswith(bench_fit.MARK_START) and md.endswith(bench_fit.MARK_END)
     assert "superquadric" in md and "gaussian" in md
     assert not out.exists() and not (tmp_path / "p.png").exists()
+
+
+def test_bench_fit_quick_full_grid_writes_table_and_plot(tmp_path):
+    out, png = tmp_path / "B.md", tmp_path / "p.png"
+    res = bench_fit.main(["--quick", "--full", "--output", str(out), "--plot", str(png)])
+    r = res["results"]
+    # the full-grid sweep: every scene x budget x shape, each with its chosen loss
+    assert {(x["seed"], x["P"], x["shape"]) for x in r["full_rows"]} == {
+        (1, p, s) for p in (8, 16) for s in bench_fit.SHAPES}
+    assert all(x["loss"] == r["best_loss"][x["shape"]] and x["iterations"] <= 2 for x in r["full_rows"])
+    assert set(r["full"]) == {(s, p) for s in bench_fit.SHAPES for p in (8, 16)}
+    text = out.read_text()
+    assert "### Full grid (200x200x16): 1 scenes" in text and bench_fit.MARK_END in text
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -60,7 +60,7 @@ class FitConfig:
 
     primitives: int = 1600
     shape: str = "superquadric"
-    iters: int = 250
+    iters: int = 200
     loss: str = "fit"
     scale_min: float = 0.1
     scale_max: float = 12.0

@@ -16,9 +16,13 @@ On CUDA the same code gives one GPU thread per column chunk.
 
 Backward: ``prep`` turns the upstream gradients of the outputs into per-voxel gradients of the
 sums (``d/d log_free``, ``d/d weight``, ``d/d votes``: the backward of ``assemble``), laid out
-``(B, N, 2 + C)`` so a pair reads one contiguous record; ``bwd`` runs one thread per
-primitive, re-evaluates its pairs column by column over the hull of its support, accumulates
-the gradients of its attributes in registers and stores them once. Without an upstream
+``(B, N, 2 + C)`` so a pair reads one contiguous record; ``bwd`` runs one thread per *work
+item*, a block of x rows and y columns of one primitive's hull (``items``: ``b, p, x0, x1, y0,
+y1``; :func:`quadtk.ops.taichi_backend.work_items` cuts large hulls into items of similar size,
+so one large primitive is not one long serial thread). A thread re-evaluates its pairs column by
+column, accumulates the gradients of the primitive's attributes in registers and stores them once
+into the item's row; the rows of a primitive are summed in a fixed order afterwards
+(deterministic, no atomics). Without an upstream
 gradient on ``probs`` the class part is compiled out (no 17 reads per pair).
 
 Primitive attributes travel in a packed table ``(B, P, 24)``:
@@ -266,19 +270,22 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
             tab: nd(3),
             sem: nd(3),
             ranges: nd(3, ti.i32),
+            items: nd(2, ti.i32),
             G: nd(3),
-            g_tab: nd(3),
-            g_sem: nd(3),
+            g_tab: nd(2),
+            g_sem: nd(2),
             ox: dt, oy: dt, oz: dt, vx: dt, vy: dt, vz: dt,
             Y: ti.i32, Z: ti.i32,
             tau: dt, floor: dt, cap: dt, level: dt,
         ):
-            # One thread per primitive: re-evaluate its pairs, accumulate in registers, store once.
-            B = tab.shape[0]
-            P = tab.shape[1]
+            # One thread per work item (a block of one primitive's hull): re-evaluate its pairs,
+            # accumulate in registers, store once into the item's row.
+            W = items.shape[0]
             inv = 1.0 / (1.0 - tau)
             ti.loop_config(block_dim=block_bwd)
-            for b, p in ti.ndrange(B, P):
+            for wi in range(W):
+                b = items[wi, 0]
+                p = items[wi, 1]
                 m, R, ls, e, w, e1, e2, a = load(tab, b, p)
                 c = ti.Vector.zero(dt, CV)
                 for k in ti.static(range(CG)):
@@ -290,9 +297,9 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
                 g_e2 = ti.cast(0.0, dt)
                 g_a = ti.cast(0.0, dt)
                 g_c = ti.Vector.zero(dt, CV)
-                for ix in range(ranges[b, p, 0], ranges[b, p, 1] + 1):
+                for ix in range(items[wi, 2], items[wi, 3] + 1):
                     x = ox + (ix + 0.5) * vx
-                    for iy in range(ranges[b, p, 2], ranges[b, p, 3] + 1):
+                    for iy in range(items[wi, 4], items[wi, 5] + 1):
                         y = oy + (iy + 0.5) * vy
                         av, r, lo, hi = column(m, R, e, w, x, y, oz, vz, ranges[b, p, 4], ranges[b, p, 5])
                         for iz in range(lo, hi + 1):
@@ -337,16 +344,16 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
                                     g_e2 += g_f * (g * lse / e1 - g * (e2 / e1) * (s_a * u[0] + s_b * u[1]) * 2.0 / (e2 * e2))
                 g_m = -(R.transpose() @ g_t)  # t = R (x - m)
                 for k in ti.static(range(3)):
-                    g_tab[b, p, k] = g_m[k]
+                    g_tab[wi, k] = g_m[k]
                 for j in ti.static(range(3)):
                     for k in ti.static(range(3)):
-                        g_tab[b, p, 3 + 3 * j + k] = g_r[j, k]
-                    g_tab[b, p, 12 + j] = -g_u[j]  # u_j = log|t_j| - log s_j
-                g_tab[b, p, 18] = g_e1
-                g_tab[b, p, 19] = g_e2
-                g_tab[b, p, 20] = g_a
+                        g_tab[wi, 3 + 3 * j + k] = g_r[j, k]
+                    g_tab[wi, 12 + j] = -g_u[j]  # u_j = log|t_j| - log s_j
+                g_tab[wi, 18] = g_e1
+                g_tab[wi, 19] = g_e2
+                g_tab[wi, 20] = g_a
                 for k in ti.static(range(CG)):
-                    g_sem[b, p, k] = g_c[k]
+                    g_sem[wi, k] = g_c[k]
 
         return bwd
 

@@ -16,6 +16,36 @@ from .support import SupportPlan, bin_tiles, cutoff_level
 
 _DTYPES = {torch.float32: "f32", torch.float64: "f64"}
 TILE_XY = {"cpu": (8, 8), "cuda": (8, 8)}  # columns per tile; a tile is TILE_XY x ZC voxels
+ITEM_VOXELS = {"cpu": 2048, "cuda": 256}  # hull voxels per backward work item (about)
+
+
+def work_items(ranges: torch.Tensor, target: int) -> torch.Tensor:
+    """``(W, 6)`` int32 backward work items ``b, p, x0, x1, y0, y1`` covering every non-empty hull.
+
+    A hull of ``nx x ny x nz`` voxels is cut into blocks of ``cx`` x rows by ``cy`` y columns
+    (full z) with ``cy * nz <= target`` where possible and ``cx * cy * nz`` about ``target``.
+    Items are ordered by (b, p): the per-item gradients are summed per primitive in that order.
+    """
+    B, P = ranges.shape[:2]
+    r = ranges.reshape(B * P, 6).long()
+    n = (r[:, 1::2] - r[:, 0::2] + 1).clamp_min(0)  # (BP, 3)
+    keep = (n > 0).all(-1)
+    idx = torch.nonzero(keep).reshape(-1)
+    r, n = r[idx], n[idx]
+    nx, ny, nz = n.unbind(-1)
+    cy = torch.minimum(ny, (target // nz).clamp_min(1))
+    cx = torch.minimum(nx, (target // (cy * nz)).clamp_min(1))
+    kx, ky = (nx + cx - 1) // cx, (ny + cy - 1) // cy
+    count = kx * ky
+    owner = torch.repeat_interleave(torch.arange(idx.numel(), device=r.device), count)
+    j = torch.arange(owner.numel(), device=r.device) - torch.repeat_interleave(torch.cumsum(count, 0) - count, count)
+    jx, jy = j // ky[owner], j % ky[owner]
+    x0 = r[owner, 0] + jx * cx[owner]
+    y0 = r[owner, 2] + jy * cy[owner]
+    x1 = torch.minimum(x0 + cx[owner] - 1, r[owner, 1])
+    y1 = torch.minimum(y0 + cy[owner] - 1, r[owner, 3])
+    flat = idx[owner]
+    return torch.stack([flat // P, flat % P, x0, x1, y0, y1], dim=-1).to(torch.int32).contiguous()
 
 
 def tile_for(device_type: str, grid_z: int) -> tuple[int, int, int]:
@@ -92,9 +122,9 @@ class _MixtureFunction(torch.autograd.Function):
         B, P = table.shape[:2]
         N = plan.grid.num_voxels
         kw = dict(dtype=table.dtype, device=table.device)
-        g_tab = torch.zeros(B, P, GRAD_WIDTH, **kw)
+        g_tab = torch.zeros(B * P, GRAD_WIDTH, **kw)
         sem_grad = bool(C) and g_probs is not None
-        g_sem = torch.zeros(B, P, C, **kw) if C else None
+        g_sem = torch.zeros(B * P, C, **kw) if C else None
         if P and (g_log_free is not None or g_weight is not None or g_occ is not None or sem_grad):
             zero = lambda g: torch.zeros(B, N, **kw) if g is None else g.contiguous()  # noqa: E731
             _, prep, bwd = build(_DTYPES[table.dtype], C)
@@ -106,10 +136,21 @@ class _MixtureFunction(torch.autograd.Function):
                 g_probs.contiguous() if sem_grad else _dummy(**kw), G,
             )
             X, Y, Z = plan.grid.shape
-            bwd[sem_grad](
-                table, sem, plan.ranges, G, g_tab, g_sem if sem_grad else _dummy(**kw),
-                *_grid_args(plan), Y, Z, plan.threshold, CONSTANTS["floor"], CONSTANTS["cap"], _level(plan),
-            )
+            items = work_items(plan.ranges, ITEM_VOXELS.get(table.device.type, ITEM_VOXELS["cpu"]))
+            if items.shape[0]:
+                W = items.shape[0]
+                part = torch.empty(W, GRAD_WIDTH, **kw)
+                part_sem = torch.empty(W, C, **kw) if sem_grad else _dummy(**kw)[0]
+                bwd[sem_grad](
+                    table, sem, plan.ranges, items, G, part, part_sem,
+                    *_grid_args(plan), Y, Z, plan.threshold, CONSTANTS["floor"], CONSTANTS["cap"], _level(plan),
+                )
+                owner = items[:, 0].long() * P + items[:, 1].long()
+                g_tab.index_add_(0, owner, part)
+                if sem_grad:
+                    g_sem.index_add_(0, owner, part_sem)
+        g_tab = g_tab.reshape(B, P, GRAD_WIDTH)
+        g_sem = None if g_sem is None else g_sem.reshape(B, P, C)
         return (
             g_tab[..., 0:3],
             g_tab[..., 3:12].reshape(B, P, 3, 3),
