@@ -81,3 +81,30 @@ def test_cut_error_is_within_the_stated_bound(backend):
         err = (cut - full).abs()
         assert err.max() > 0, "the cut should change something"
         assert (err <= bound + 1e-12).all(), f"tau={tau}: error {err.max():.3g} exceeds bound"
+
+
+def test_backward_work_items_tile_every_hull_once():
+    from quadtk.ops.taichi_backend import work_items
+
+    sq = random_superquadrics(12, GRID, seed=3, batch_size=2, dtype=torch.float64, scale_range=(0.1, 3.0))
+    plan = plan_support(sq.means, world_to_local(sq.quats), sq.scales, sq.eps1, GRID, 0.01)
+    for target in (1, 37, 2048):
+        items = work_items(plan.ranges, target).long()
+        assert items.shape[1] == 6
+        owner = items[:, 0] * 12 + items[:, 1]
+        assert (owner[1:] >= owner[:-1]).all()  # ordered by (b, p)
+        x0, x1, y0, y1 = items[:, 2:].unbind(-1)
+        r = plan.ranges.long()[items[:, 0], items[:, 1]]
+        assert (x0 >= r[:, 0]).all() and (x1 <= r[:, 1]).all() and (y0 >= r[:, 2]).all() and (y1 <= r[:, 3]).all()
+        # the items of a primitive cover its hull's columns exactly once
+        covered = torch.zeros(24, GRID.shape[0], GRID.shape[1], dtype=torch.long)
+        for o, a, b, c, d in zip(owner.tolist(), x0.tolist(), x1.tolist(), y0.tolist(), y1.tolist()):
+            covered[o, a:b + 1, c:d + 1] += 1
+        hull = torch.zeros_like(covered)
+        for o, rr in enumerate(plan.ranges.long().reshape(-1, 6).tolist()):
+            if rr[4] <= rr[5]:
+                hull[o, rr[0]:rr[1] + 1, rr[2]:rr[3] + 1] = 1
+        assert torch.equal(covered, hull)
+        # items hold about `target` hull voxels (at least one full column)
+        nz = r[:, 5] - r[:, 4] + 1
+        assert ((x1 - x0 + 1) * (y1 - y0 + 1) * nz <= torch.clamp(nz, min=target)).all()
