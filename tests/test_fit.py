@@ -283,3 +283,19 @@ def test_balanced_class_weights():
     assert nll_weights("reference", t, None)[17] == 0.5
     with pytest.raises(ValueError, match="class_weights"):
         FitConfig(class_weights="heavy")
+
+
+def test_cli_fit_help_states_the_config_defaults():
+    import re
+    import typing
+
+    from cli.fit import fit_command
+
+    cfg = FitConfig()
+    hints = typing.get_type_hints(fit_command, include_extras=True)
+    helps = {name: a.__metadata__[0].help for name, a in hints.items()
+             if hasattr(a, "__metadata__") and getattr(a.__metadata__[0], "help", None)}
+    for name in ("primitives", "iters", "seed", "scale_min", "scale_max"):
+        m = re.search(r"default ([0-9.]+)", helps[name])
+        assert m and float(m.group(1)) == float(getattr(cfg, name)), (name, helps[name])
+    assert f"{cfg.shape} (default)" in helps["shape"]
