@@ -6,12 +6,20 @@ the loss against the grid's labels, step Adam. Every ``densify_every`` iteration
 
 1. each primitive's mass ``sum_v q_i(v)`` and error mass ``sum_v q_i(v) [v mispredicted]``
    are read off the kernels' backward (gradients with respect to the opacities);
-2. up to ``k = densify_fraction * P`` primitives whose mass is below half of their class's
-   median are removed (``PRUNE_RATIO``; judged within the class, so small classes keep their primitives);
+2. up to ``k = densify_fraction * P`` (at least 2 from P = 8 on) primitives are removed: first
+   the faded ones (opacity below ``PRUNE_OPACITY``), then those *worth* less than
+   ``PRUNE_MASS`` = half a voxel, a primitive's worth being its mass on correctly predicted
+   voxels (``mass - error mass``). A primitive that alone predicts one voxel right (a traffic
+   cone) is worth at least 0.5 and stays; so does a small primitive on a thin part. (An earlier
+   rule pruned below half the median mass of the class and kept removing the one primitive on
+   a handle.)
 3. half of the freed slots split the worst-fitting primitives (largest error mass) in two
    along their longest axis (two halves of half the extent, offset by half of it);
-4. the other half are re-seeded, small, at ground-truth voxels that the fit currently gets
-   wrong, with the class of the voxel.
+4. the other half are re-seeded over the *missed regions* — ground-truth voxels of classes
+   1..16 that the fit currently gets wrong — by the initialisation itself
+   (:func:`quadtk.fit.init.initialize` on a grid of only those voxels): each missed connected
+   region of a class gets at least one primitive where the slots allow (largest regions first),
+   sized and oriented to the region, with the region's class.
 
 Adam's moments are reset for every slot that changed. The run stops at ``iters``, or when
 the loss has not improved by ``min_improvement`` (relative) for ``patience`` iterations.
@@ -26,6 +34,7 @@ from typing import Callable
 
 import torch
 
+from ..core.classes import EMPTY
 from ..core.grid import GridSpec
 from ..core.superquadrics import ParamRanges, Superquadrics, deactivate, quat_to_matrix
 from ..losses import LOSSES
@@ -34,8 +43,9 @@ from ..ops import superquadric_mixture
 from .config import FitConfig
 from .init import initialize
 
-PRUNE_RATIO = 0.5  # prune below this fraction of the class's median mass
+PRUNE_MASS = 0.5  # prune primitives worth less than half a voxel (mass on correctly predicted voxels)
 PRUNE_OPACITY = 0.1  # ... or below this opacity
+RESEED_OPACITY = 0.5  # opacity of re-seeded primitives
 
 
 @dataclass
@@ -166,15 +176,14 @@ def densify(model: _Model, pred: torch.Tensor, target: torch.Tensor, valid: torc
             gen: torch.Generator) -> dict:
     """One prune-and-split step; returns counts for the log.
 
-    Prune: primitives whose mass is below ``PRUNE_RATIO x`` the median mass of their class (at most
-    ``densify_fraction * P``) — judged within the class, so the few small primitives of small
-    classes (pedestrians, cones) are not sacrificed to large road slabs. Half of the freed
-    slots split the primitives with the largest error mass along their longest axis; the rest
-    are re-seeded at wrongly predicted ground-truth voxels.
+    Prune: faded primitives, then those worth (mass on correctly predicted voxels) less than
+    ``PRUNE_MASS`` voxels, at most ``k``. Half of the freed slots split the primitives with the
+    largest error mass along their longest axis; the rest re-seed the missed regions (see the
+    module docstring).
     """
     cfg = model.cfg
     P = cfg.primitives
-    k = int(cfg.densify_fraction * P)
+    k = max(int(cfg.densify_fraction * P), 2 if P >= 8 and cfg.densify_fraction > 0 else 0)  # small P: 1 split + 1 re-seed
     wrong = (pred != target) & (target != 0)
     if valid is not None:
         wrong &= valid
@@ -183,18 +192,14 @@ def densify(model: _Model, pred: torch.Tensor, target: torch.Tensor, valid: torc
     with torch.enable_grad():
         mass, err_mass = _coverage(model, wrong.to(model.lo.device))
     sq = model.superquadrics().detach().to("cpu")
-    cls = sq.semantics[0].argmax(-1)
-    ratio = torch.empty(P)
-    for c in cls.unique().tolist():
-        sel = cls == c
-        ratio[sel] = mass[sel] / mass[sel].median().clamp_min(1e-6)
-    # as many splits as there are primitives with real error mass (> 2 voxels), at most k
+    # a primitive's worth: its mass on correctly predicted voxels. Faded primitives (opacity <
+    # PRUNE_OPACITY: their class vote no longer counts; their geometry has usually collapsed into
+    # a sliver between voxel centres) go first, then those worth less than PRUNE_MASS voxels.
+    worth = torch.where(sq.opacity[0] < PRUNE_OPACITY, torch.full_like(mass, -1.0), mass - err_mass)
+    # as many as there are primitives with real error mass (> 2 voxels) to split, at most k
     k = min(k, int((err_mass > 2.0).sum()))
-    # faded primitives (opacity < PRUNE_OPACITY: their class vote no longer matters, and their
-    # geometry has usually collapsed into a sliver between voxel centres) go first
-    ratio = torch.where(sq.opacity[0] < PRUNE_OPACITY, torch.full_like(ratio, -1.0), ratio)
-    order = torch.argsort(ratio)
-    pruned = order[:k][ratio[order[:k]] < PRUNE_RATIO]
+    order = torch.argsort(worth)
+    pruned = order[:k][worth[order[:k]] < PRUNE_MASS]
     n = pruned.numel()
     if n < 2:
         return {"pruned": 0, "split": 0, "reseeded": 0}
@@ -212,21 +217,17 @@ def densify(model: _Model, pred: torch.Tensor, target: torch.Tensor, valid: torc
               for sign in (1.0, -1.0)]
     model.write(parents, halves[0])
     model.write(pruned[:n_split], halves[1])
-    # re-seed: small primitives at wrongly predicted ground-truth voxels
+    # re-seed: cover the missed regions (ground-truth voxels predicted wrong), class by class and
+    # connected region by region, exactly as the initialisation covers a grid
     rest = pruned[n_split:]
-    idx = torch.nonzero((wrong & (target >= 1) & (target <= 16)).reshape(-1)).reshape(-1)
+    missed = wrong & (target >= 1) & (target <= 16)
     reseeded = 0
-    if idx.numel() and rest.numel():
-        pick = idx[torch.randint(idx.numel(), (rest.numel(),), generator=gen)]
-        centres = model.grid.centers(dtype=sq.dtype).reshape(-1, 3)[pick]
-        label = target.reshape(-1)[pick].long()
-        sem = torch.full((1, rest.numel(), sq.num_classes), 0.1 / (sq.num_classes - 1), dtype=sq.dtype)
-        sem[0, torch.arange(rest.numel()), label] = 0.9
-        voxel = min(model.grid.voxel_size)
+    if rest.numel() and missed.any():
         eps = 1.0 if cfg.shape == "gaussian" else cfg.init_eps
-        new = Superquadrics.create(centres, [max(voxel, cfg.scale_min)] * 3, eps1=eps, eps2=eps,
-                                   opacity=0.5, semantics=sem, dtype=sq.dtype)
-        model.write(rest, new)
+        seed = int(torch.randint(2**31 - 1, (1,), generator=gen))
+        new = initialize(torch.where(missed, target, torch.full_like(target, EMPTY)), model.grid, rest.numel(),
+                         eps=eps, ranges=model.ranges, seed=seed, dtype=sq.dtype)
+        model.write(rest, new.replace(opacity=torch.full_like(new.opacity, RESEED_OPACITY)))
         reseeded = rest.numel()
     return {"pruned": n, "split": n_split, "reseeded": reseeded}
 

@@ -1,7 +1,11 @@
 """Initial superquadrics spread over the occupied voxels, class by class and object by object.
 
 1. Each class's occupied voxels are split into connected components (26-neighbourhood; Open3D's
-   DBSCAN on voxel indices): the objects of the class — every cone, every pedestrian.
+   DBSCAN on voxel indices): the objects of the class — every cone, every pedestrian. Thin
+   parts of a thicker object (what a morphological opening with a 3x3x3 cube removes: anything
+   under 3 voxels thick, such as a handle, a fin or a tree trunk under its crown) of at least
+   ``THIN_PART_VOXELS`` voxels become objects of their own; k-means over the whole object
+   would never spend a primitive on them.
 2. Primitives are shared out among the classes present in proportion to ``count^0.75`` (small
    classes get relatively more), with at least one per component where the budget allows
    (a scene with 13 one-voxel cones gives the cones 13 primitives, not the 3 their voxel count
@@ -22,6 +26,8 @@ import math
 import torch
 
 from ..core.classes import NUM_SEMANTIC
+
+THIN_PART_VOXELS = 16  # thin parts at least this large are objects of their own
 from ..core.grid import GridSpec
 from ..core.superquadrics import ParamRanges, Superquadrics, matrix_to_quat
 
@@ -133,6 +139,42 @@ def components(points: torch.Tensor) -> torch.Tensor:
     return torch.from_numpy(lab.astype(np.int64))
 
 
+def opening(mask: torch.Tensor) -> torch.Tensor:
+    """Morphological opening of an ``(X, Y, Z)`` bool volume with a 3x3x3 cube (outside the grid
+    counts as occupied, so the border does not erode)."""
+    x = mask[None, None].float()
+    eroded = -torch.nn.functional.max_pool3d(-x, 3, stride=1, padding=1)
+    return torch.nn.functional.max_pool3d(eroded, 3, stride=1, padding=1)[0, 0] > 0.5
+
+
+def voxel_objects(mask: torch.Tensor) -> torch.Tensor:
+    """Object labels ``(M,)`` (0..K-1) of the voxels ``torch.nonzero(mask)``: connected components,
+    with each thin part (removed by :func:`opening`, at least ``THIN_PART_VOXELS`` voxels, not the
+    whole component) split off as an object of its own."""
+    idx = torch.nonzero(mask)
+    comp = components(idx)
+    if idx.shape[0] < THIN_PART_VOXELS:
+        return comp
+    thin = ~opening(mask)[tuple(idx.T)]
+    if not thin.any() or thin.all():
+        return comp
+    sub = components(idx[thin])
+    sizes = torch.bincount(sub)
+    big = sizes[sub] >= THIN_PART_VOXELS
+    # a thin part is split off only if its component also has thick voxels
+    has_thick = torch.zeros(int(comp.max()) + 1, dtype=torch.bool)
+    has_thick[comp[~thin]] = True
+    split = big & has_thick[comp[thin]]
+    if not split.any():
+        return comp
+    out = comp.clone()
+    k = int(comp.max()) + 1
+    ids = torch.unique(sub[split], return_inverse=True)[1]
+    where = torch.nonzero(thin).reshape(-1)[split]
+    out[where] = k + ids
+    return torch.unique(out, return_inverse=True)[1]
+
+
 def cluster_primitive(points: torch.Tensor, voxel: float, eps1: float, ranges: ParamRanges):
     """Mean, scales (3,), quaternion (4,) of a primitive covering ``points`` ``(M, 3)``."""
     mean = points.mean(0)
@@ -179,7 +221,7 @@ def initialize(
     objects: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
     n_objects = torch.zeros_like(counts)
     for c in torch.nonzero(counts).reshape(-1).tolist():
-        comp = components(torch.nonzero(occ & (lab == c)))
+        comp = voxel_objects(occ & (lab == c))
         objects[c] = (comp, torch.bincount(comp))
         n_objects[c] = objects[c][1].numel()
     alloc = allocate(counts, num_primitives, minimum=n_objects)
