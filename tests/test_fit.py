@@ -304,21 +304,39 @@ def test_cli_fit_help_states_the_config_defaults():
 def test_thin_parts_of_an_object_get_their_own_primitive():
     from quadtk.fit.init import THIN_PART_VOXELS, voxel_objects
 
-    grid = GridSpec((0.0, 0.0, 0.0), 0.5, (24, 24, 12))
+    grid = GridSpec((0.0, 0.0, 0.0), 0.5, (32, 24, 12))
     labels = torch.full(grid.shape, 17, dtype=torch.uint8)
     labels[2:14, 2:14, 1:9] = 15  # a block, 12 x 12 x 8
-    labels[14:22, 7:9, 4:6] = 15  # a 2 x 2 bar sticking out of it, 8 long (32 voxels)
+    labels[14:30, 7:9, 4:6] = 15  # a 2 x 2 bar sticking out of it, 16 long (64 voxels)
     labels[20:23, 20:23, 0:2] = 15  # a separate small piece
-    objects = voxel_objects(labels == 15)
-    assert int(objects.max()) + 1 == 3
+    objects, is_thin = voxel_objects(labels == 15)
+    assert int(objects.max()) + 1 == 3 and is_thin.tolist().count(True) == 1
     idx = torch.nonzero(labels == 15)
     bar = (idx[:, 0] >= 14) & (idx[:, 1] < 10)
     assert objects[bar].unique().numel() == 1 and not (objects[~bar] == objects[bar][0]).any()
+    assert is_thin[objects[bar][0]]
     assert int(bar.sum()) >= THIN_PART_VOXELS
     # the bar gets a primitive of its own even though k-means over the block would not spend one
     # (with 4 primitives, k-means over the whole block + bar gives the bar none)
     init = initialize(labels, grid, 4, seed=0)
     x, y = init.means[0, :, 0], init.means[0, :, 1]
-    on_bar = (x > 7.0) & (x < 11.0) & (y > 3.5) & (y < 4.5)  # centred on the bar (x 7..11 m, y 3.5..4.5 m)
+    on_bar = (x > 7.0) & (x < 15.0) & (y > 3.5) & (y < 4.5)  # centred on the bar (x 7..15 m, y 3.5..4.5 m)
     thin = init.scales[0].sort(-1).values[:, :2].max(-1).values < 1.0  # and as thin as it (1 m)
     assert (on_bar & thin).any()
+
+
+def test_thin_parts_are_cut_into_straight_pieces():
+    from quadtk.fit.init import box_fill, pieces
+
+    def centres(mask):
+        return torch.nonzero(mask).double() * 0.5
+
+    u = torch.zeros(16, 4, 24, dtype=torch.bool)
+    u[0:12, 0:2, 0:2] = u[0:12, 0:2, 22:24] = u[10:12, 0:2, 0:24] = True  # a U of three 2x2 bars
+    plate = torch.zeros(16, 4, 24, dtype=torch.bool)
+    plate[0:12, 0:2, 0:20] = True
+    assert box_fill(centres(plate), 0.5) == pytest.approx(1.0)
+    assert box_fill(centres(u), 0.5) < 0.4
+    gen = torch.Generator().manual_seed(0)
+    assert pieces(centres(plate), 0.5, gen) == 1
+    assert 3 <= pieces(centres(u), 0.5, gen) <= 5  # three bars (k-means cuts at the corners)

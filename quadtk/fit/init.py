@@ -5,13 +5,14 @@
    parts of a thicker object (what a morphological opening with a 3x3x3 cube removes: anything
    under 3 voxels thick, such as a handle, a fin or a tree trunk under its crown) of at least
    ``THIN_PART_VOXELS`` voxels become objects of their own; k-means over the whole object
-   would never spend a primitive on them.
+   would never spend a primitive on them. A thin part needs as many primitives as it has
+   straight pieces (:func:`pieces`: a U-shaped handle of three bars gets four).
 2. Primitives are shared out among the classes present in proportion to ``count^0.75`` (small
    classes get relatively more), with at least one per component where the budget allows
    (a scene with 13 one-voxel cones gives the cones 13 primitives, not the 3 their voxel count
    would earn; without this the fit has to find the other ten by re-seeding, and mostly does not).
-3. Within a class the same rule shares its primitives among its components, and each
-   component's voxels are split into that many clusters by k-means (k-means++ seeding).
+3. Within a class the same rule shares its primitives among its objects (with those minimums),
+   and each object's voxels are split into that many clusters by k-means (k-means++ seeding).
 
 A cluster becomes a primitive of its class with the cluster's mean, the principal axes of its
 covariance as rotation, and semi-axes from the spread along them (a uniform box of half-width
@@ -27,7 +28,9 @@ import torch
 
 from ..core.classes import NUM_SEMANTIC
 
-THIN_PART_VOXELS = 16  # thin parts at least this large are objects of their own
+THIN_PART_VOXELS = 64  # thin parts at least this large are objects of their own
+THIN_FILL = 0.45  # ... split into pieces that each fill at least this much of their box
+MAX_THIN_PIECES = 8
 from ..core.grid import GridSpec
 from ..core.superquadrics import ParamRanges, Superquadrics, matrix_to_quat
 
@@ -147,32 +150,64 @@ def opening(mask: torch.Tensor) -> torch.Tensor:
     return torch.nn.functional.max_pool3d(eroded, 3, stride=1, padding=1)[0, 0] > 0.5
 
 
-def voxel_objects(mask: torch.Tensor) -> torch.Tensor:
-    """Object labels ``(M,)`` (0..K-1) of the voxels ``torch.nonzero(mask)``: connected components,
-    with each thin part (removed by :func:`opening`, at least ``THIN_PART_VOXELS`` voxels, not the
-    whole component) split off as an object of its own."""
+def voxel_objects(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Objects of the voxels ``torch.nonzero(mask)``: connected components, with each thin part
+    (removed by :func:`opening`, at least ``THIN_PART_VOXELS`` voxels, not the whole component)
+    split off as an object of its own.
+
+    Returns:
+        ``(M,)`` object labels 0..K-1 and ``(K,)`` bool, which objects are split-off thin parts.
+    """
     idx = torch.nonzero(mask)
     comp = components(idx)
+    none = torch.zeros(int(comp.max()) + 1 if comp.numel() else 0, dtype=torch.bool)
     if idx.shape[0] < THIN_PART_VOXELS:
-        return comp
+        return comp, none
     thin = ~opening(mask)[tuple(idx.T)]
     if not thin.any() or thin.all():
-        return comp
+        return comp, none
     sub = components(idx[thin])
-    sizes = torch.bincount(sub)
-    big = sizes[sub] >= THIN_PART_VOXELS
+    big = torch.bincount(sub)[sub] >= THIN_PART_VOXELS
     # a thin part is split off only if its component also has thick voxels
-    has_thick = torch.zeros(int(comp.max()) + 1, dtype=torch.bool)
+    has_thick = torch.zeros(none.numel(), dtype=torch.bool)
     has_thick[comp[~thin]] = True
     split = big & has_thick[comp[thin]]
     if not split.any():
-        return comp
+        return comp, none
     out = comp.clone()
-    k = int(comp.max()) + 1
-    ids = torch.unique(sub[split], return_inverse=True)[1]
-    where = torch.nonzero(thin).reshape(-1)[split]
-    out[where] = k + ids
-    return torch.unique(out, return_inverse=True)[1]
+    k = none.numel()
+    out[torch.nonzero(thin).reshape(-1)[split]] = k + torch.unique(sub[split], return_inverse=True)[1]
+    is_thin = torch.arange(int(out.max()) + 1) >= k
+    used, out = torch.unique(out, return_inverse=True)
+    return out, is_thin[used]
+
+
+def box_fill(points: torch.Tensor, voxel: float) -> float:
+    """How much of its bounding box (extents to the voxel faces; the tighter of the axis-aligned
+    and the principal-axes box) a set of voxel centres ``(M, 3)`` fills: 1 for a box-shaped set,
+    ~0.5 for a ball, less for an L or a U."""
+    if points.shape[0] < 3:
+        return 1.0
+    p = points.double() - points.double().mean(0)
+    fills = []
+    for proj in (p, p @ torch.linalg.eigh(p.T @ p)[1]):
+        extent = proj.max(0).values - proj.min(0).values + voxel
+        fills.append(float(points.shape[0] * voxel**3 / extent.prod()))
+    return max(fills)
+
+
+def pieces(points: torch.Tensor, voxel: float, gen: torch.Generator) -> int:
+    """The fewest k-means clusters (at most ``MAX_THIN_PIECES``) into which a thin part splits
+    with every cluster filling at least ``THIN_FILL`` of its box: 4 for a U of three bars (k-means
+    cuts at the corners: two bars and two L-shaped corners), 1 for a plate or a disc. One
+    primitive per piece is the thin part's minimum."""
+    for k in range(1, MAX_THIN_PIECES + 1):
+        if k >= points.shape[0]:
+            return k
+        assign = kmeans(points, k, gen)
+        if all(box_fill(points[assign == j], voxel) >= THIN_FILL for j in range(k) if (assign == j).any()):
+            return k
+    return MAX_THIN_PIECES
 
 
 def cluster_primitive(points: torch.Tensor, voxel: float, eps1: float, ranges: ParamRanges):
@@ -217,22 +252,29 @@ def initialize(
     counts = torch.bincount(lab[occ].reshape(-1), minlength=NUM_SEMANTIC)
     counts[0] = 0
     centres = grid.centers(dtype=torch.float64)
-    # the objects of each class: (component labels, component sizes)
-    objects: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
-    n_objects = torch.zeros_like(counts)
-    for c in torch.nonzero(counts).reshape(-1).tolist():
-        comp = voxel_objects(occ & (lab == c))
-        objects[c] = (comp, torch.bincount(comp))
-        n_objects[c] = objects[c][1].numel()
-    alloc = allocate(counts, num_primitives, minimum=n_objects)
     voxel = min(grid.voxel_size)
+    # the objects of each class: (object labels, object sizes, minimum primitives per object)
+    objects: dict[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
+    need = torch.zeros_like(counts)
+    for c in torch.nonzero(counts).reshape(-1).tolist():
+        mask = occ & (lab == c)
+        obj, is_thin = voxel_objects(mask)
+        sizes = torch.bincount(obj)
+        floor = torch.ones_like(sizes)
+        if is_thin.any():
+            pts = centres[mask]
+            for o in torch.nonzero(is_thin).reshape(-1).tolist():
+                floor[o] = pieces(pts[obj == o], voxel, gen)
+        objects[c] = (obj, sizes, floor)
+        need[c] = floor.sum()
+    alloc = allocate(counts, num_primitives, minimum=need)
     means, scales, quats, classes = [], [], [], []
     for c in torch.nonzero(alloc).reshape(-1).tolist():
         pts = centres[occ & (lab == c)]  # same order as torch.nonzero above
-        comp, sizes = objects[c]
-        per_object = allocate(sizes, int(alloc[c]))
+        obj, sizes, floor = objects[c]
+        per_object = allocate(sizes, int(alloc[c]), minimum=floor)
         for o in torch.nonzero(per_object).reshape(-1).tolist():
-            opts = pts[comp == o]
+            opts = pts[obj == o]
             assign = kmeans(opts, int(per_object[o]), gen)
             for j in range(int(assign.max()) + 1):
                 sel = opts[assign == j]
