@@ -437,8 +437,8 @@ def section(res: dict, T: dict, meta: dict) -> str:
     L = [MARK_START,
          f"## Fitting: superquadrics vs Gaussians (`benchmarks/bench_fit.py`, {meta['date']})",
          "",
-         f"Machine: {meta['cpu']}, {meta['cores']} cores visible, shared with other jobs (load average "
-         f"{meta['load_before']} before, {meta['load_after']} after); threads: {meta['threads']} (Taichi and torch); "
+         f"Machine: {meta['cpu']}, {meta['cores']} cores visible (load average "
+         f"{meta['load_before']} before, {meta['load_after']} after; the benchmark's own two threads make ~2); threads: {meta['threads']} (Taichi and torch); "
          f"torch {torch.__version__}, Python {platform.python_version()}. Total run {meta['total_s'] / 60:.1f} min.",
          "",
          f"Command: `{meta['command']}`",
