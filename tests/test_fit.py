@@ -1,6 +1,7 @@
 """Fitting: metrics, losses, initialisation, recovery of a known scene, the CLI and dataset mode."""
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -340,3 +341,41 @@ def test_thin_parts_are_cut_into_straight_pieces():
     gen = torch.Generator().manual_seed(0)
     assert pieces(centres(plate), 0.5, gen) == 1
     assert 3 <= pieces(centres(u), 0.5, gen) <= 5  # three bars (k-means cuts at the corners)
+
+
+def _densify_case():
+    from quadtk.fit.fitter import _Model
+
+    grid = GridSpec((0.0, 0.0, 0.0), 0.5, (16, 16, 8))
+    labels = torch.full(grid.shape, 17, dtype=torch.uint8)
+    labels[2:6, 2:6, 1:5] = 4  # a car block
+    labels[9:15, 8:14, 0:2] = 10  # a slab of another class
+    cfg = FitConfig(primitives=8)
+    model = _Model(initialize(labels, grid, 8, seed=0), grid, cfg, "cpu")
+    return grid, labels.long(), model
+
+
+@pytest.mark.parametrize("kind", ["faded", "collapsed"])
+def test_prune_and_split_reuses_useless_primitives(kind):
+    from quadtk.fit.fitter import RESEED_OPACITY, densify
+
+    grid, target, model = _densify_case()
+    with torch.no_grad():
+        if kind == "faded":
+            model.params["opacity"][:, [0, 1]] = -5.0  # opacity 0.007
+        else:  # shrunk to a sliver between voxel centres: no mass at any centre
+            model.params["log_scales"][:, [0, 1]] = math.log(0.1)
+            model.params["means"][:, [0, 1]] = torch.tensor([[3.0, 3.0, 3.0], [6.0, 6.0, 2.0]])
+    before = {k: v.detach().clone() for k, v in model.params.items()}
+    pred = torch.full_like(target, 17)  # nothing predicted: every ground-truth voxel is missed
+    rec = densify(model, pred, target, None, torch.Generator().manual_seed(0))
+    assert rec == {"pruned": 2, "split": 1, "reseeded": 1}
+    after = model.superquadrics()
+    changed = {i for i in range(8) if not torch.equal(model.params["means"][0, i], before["means"][0, i])}
+    assert {0, 1} <= changed and len(changed) == 3  # the two freed slots and the split parent
+    assert model.params["means"].shape[1] == 8  # P is kept
+    op = after.opacity[0, [0, 1]].detach()
+    assert torch.isclose(op, torch.tensor(RESEED_OPACITY)).sum() == 1  # one slot re-seeded ...
+    cls = after.semantics[0].argmax(-1)
+    assert set(cls[[0, 1]].tolist()) <= {4, 10}  # ... both with a class of the missed voxels
+
