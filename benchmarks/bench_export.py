@@ -30,14 +30,11 @@ import tempfile
 import time
 from pathlib import Path
 
-os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
-os.environ.setdefault("QUADTK_THREADS", "2")
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, os.environ["QUADTK_THREADS"])
-
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+
+import benchmarks._env  # noqa: E402, F401  (thread and Taichi defaults, before torch)
 
 import torch  # noqa: E402
 

@@ -49,14 +49,11 @@ import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
-os.environ.setdefault("QUADTK_THREADS", "2")
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, os.environ["QUADTK_THREADS"])
-
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+
+import benchmarks._env  # noqa: E402, F401  (thread and Taichi defaults, before torch)
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -418,13 +415,17 @@ def tables(res: dict) -> dict[str, tuple[list[str], list[list[str]]]]:
             rows.append([str(r["seed"]), r["shape"], str(r["P"]), _f(r["iou"]), _f(r["miou"]), _f(r["seconds"], 1),
                          _pairs(r["pairs"]), str(r["iterations"]), ", ".join(f"{c} {v:.2f}" for v, c in low)])
         T["full_runs"] = (hdr, rows)
-        Pm = max(res["full_budgets"])
-        a, b = res["full"][("superquadric", 1600 if 1600 in res["full_budgets"] else Pm)], res["full"][
-            ("gaussian", 1600 if 1600 in res["full_budgets"] else Pm)]
+        Pc = _class_budget(res["full_budgets"])
+        a, b = res["full"][("superquadric", Pc)], res["full"][("gaussian", Pc)]
         hdr = ["class", "superquadric", "gaussian"]
         T["full_per_class"] = (hdr, [[c, _f(a["per_class"][c]), _f(b["per_class"][c])] for c in CLASS_NAMES[1:17]
                                      if a["per_class"][c] is not None or b["per_class"][c] is not None])
     return T
+
+
+def _class_budget(budgets) -> int:
+    """The full-grid budget of the per-class table: 1600 (the issue's headline) if swept, else the largest."""
+    return 1600 if 1600 in budgets else max(budgets)
 
 
 def _md(hdr, rows) -> list[str]:
@@ -479,7 +480,7 @@ def section(res: dict, T: dict, meta: dict) -> str:
     L += [""] + _md(*T["objects"])
     if "full" in T:
         fs = ", ".join(map(str, res["full_seeds"]))
-        Pc = 1600 if 1600 in res["full_budgets"] else max(res["full_budgets"])
+        Pc = _class_budget(res["full_budgets"])
         L += ["", f"### Full grid (200x200x16): {len(res['full_seeds'])} scenes (seeds {fs}; seed 0 is the built-in "
                   f"default), at most {res['full_iters']} iterations", "",
               "Mean over the scenes [min, max]; pooled = confusion matrices summed over the scenes.", ""]

@@ -253,25 +253,24 @@ def initialize(
     counts[0] = 0
     centres = grid.centers(dtype=torch.float64)
     voxel = min(grid.voxel_size)
-    # the objects of each class: (object labels, object sizes, minimum primitives per object)
-    objects: dict[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
+    # the objects of each class: (voxel centres, object labels, object sizes, minimum primitives
+    # per object); centres and labels in the order of torch.nonzero(mask)
+    objects: dict[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]] = {}
     need = torch.zeros_like(counts)
     for c in torch.nonzero(counts).reshape(-1).tolist():
         mask = occ & (lab == c)
         obj, is_thin = voxel_objects(mask)
+        pts = centres[mask]
         sizes = torch.bincount(obj)
         floor = torch.ones_like(sizes)
-        if is_thin.any():
-            pts = centres[mask]
-            for o in torch.nonzero(is_thin).reshape(-1).tolist():
-                floor[o] = pieces(pts[obj == o], voxel, gen)
-        objects[c] = (obj, sizes, floor)
+        for o in torch.nonzero(is_thin).reshape(-1).tolist():
+            floor[o] = pieces(pts[obj == o], voxel, gen)
+        objects[c] = (pts, obj, sizes, floor)
         need[c] = floor.sum()
     alloc = allocate(counts, num_primitives, minimum=need)
     means, scales, quats, classes = [], [], [], []
     for c in torch.nonzero(alloc).reshape(-1).tolist():
-        pts = centres[occ & (lab == c)]  # same order as torch.nonzero above
-        obj, sizes, floor = objects[c]
+        pts, obj, sizes, floor = objects[c]
         per_object = allocate(sizes, int(alloc[c]), minimum=floor)
         for o in torch.nonzero(per_object).reshape(-1).tolist():
             opts = pts[obj == o]
