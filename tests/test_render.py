@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 
 import numpy as np
@@ -75,6 +76,46 @@ def test_worker_failure_is_one_line_render_error(monkeypatch):
     with pytest.raises(R.RenderError) as info:
         R.render_meshes([], 32, 32)
     assert "\n" not in str(info.value) and "offscreen renderer failed" in str(info.value)
+
+
+def test_hung_worker_is_killed_and_named(monkeypatch, tmp_path):
+    """A worker that never finishes is killed after its time limit, on every attempt, and the
+    error says which stage it hung in."""
+    pids = tmp_path / "pids"
+    hang = f"import os, time; open({str(pids)!r}, 'a').write(f'{{os.getpid()}}\\n'); time.sleep(600)"
+    monkeypatch.setattr(R, "_worker_command", lambda job_dir: [sys.executable, "-c", hang])
+    monkeypatch.setattr(R, "_attempt_timeout", lambda *a: 1.0)
+    with pytest.raises(R.RenderError) as info:
+        R.render_meshes([], 32, 32)
+    msg = str(info.value)
+    assert "\n" not in msg and "hung while starting Python" in msg and f"{R._ATTEMPTS} attempts" in msg
+    started = [int(x) for x in pids.read_text().split()]
+    assert len(started) == R._ATTEMPTS
+    for pid in started:  # killed and reaped: no such process any more
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+
+
+def test_worker_that_hangs_once_is_retried(renderer, monkeypatch, tmp_path):
+    """The first attempt hangs after writing its stage, the second renders: the image comes back."""
+    flag = tmp_path / "hung-once"
+    real = R._worker_command
+
+    def command(job_dir):
+        if flag.exists():
+            return real(job_dir)
+        flag.touch()
+        return [sys.executable, "-c", f"open({str(job_dir / 'stage')!r}, 'w').write('3'); import time; time.sleep(600)"]
+
+    monkeypatch.setattr(R, "_worker_command", command)
+    monkeypatch.setattr(R, "_attempt_timeout", lambda *a: 30.0)
+    img = R.render_item(_boxes(), width=64, height=48)
+    assert flag.exists() and img.shape == (48, 64, 3) and _has_colour(img, PALETTE[4], min_pixels=5)
+
+
+def test_attempt_timeout_grows_with_the_job():
+    assert R._attempt_timeout(0, 64 * 48) >= 60
+    assert R._attempt_timeout(2_000_000, 1600 * 1200) > R._attempt_timeout(1000, 320 * 240) + 100
 
 
 def test_bev_map_top_most_class_and_orientation(tmp_path):

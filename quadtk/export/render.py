@@ -9,7 +9,12 @@ Python subprocess (this file run as a script, importing only numpy and Open3D): 
 that cannot start, or crashes inside Filament, then becomes a one-line :class:`RenderError`
 instead of killing the caller, and Filament's console chatter stays out of the caller's output.
 (In-process rendering, ``isolate=False``, also works with Open3D 0.20, which allows several
-renderers per process.)
+renderers per process.) A render normally takes 1-3 s, even for 850k triangles at 800x640 on 2
+CPU cores; Filament on Mesa has been seen to hang, rarely (once in CI, never in 100 tries here),
+so each attempt has a time limit scaled to the mesh (:func:`_attempt_timeout`), a hung worker is
+killed and the render is tried again, up to ``_ATTEMPTS`` times, and the error names the stage it
+hung in. The worker leaves with ``os._exit`` once the image is on disk, skipping Filament's
+teardown.
 
 Colours: lighting is baked into the vertex colours (Lambert with a fixed sun plus ambient,
 clamped at 1) and drawn with the unlit shader and post-processing off, so faces facing the sun
@@ -39,7 +44,8 @@ __all__ = [
 ]
 
 _SUN = np.array([0.3, 0.4, 1.0]) / np.linalg.norm([0.3, 0.4, 1.0])
-_WORKER_TIMEOUT_S = 300
+_ATTEMPTS = 3
+_STAGES = ("starting Python", "importing Open3D", "creating the renderer", "drawing", "saving the image")
 
 
 class RenderError(RuntimeError):
@@ -181,7 +187,7 @@ def render_meshes(
         np.savez(Path(tmp) / "mesh.npz", vertices=v, triangles=t, colors=c)
         (Path(tmp) / "job.json").write_text(json.dumps(job))
         if isolate:
-            _run_worker(Path(tmp))
+            _run_worker(Path(tmp), _attempt_timeout(len(t), int(width) * int(height)))
         else:
             _worker_main(Path(tmp))
         return np.load(Path(tmp) / "image.npy")
@@ -193,16 +199,45 @@ def _worker_env() -> dict:
     return env
 
 
-def _run_worker(job_dir: Path) -> None:
-    try:
-        proc = subprocess.run(
-            [sys.executable, str(Path(__file__).resolve()), "--worker", str(job_dir)],
-            capture_output=True, text=True, timeout=_WORKER_TIMEOUT_S, env=_worker_env(),
+def _attempt_timeout(num_triangles: int, pixels: int) -> float:
+    """Seconds one render attempt may take: 60 s, plus 60 s per million triangles and per 4 Mpixel."""
+    return 60.0 + 60.0 * num_triangles / 1e6 + 60.0 * pixels / 4e6
+
+
+def _worker_command(job_dir: Path) -> list[str]:
+    return [sys.executable, str(Path(__file__).resolve()), "--worker", str(job_dir)]
+
+
+def _run_worker(job_dir: Path, timeout_s: float) -> None:
+    """Render ``job_dir`` in a fresh subprocess; kill and retry one that hangs (see module doc)."""
+    for _attempt in range(_ATTEMPTS):
+        (job_dir / "stage").write_text("0")
+        proc = subprocess.Popen(
+            _worker_command(job_dir),
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=_worker_env(),
+            start_new_session=True,
         )
-    except subprocess.TimeoutExpired:
-        raise RenderError(f"the offscreen renderer did not finish within {_WORKER_TIMEOUT_S} s") from None
-    if proc.returncode != 0 or not (job_dir / "image.npy").exists():
-        raise RenderError(_failure_line(proc.returncode, proc.stdout + "\n" + proc.stderr))
+        try:
+            output, _ = proc.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            _kill_group(proc)
+            continue
+        if proc.returncode != 0 or not (job_dir / "image.npy").exists():
+            raise RenderError(_failure_line(proc.returncode, output or ""))
+        return
+    stage = _STAGES[min(int((job_dir / "stage").read_text() or 0), len(_STAGES) - 1)]
+    raise RenderError(f"the offscreen renderer hung while {stage} ({_ATTEMPTS} attempts of {timeout_s:.0f} s each)")
+
+
+def _kill_group(proc: subprocess.Popen) -> None:
+    """Kill a worker and anything it started (its own session), and reap it."""
+    import signal
+
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):
+        proc.kill()
+    proc.communicate()
 
 
 def _failure_line(rc: int, output: str) -> str:
@@ -218,7 +253,12 @@ def _failure_line(rc: int, output: str) -> str:
 
 
 def _worker_main(job_dir: Path) -> None:
-    """Render ``job_dir/mesh.npz`` with ``job_dir/job.json`` into ``job_dir/image.npy``."""
+    """Render ``job_dir/mesh.npz`` with ``job_dir/job.json`` into ``job_dir/image.npy``.
+
+    Writes the index of the stage it is in (``_STAGES``) to ``job_dir/stage`` as it goes.
+    """
+    stage = job_dir / "stage"
+    stage.write_text("1")
     try:
         import open3d as o3d
         from open3d.visualization import rendering
@@ -226,6 +266,7 @@ def _worker_main(job_dir: Path) -> None:
         raise RenderError(f"Open3D is not installed or cannot be imported ({e})") from None
     job = json.loads((job_dir / "job.json").read_text())
     data = np.load(job_dir / "mesh.npz")
+    stage.write_text("2")
     try:
         renderer = rendering.OffscreenRenderer(job["width"], job["height"])
     except Exception as e:  # noqa: BLE001 - Open3D raises plain RuntimeError
@@ -243,8 +284,12 @@ def _worker_main(job_dir: Path) -> None:
         mat.shader = "defaultUnlit"
         scene.add_geometry("scene", m, mat)
     renderer.setup_camera(job["fov"], job["center"], job["eye"], job["up"])
+    stage.write_text("3")
     img = np.asarray(renderer.render_to_image())
-    np.save(job_dir / "image.npy", np.ascontiguousarray(img[..., :3]).astype(np.uint8))
+    stage.write_text("4")
+    part = job_dir / "image.part.npy"
+    np.save(part, np.ascontiguousarray(img[..., :3]).astype(np.uint8))
+    part.replace(job_dir / "image.npy")  # whole or absent: the parent reads it only after exit 0
 
 
 @lru_cache(maxsize=1)
@@ -483,3 +528,6 @@ if __name__ == "__main__" and len(sys.argv) == 3 and sys.argv[1] == "--worker":
     except RenderError as err:
         print(f"RENDER-ERROR: {err}", file=sys.stderr)
         sys.exit(3)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)  # the image is on disk; skip Filament's teardown (see module doc)
