@@ -326,6 +326,32 @@ def test_thin_parts_of_an_object_get_their_own_primitive():
     assert (on_bar & thin).any()
 
 
+def test_hollow_shell_is_a_thin_object_covered_by_slabs():
+    """A building as LiDAR ground truth has it (one-voxel facades and a roof, empty inside) is
+    thin through and through: it is a thin object, and its primitives start as slabs on its
+    faces, not as one blob over the empty inside. A solid block of the same size is not thin."""
+    from quadtk.fit.init import split_pieces, voxel_objects
+
+    grid = GridSpec((0.0, 0.0, 0.0), 0.5, (24, 20, 10))
+    labels = torch.full(grid.shape, 17, dtype=torch.uint8)
+    labels[2:20, 2:16, 0:8] = 15
+    solid = labels == 15
+    labels[3:19, 3:15, 0:7] = 17  # hollow: facades and a roof, one voxel thick
+    objects, is_thin = voxel_objects(labels == 15)
+    assert int(objects.max()) + 1 == 1 and is_thin.tolist() == [True]
+    assert voxel_objects(solid)[1].tolist() == [False]
+    pts = torch.nonzero(labels == 15).double() * 0.5
+    faces = split_pieces(pts, 0.5, torch.Generator().manual_seed(0))
+    # roof 18 x 14, two facades 18 x 7, two 12 x 7 (corners go to the face found first)
+    assert sorted(torch.bincount(faces).tolist(), reverse=True) == [252, 126, 126, 84, 84]
+    for P in (3, 5, 9):  # fewer than its faces (the largest get one each), one per face, more
+        init = initialize(labels, grid, P, seed=0)
+        assert init.num_primitives == P and (init.opacity[0] > 0.5).all()  # all placed, none spare
+        thickness = init.scales[0].min(-1).values  # semi-axis across the slab, metres
+        assert (thickness < 0.5).all(), (P, thickness)  # every primitive is a slab (under 2 voxels)
+    assert (initialize(labels, grid, 3, seed=0).means[0, :, 2] > 3.0).any()  # the roof, at z = 3.75 m
+
+
 def test_thin_parts_are_cut_into_straight_pieces():
     from quadtk.fit.init import box_fill, pieces
 

@@ -5,14 +5,20 @@
    parts of a thicker object (what a morphological opening with a 3x3x3 cube removes: anything
    under 3 voxels thick, such as a handle, a fin or a tree trunk under its crown) of at least
    ``THIN_PART_VOXELS`` voxels become objects of their own; k-means over the whole object
-   would never spend a primitive on them. A thin part needs as many primitives as it has
-   straight pieces (:func:`pieces`: a U-shaped handle of three bars gets four).
+   would never spend a primitive on them. A component that is thin through and through (a
+   hollow building as LiDAR ground truth has it: one-voxel facades and a roof, empty inside; a
+   wall; a plate) of that size is a thin object too. A thin object needs as many primitives as
+   it has straight pieces (:func:`split_pieces`: its planes by RANSAC, each cut by k-means until
+   every piece fills its box; a hollow building gets its faces, a U-shaped handle of three bars
+   four pieces), and its primitives start on those pieces (:func:`cover_pieces`), as slabs:
+   k-means over a shell cuts it into corner chunks whose primitives fill the empty inside.
 2. Primitives are shared out among the classes present in proportion to ``count^0.75`` (small
    classes get relatively more), with at least one per component where the budget allows
    (a scene with 13 one-voxel cones gives the cones 13 primitives, not the 3 their voxel count
    would earn; without this the fit has to find the other ten by re-seeding, and mostly does not).
 3. Within a class the same rule shares its primitives among its objects (with those minimums),
-   and each object's voxels are split into that many clusters by k-means (k-means++ seeding).
+   and each object's voxels are split into that many clusters by k-means (k-means++ seeding;
+   thin objects piece by piece).
 
 A cluster becomes a primitive of its class with the cluster's mean, the principal axes of its
 covariance as rotation, and semi-axes from the spread along them (a uniform box of half-width
@@ -164,8 +170,13 @@ def voxel_objects(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     if idx.shape[0] < THIN_PART_VOXELS:
         return comp, none
     thin = ~opening(mask)[tuple(idx.T)]
+    # a component that is thin through and through (a facade shell, a wall, a plate) is a thin
+    # object of its own when large enough: it needs one primitive per straight piece
+    thick_comp = torch.zeros(none.numel(), dtype=torch.bool)
+    thick_comp[comp[~thin]] = True
+    whole = ~thick_comp & (torch.bincount(comp, minlength=none.numel()) >= THIN_PART_VOXELS)
     if not thin.any() or thin.all():
-        return comp, none
+        return comp, whole
     sub = components(idx[thin])
     big = torch.bincount(sub)[sub] >= THIN_PART_VOXELS
     # a thin part is split off only if its component also has thick voxels
@@ -178,6 +189,7 @@ def voxel_objects(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     k = none.numel()
     out[torch.nonzero(thin).reshape(-1)[split]] = k + torch.unique(sub[split], return_inverse=True)[1]
     is_thin = torch.arange(int(out.max()) + 1) >= k
+    is_thin[:k] = whole
     used, out = torch.unique(out, return_inverse=True)
     return out, is_thin[used]
 
@@ -196,18 +208,104 @@ def box_fill(points: torch.Tensor, voxel: float) -> float:
     return max(fills)
 
 
+def _planes(points: torch.Tensor, voxel: float, seed: int) -> torch.Tensor:
+    """Plane labels ``(M,)`` of a thin object's voxel centres ``(M, 3)``: the largest plane found
+    by RANSAC (Open3D's ``segment_plane``, inliers within half a voxel: one layer of voxels), then
+    the largest among the rest, and so on while a plane holds at least ``max(8, 5 %)`` of the
+    points, at most ``MAX_THIN_PIECES`` planes. A plane parallel to an earlier one whose points
+    lie within a voxel of it (on average) is another layer of the same plate and joins it.
+    Points left over join the plane of their nearest labelled point. A hollow box (facades and a
+    roof) gives its faces."""
+    import numpy as np
+    import open3d as o3d
+
+    M = points.shape[0]
+    labels = torch.full((M,), -1, dtype=torch.long)
+    if M < 8:
+        return torch.zeros(M, dtype=torch.long)
+    o3d.utility.random.seed(seed)
+    xyz = points.double().numpy()
+    rest = np.arange(M)
+    least = max(8, int(0.05 * M))
+    found: list[tuple[np.ndarray, float]] = []  # (unit normal, offset) of each plane
+    for _ in range(4 * MAX_THIN_PIECES):
+        if rest.size < least or len(found) >= MAX_THIN_PIECES:
+            break
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz[rest]))
+        plane, inliers = pc.segment_plane(distance_threshold=0.5 * voxel, ransac_n=3, num_iterations=200)
+        if len(inliers) < least:
+            break
+        normal = np.asarray(plane[:3], dtype=np.float64)
+        norm = max(float(np.linalg.norm(normal)), 1e-12)
+        normal, offset = normal / norm, float(plane[3]) / norm
+        pts = xyz[rest[inliers]]
+        j = next((i for i, (n0, d0) in enumerate(found)
+                  if abs(float(n0 @ normal)) > 0.9 and float(np.abs(pts @ n0 + d0).mean()) <= 1.05 * voxel), None)
+        if j is None:
+            j = len(found)
+            found.append((normal, offset))
+        labels[torch.from_numpy(rest[inliers])] = j
+        rest = np.delete(rest, inliers)
+    if (labels < 0).all():
+        return torch.zeros(M, dtype=torch.long)
+    left = labels < 0
+    if left.any():
+        done = torch.nonzero(~left).reshape(-1)
+        near = torch.cdist(points[left].double(), points[done].double()).argmin(1)
+        labels[left] = labels[done[near]]
+    return labels
+
+
+def split_pieces(points: torch.Tensor, voxel: float, gen: torch.Generator) -> torch.Tensor:
+    """Piece labels ``(M,)`` of a thin object (a thin part, a facade shell, a plate): its planes
+    (:func:`_planes`), each cut into the fewest k-means clusters that each fill at least
+    ``THIN_FILL`` of their box (a flat U of three bars is one plane and three to five pieces: k-means
+    cuts at the corners), at most ``MAX_THIN_PIECES`` pieces in all (the largest planes first).
+    One primitive per piece is the object's minimum, and the pieces are where its primitives
+    start (:func:`initialize`)."""
+    seed = int(torch.randint(2**31 - 1, (1,), generator=gen))
+    planes = _planes(points, voxel, seed)
+    order = torch.argsort(torch.bincount(planes), descending=True).tolist()  # every plane is non-empty
+    out = torch.zeros_like(planes)
+    n = 0
+    for rank, j in enumerate(order):
+        sel = torch.nonzero(planes == j).reshape(-1)
+        pts = points[sel]
+        room = max(1, MAX_THIN_PIECES - n - (len(order) - rank - 1))  # leave one for each plane to come
+        assign = torch.zeros(sel.numel(), dtype=torch.long)
+        for k in range(2, min(room, sel.numel() - 1) + 1):
+            if all(box_fill(pts[assign == i], voxel) >= THIN_FILL for i in range(k - 1)):
+                break
+            assign = kmeans(pts, k, gen)
+        out[sel] = n + torch.unique(assign, return_inverse=True)[1]
+        n = int(out.max()) + 1
+    return out
+
+
 def pieces(points: torch.Tensor, voxel: float, gen: torch.Generator) -> int:
-    """The fewest k-means clusters (at most ``MAX_THIN_PIECES``) into which a thin part splits
-    with every cluster filling at least ``THIN_FILL`` of its box: 4 for a U of three bars (k-means
-    cuts at the corners: two bars and two L-shaped corners), 1 for a plate or a disc. One
-    primitive per piece is the thin part's minimum."""
-    for k in range(1, MAX_THIN_PIECES + 1):
-        if k >= points.shape[0]:
-            return k
-        assign = kmeans(points, k, gen)
-        if all(box_fill(points[assign == j], voxel) >= THIN_FILL for j in range(k) if (assign == j).any()):
-            return k
-    return MAX_THIN_PIECES
+    """How many straight pieces a thin object has (:func:`split_pieces`)."""
+    return int(split_pieces(points, voxel, gen).max()) + 1 if points.shape[0] else 0
+
+
+def cover_pieces(points: torch.Tensor, piece: torch.Tensor, n: int, gen: torch.Generator) -> torch.Tensor:
+    """Cluster labels ``(M,)`` (-1 = no cluster) putting ``n`` clusters on a thin object's pieces
+    ``piece`` ``(M,)``: one per piece when ``n`` equals their number; with more, the pieces share
+    them (:func:`allocate`) and k-means splits each piece; with fewer, the ``n`` largest pieces get
+    one each and the rest wait for the fitter's re-seeding (a blob over a whole shell would cover
+    its empty inside)."""
+    sizes = torch.bincount(piece)
+    share = allocate(sizes, n)
+    out = torch.full_like(piece, -1)
+    if int((share > 0).sum()) < int((sizes > 0).sum()):  # fewer than pieces: the largest only
+        keep = torch.argsort(sizes, descending=True)[:n]
+        share = torch.zeros_like(sizes)
+        share[keep] = 1
+    m = 0
+    for j in torch.nonzero(share).reshape(-1).tolist():
+        sel = torch.nonzero(piece == j).reshape(-1)
+        out[sel] = m + kmeans(points[sel], int(share[j]), gen)
+        m = int(out.max()) + 1
+    return out
 
 
 def cluster_primitive(points: torch.Tensor, voxel: float, eps1: float, ranges: ParamRanges):
@@ -255,7 +353,8 @@ def initialize(
     voxel = min(grid.voxel_size)
     # the objects of each class: (voxel centres, object labels, object sizes, minimum primitives
     # per object); centres and labels in the order of torch.nonzero(mask)
-    objects: dict[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]] = {}
+    # and the piece labels of each thin object's voxels
+    objects: dict[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, dict]] = {}
     need = torch.zeros_like(counts)
     for c in torch.nonzero(counts).reshape(-1).tolist():
         mask = occ & (lab == c)
@@ -263,18 +362,23 @@ def initialize(
         pts = centres[mask]
         sizes = torch.bincount(obj)
         floor = torch.ones_like(sizes)
+        parts = {}
         for o in torch.nonzero(is_thin).reshape(-1).tolist():
-            floor[o] = pieces(pts[obj == o], voxel, gen)
-        objects[c] = (pts, obj, sizes, floor)
+            parts[o] = split_pieces(pts[obj == o], voxel, gen)
+            floor[o] = int(parts[o].max()) + 1
+        objects[c] = (pts, obj, sizes, floor, parts)
         need[c] = floor.sum()
     alloc = allocate(counts, num_primitives, minimum=need)
     means, scales, quats, classes = [], [], [], []
     for c in torch.nonzero(alloc).reshape(-1).tolist():
-        pts, obj, sizes, floor = objects[c]
+        pts, obj, sizes, floor, parts = objects[c]
         per_object = allocate(sizes, int(alloc[c]), minimum=floor)
         for o in torch.nonzero(per_object).reshape(-1).tolist():
             opts = pts[obj == o]
-            assign = kmeans(opts, int(per_object[o]), gen)
+            if o in parts:
+                assign = cover_pieces(opts, parts[o], int(per_object[o]), gen)
+            else:
+                assign = kmeans(opts, int(per_object[o]), gen)
             for j in range(int(assign.max()) + 1):
                 sel = opts[assign == j]
                 if sel.numel() == 0:
