@@ -381,6 +381,39 @@ def _densify_case():
     return grid, labels.long(), model
 
 
+def test_leave_one_out_worth_matches_removing_each_primitive():
+    """Worth = right voxels lost minus wrong voxels freed when a primitive is removed, checked
+    against re-running the mixture without it (one class, so the class probabilities cannot
+    change): one inside a larger one is worth 0, one mostly over empty space less than 0."""
+    from quadtk.fit.fitter import leave_one_out_worth
+    from quadtk.ops import superquadric_mixture
+
+    grid = GridSpec((0.0, 0.0, 0.0), 0.5, (16, 16, 8))
+    target = torch.full(grid.shape, 17, dtype=torch.long)
+    target[2:8, 2:8, 1:5] = 4
+    target[10:14, 3:6, 0:2] = 0  # noise: counts for nothing
+    sq = Superquadrics.create(
+        means=[[2.5, 2.5, 1.5], [2.5, 2.5, 1.5], [1.5, 2.5, 1.5], [6.0, 6.0, 2.0], [3.75, 3.75, 2.25]],
+        scales=[[1.0, 1.0, 1.0], [0.5, 0.5, 0.5], [0.8, 1.2, 0.9], [0.8, 0.8, 0.8], [0.3, 0.3, 0.3]],
+        eps1=0.3, eps2=0.3, semantics=[4, 4, 4, 4, 4], dtype=torch.float64,
+    )
+    valid = torch.ones(grid.shape, dtype=torch.bool)
+    valid[:, :, 0] = False  # the bottom layer does not count
+    worth = leave_one_out_worth(sq, grid, 0.01, target, valid)
+
+    def occupied(s):
+        return superquadric_mixture(s, grid).labels()[0] != 17
+
+    full = occupied(sq)
+    sign = torch.where((target >= 1) & (target <= 16), 1, torch.where(target == 17, -1, 0)) * valid
+    for i in range(sq.num_primitives):
+        without = occupied(sq.select(torch.tensor([j for j in range(sq.num_primitives) if j != i])))
+        assert worth[i] == float((sign * (full & ~without)).sum()), i
+    assert worth[0] > 0 and worth[1] == 0  # the small one inside the large one is not needed
+    assert worth[3] < 0  # mostly outside the block: its voxels are false positives
+    assert worth[4] > 0  # alone on a corner of the block
+
+
 @pytest.mark.parametrize("kind", ["faded", "collapsed"])
 def test_prune_and_split_reuses_useless_primitives(kind):
     from quadtk.fit.fitter import RESEED_OPACITY, densify

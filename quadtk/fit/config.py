@@ -41,7 +41,7 @@ class FitConfig:
         densify_every: iterations between prune-and-split steps (0 = never).
         densify_fraction: at most this fraction of P (at least 2 from P = 8 on) is pruned and
             re-used at each step; only faded primitives and those worth under half a voxel
-            are pruned (see :mod:`quadtk.fit.fitter`).
+            (leave-one-out: redundant or harmful) are pruned (see :mod:`quadtk.fit.fitter`).
         densify_until: fraction of ``iters`` after which the set of primitives is frozen.
         patience: stop when the loss has not improved by ``min_improvement`` (relative) for
             this many iterations (0 = run all ``iters``).

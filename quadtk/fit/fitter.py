@@ -5,14 +5,19 @@ the loss against the grid's labels, step Adam. Every ``densify_every`` iteration
 ``densify_until`` of the run) the primitives are *pruned and split*, keeping P constant:
 
 1. each primitive's mass ``sum_v q_i(v)`` and error mass ``sum_v q_i(v) [v mispredicted]``
-   are read off the kernels' backward (gradients with respect to the opacities);
-2. up to ``k = densify_fraction * P`` (at least 2 from P = 8 on) primitives are removed: first
-   the faded ones (opacity below ``PRUNE_OPACITY``), then those *worth* less than
-   ``PRUNE_MASS`` = half a voxel, a primitive's worth being its mass on correctly predicted
-   voxels (``mass - error mass``). A primitive that alone predicts one voxel right (a traffic
-   cone) is worth at least 0.5 and stays; so does a small primitive on a thin part. (An earlier
-   rule pruned below half the median mass of the class and kept removing the one primitive on
-   a handle.)
+   are read off the kernels' backward (gradients with respect to the opacities), and its
+   *worth* is counted by leaving it out (:func:`leave_one_out_worth`): the voxels occupied in
+   the ground truth that only it keeps predicted occupied, minus the empty ones that only it
+   keeps occupied — exact, from ``1 - p' = (1 - p) / (1 - q_i)`` over its support pairs;
+2. up to ``k = densify_fraction * P`` (at least 2 from P = 8 on, at most the number of
+   primitives with an error mass over 2 voxels) primitives are removed: first the faded ones
+   (opacity below ``PRUNE_OPACITY``), then those worth less than ``PRUNE_MASS`` = half a voxel
+   (worth 0: fully overlapped by others, or covering only voxels still predicted empty; below
+   0: only false positives), smaller mass first. A primitive that alone predicts one voxel
+   right (a traffic cone) is worth 1 and stays; so does one on a thin part. (Earlier rules:
+   below half the median mass of the class, which kept removing the one primitive on a handle;
+   then mass on correctly predicted voxels, which never found the redundant primitives and
+   pruned nothing on the driving scenes.)
 3. half of the freed slots split the worst-fitting primitives (largest error mass) in two
    along their longest axis (two halves of half the extent, offset by half of it);
 4. the other half are re-seeded over the *missed regions* — ground-truth voxels of classes
@@ -43,7 +48,7 @@ from ..ops import superquadric_mixture
 from .config import FitConfig
 from .init import initialize
 
-PRUNE_MASS = 0.5  # prune primitives worth less than half a voxel (mass on correctly predicted voxels)
+PRUNE_MASS = 0.5  # prune primitives worth less than half a voxel (leave_one_out_worth)
 PRUNE_OPACITY = 0.1  # ... or below this opacity
 RESEED_OPACITY = 0.5  # opacity of re-seeded primitives
 
@@ -172,11 +177,51 @@ def _coverage(model: _Model, wrong: torch.Tensor) -> tuple[torch.Tensor, torch.T
 
 
 @torch.no_grad()
+def leave_one_out_worth(sq: Superquadrics, grid: GridSpec, threshold: float, target: torch.Tensor,
+                        valid: torch.Tensor | None) -> torch.Tensor:
+    """``(P,)`` what each primitive of scene 0 is worth to the prediction: the voxels it alone
+    keeps occupied that are occupied in ``target`` (classes 1..16), minus those it alone keeps
+    occupied that are empty there (17); noise and voxels outside ``valid`` count 0.
+
+    Removing primitive ``i`` changes a voxel's free probability exactly, ``1 - p' = (1 - p) /
+    (1 - q_i)`` (opacity plays no part in ``p_occ``), and the voxel stays predicted occupied
+    while ``p' * s > 1 - p'``, ``s`` its largest class probability (the argmax of ``probs``; ``s``
+    taken as unchanged). The pairs are those the mixture op evaluates (the twin's
+    :func:`~quadtk.ops.reference.contributing_pairs`). A primitive fully overlapped by others,
+    or covering only voxels still predicted empty, is worth 0; one that only adds false
+    positives is worth less.
+    """
+    from ..core.superquadrics import world_to_local
+    from ..ops.reference import Q_CAP, contributing_pairs
+    from ..ops.support import plan_support
+
+    sq = sq.map(lambda t: t[:1])
+    out = superquadric_mixture(sq, grid, threshold=threshold, check=False)
+    occ = out.occupancy[0].reshape(-1)
+    smax = (out.probs[0, :-1].amax(0).reshape(-1) / occ.clamp_min(1e-12)).clamp(1e-6, 1.0)
+    log_free = out.log_free[0].reshape(-1)
+    limit = torch.log(smax / (1.0 + smax))  # occupied while log(1 - p) < log(s / (1 + s))
+    occupied = log_free < limit
+    t = target.to(occ.device).reshape(-1)
+    sign = torch.where((t >= 1) & (t <= 16), 1.0, torch.where(t == EMPTY, -1.0, 0.0)).to(occ.dtype)
+    if valid is not None:
+        sign = sign * valid.to(occ.device).reshape(-1)
+    rot = world_to_local(sq.quats)
+    plan = plan_support(sq.means, rot, sq.scales, sq.eps1, grid, threshold, eps2=sq.eps2)
+    worth = torch.zeros(sq.num_primitives, dtype=occ.dtype, device=occ.device)
+    for pi, vi, q in contributing_pairs(sq.means, rot, torch.log(sq.scales), sq.eps1, sq.eps2, plan):
+        without = log_free[vi] - torch.log1p(-q.clamp_max(Q_CAP))
+        lost = occupied[vi] & (without >= limit[vi])
+        worth.index_add_(0, pi, sign[vi] * lost)
+    return worth.cpu()
+
+
+@torch.no_grad()
 def densify(model: _Model, pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | None,
             gen: torch.Generator) -> dict:
     """One prune-and-split step; returns counts for the log.
 
-    Prune: faded primitives, then those worth (mass on correctly predicted voxels) less than
+    Prune: faded primitives, then those worth (:func:`leave_one_out_worth`) less than
     ``PRUNE_MASS`` voxels, at most ``k``. Half of the freed slots split the primitives with the
     largest error mass along their longest axis; the rest re-seed the missed regions (see the
     module docstring).
@@ -192,13 +237,15 @@ def densify(model: _Model, pred: torch.Tensor, target: torch.Tensor, valid: torc
     with torch.enable_grad():
         mass, err_mass = _coverage(model, wrong.to(model.lo.device))
     sq = model.superquadrics().detach().to("cpu")
-    # a primitive's worth: its mass on correctly predicted voxels. Faded primitives (opacity <
-    # PRUNE_OPACITY: their class vote no longer counts; their geometry has usually collapsed into
-    # a sliver between voxel centres) go first, then those worth less than PRUNE_MASS voxels.
-    worth = torch.where(sq.opacity[0] < PRUNE_OPACITY, torch.full_like(mass, -1.0), mass - err_mass)
+    # a primitive's worth: the right voxels it alone keeps occupied minus the wrong ones
+    # (leave_one_out_worth). Faded primitives (opacity < PRUNE_OPACITY: their class vote no longer
+    # counts; their geometry has usually collapsed into a sliver between voxel centres) go first,
+    # then those worth less than PRUNE_MASS voxels (none: redundant or harmful), smaller first.
+    loo = leave_one_out_worth(model.superquadrics().detach(), model.grid, cfg.threshold, target, valid)
+    worth = torch.where(sq.opacity[0] < PRUNE_OPACITY, torch.full_like(mass, -1e9), loo.to(mass))
     # as many as there are primitives with real error mass (> 2 voxels) to split, at most k
     k = min(k, int((err_mass > 2.0).sum()))
-    order = torch.argsort(worth)
+    order = torch.argsort(worth + 0.49 * mass / (mass.max() + 1.0))  # ties: the smaller first
     pruned = order[:k][worth[order[:k]] < PRUNE_MASS]
     n = pruned.numel()
     if n < 2:

@@ -67,6 +67,24 @@ def _candidates(plan: SupportPlan, dense: bool):
         start = stop
 
 
+@torch.no_grad()
+def contributing_pairs(means, rot, log_scales, eps1, eps2, plan: SupportPlan, dense: bool = False):
+    """Yield ``(flat primitive index, flat voxel index, q_cut)`` of the pairs with ``q_cut > 0``,
+    in chunks of at most ``_CHUNK_PAIRS`` candidates (no autograd; arguments as :func:`accumulate`).
+
+    Flat indices: primitive ``b * P + i``, voxel ``b * N + (x * Y + y) * Z + z``.
+    """
+    B, P = means.shape[:2]
+    N = plan.grid.num_voxels
+    centres = plan.grid.centers(dtype=means.dtype, device=means.device).reshape(-1, 3)
+    flat = lambda t: t.reshape(B * P, *t.shape[2:])  # noqa: E731
+    m, R, ls, e1, e2 = flat(means), flat(rot), flat(log_scales), flat(eps1), flat(eps2)
+    for pi, vi in _candidates(plan, dense):
+        q = pair_occupancy(centres[vi % N] - m[pi], R[pi], ls[pi], e1[pi], e2[pi], plan.threshold)
+        mask = q > 0
+        yield pi[mask], vi[mask], q[mask]
+
+
 def accumulate(means, rot, log_scales, eps1, eps2, opacity, semantics, plan: SupportPlan, dense: bool = False):
     """Per-voxel sums of the mixture, differentiable with torch autograd.
 
@@ -88,13 +106,9 @@ def accumulate(means, rot, log_scales, eps1, eps2, opacity, semantics, plan: Sup
     m, R, ls, e1, e2 = flat(means), flat(rot), flat(log_scales), flat(eps1), flat(eps2)
 
     keep_p, keep_v = [], []
-    with torch.no_grad():
-        for pi, vi in _candidates(plan, dense):
-            d = centres[vi % N] - m[pi]
-            q = pair_occupancy(d, R[pi], ls[pi], e1[pi], e2[pi], plan.threshold)
-            mask = q > 0
-            keep_p.append(pi[mask])
-            keep_v.append(vi[mask])
+    for pi, vi, _ in contributing_pairs(means, rot, log_scales, eps1, eps2, plan, dense):
+        keep_p.append(pi)
+        keep_v.append(vi)
     pi = torch.cat(keep_p) if keep_p else torch.zeros(0, dtype=torch.long, device=means.device)
     vi = torch.cat(keep_v) if keep_v else torch.zeros(0, dtype=torch.long, device=means.device)
 
