@@ -240,7 +240,7 @@ def densify(model: _Model, pred: torch.Tensor, target: torch.Tensor, valid: torc
     # a primitive's worth: the right voxels it alone keeps occupied minus the wrong ones
     # (leave_one_out_worth). Faded primitives (opacity < PRUNE_OPACITY: their class vote no longer
     # counts; their geometry has usually collapsed into a sliver between voxel centres) go first,
-    # then those worth less than PRUNE_MASS voxels (none: redundant or harmful), smaller first.
+    # then those worth less than PRUNE_MASS voxels (0 or less: redundant or harmful), smaller first.
     loo = leave_one_out_worth(model.superquadrics().detach(), model.grid, cfg.threshold, target, valid)
     worth = torch.where(sq.opacity[0] < PRUNE_OPACITY, torch.full_like(mass, -1e9), loo.to(mass))
     # as many as there are primitives with real error mass (> 2 voxels) to split, at most k
