@@ -60,7 +60,7 @@ import torch  # noqa: E402
 
 from quadtk.core.classes import CLASS_NAMES, EMPTY  # noqa: E402
 from quadtk.core.grid import GridSpec  # noqa: E402
-from quadtk.data.scenes import default_scene, generate_scene  # noqa: E402
+from quadtk.data.scenes import generate_scene  # noqa: E402
 from quadtk.fit import FitConfig, fit  # noqa: E402
 from quadtk.io.atomic import atomic_path  # noqa: E402
 from quadtk.metrics import OccupancyMetrics, occupancy_metrics  # noqa: E402
@@ -317,7 +317,7 @@ def bench(args, console) -> dict:
     full_seeds = [int(s) for s in str(args.full_seeds).split(",") if s.strip()]
     if args.full:
         for s in full_seeds:
-            labels = default_scene()[0] if s == 0 else generate_scene(s)
+            labels = generate_scene(s, FULL_GRID)  # seed 0 is default_scene()
             for P in full_budgets:
                 for shape in SHAPES:
                     r = run_fit(labels, FULL_GRID, shape, best_loss[shape], P, args.full_iters)

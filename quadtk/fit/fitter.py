@@ -161,16 +161,14 @@ class _Model:
         self.reset_state(slots)
 
 
-def _coverage(model: _Model, wrong: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _coverage(sq: Superquadrics, grid: GridSpec, threshold: float, wrong: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``(P,)`` mass ``sum_v q_i(v)`` and error mass ``sum_v q_i(v) [v wrong]`` of each primitive.
 
     Both come from the gradient of ``sum_v w(v) * weight(v)`` with respect to the opacities
     (``weight = sum_i a_i q_i``), for ``w = 1`` and ``w = wrong``.
     """
-    sq = model.superquadrics().detach()
     opacity = sq.opacity.clone().requires_grad_(True)
-    out = superquadric_mixture(sq.replace(opacity=opacity), model.grid, threshold=model.cfg.threshold,
-                               semantics=False, check=False)
+    out = superquadric_mixture(sq.replace(opacity=opacity), grid, threshold=threshold, semantics=False, check=False)
     (mass,) = torch.autograd.grad(out.weight.sum(), opacity, retain_graph=True)
     (err,) = torch.autograd.grad((out.weight[0] * wrong.to(out.weight)).sum(), opacity)
     return mass[0].detach().cpu(), err[0].detach().cpu()
@@ -234,18 +232,20 @@ def densify(model: _Model, pred: torch.Tensor, target: torch.Tensor, valid: torc
         wrong &= valid
     if k < 2 or not wrong.any():
         return {"pruned": 0, "split": 0, "reseeded": 0}
+    current = model.superquadrics().detach()
     with torch.enable_grad():
-        mass, err_mass = _coverage(model, wrong.to(model.lo.device))
-    sq = model.superquadrics().detach().to("cpu")
+        mass, err_mass = _coverage(current, model.grid, cfg.threshold, wrong.to(model.lo.device))
+    sq = current.to("cpu")
     # a primitive's worth: the right voxels it alone keeps occupied minus the wrong ones
     # (leave_one_out_worth). Faded primitives (opacity < PRUNE_OPACITY: their class vote no longer
     # counts; their geometry has usually collapsed into a sliver between voxel centres) go first,
     # then those worth less than PRUNE_MASS voxels (0 or less: redundant or harmful), smaller first.
-    loo = leave_one_out_worth(model.superquadrics().detach(), model.grid, cfg.threshold, target, valid)
-    worth = torch.where(sq.opacity[0] < PRUNE_OPACITY, torch.full_like(mass, -1e9), loo.to(mass))
+    loo = leave_one_out_worth(current, model.grid, cfg.threshold, target, valid)
+    worth = torch.where(sq.opacity[0] < PRUNE_OPACITY, torch.full_like(mass, -math.inf), loo.to(mass))
     # as many as there are primitives with real error mass (> 2 voxels) to split, at most k
     k = min(k, int((err_mass > 2.0).sum()))
-    order = torch.argsort(worth + 0.49 * mass / (mass.max() + 1.0))  # ties: the smaller first
+    order = torch.argsort(mass)  # by worth, and equal worth by mass, smaller first
+    order = order[torch.argsort(worth[order], stable=True)]
     pruned = order[:k][worth[order[:k]] < PRUNE_MASS]
     n = pruned.numel()
     if n < 2:

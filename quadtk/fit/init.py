@@ -180,9 +180,7 @@ def voxel_objects(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     sub = components(idx[thin])
     big = torch.bincount(sub)[sub] >= THIN_PART_VOXELS
     # a thin part is split off only if its component also has thick voxels
-    has_thick = torch.zeros(none.numel(), dtype=torch.bool)
-    has_thick[comp[~thin]] = True
-    split = big & has_thick[comp[thin]]
+    split = big & thick_comp[comp[thin]]
     if not split.any():
         return comp, none
     out = comp.clone()
@@ -293,13 +291,8 @@ def cover_pieces(points: torch.Tensor, piece: torch.Tensor, n: int, gen: torch.G
     them (:func:`allocate`) and k-means splits each piece; with fewer, the ``n`` largest pieces get
     one each and the rest wait for the fitter's re-seeding (a blob over a whole shell would cover
     its empty inside)."""
-    sizes = torch.bincount(piece)
-    share = allocate(sizes, n)
+    share = allocate(torch.bincount(piece), n)  # fewer than pieces: one each, largest first
     out = torch.full_like(piece, -1)
-    if int((share > 0).sum()) < int((sizes > 0).sum()):  # fewer than pieces: the largest only
-        keep = torch.argsort(sizes, descending=True)[:n]
-        share = torch.zeros_like(sizes)
-        share[keep] = 1
     m = 0
     for j in torch.nonzero(share).reshape(-1).tolist():
         sel = torch.nonzero(piece == j).reshape(-1)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-from .support import SupportPlan
+from .support import SupportPlan, segments
 
 # Numerical constants shared with the Taichi kernels.
 T_FLOOR = 1e-6  # |t| is floored here before its logarithm (metres)
@@ -56,8 +56,7 @@ def _candidates(plan: SupportPlan, dense: bool):
             stop += 1
         c = counts[start:stop]
         if acc:
-            owner = torch.repeat_interleave(torch.arange(start, stop, device=dev), c)
-            local = torch.arange(acc, device=dev) - (torch.cumsum(c, 0) - c).repeat_interleave(c)
+            owner, local = segments(c, start)
             nn, lo = n[owner], r[owner][:, 0::2]
             iz = lo[:, 2] + local % nn[:, 2]
             iy = lo[:, 1] + (local // nn[:, 2]) % nn[:, 1]

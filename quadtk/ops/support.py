@@ -96,6 +96,14 @@ class SupportPlan:
 
 
 @torch.no_grad()
+def segments(counts: torch.Tensor, start: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Items laid out as consecutive segments of ``counts[j]`` items: each item's segment
+    (``start + j``) and its rank within the segment, both ``(counts.sum(),)`` int64."""
+    owner = torch.repeat_interleave(torch.arange(counts.numel(), device=counts.device), counts)
+    local = torch.arange(owner.numel(), device=counts.device) - (torch.cumsum(counts, 0) - counts)[owner]
+    return owner + start, local
+
+
 def plan_support(means, rot, scales, eps1, grid: GridSpec, threshold: float, eps2=None) -> SupportPlan:
     """Oriented support boxes, ellipsoid bounds and voxel ranges.
 
@@ -168,9 +176,7 @@ def bin_tiles(plan: SupportPlan, tile: tuple[int, int, int] = DEFAULT_TILE):
     total = int(counts.sum())
     if total == 0:
         return tiles, torch.zeros(B * T + 1, dtype=torch.int32, device=dev), torch.zeros(1, dtype=torch.int32, device=dev)
-    owner = torch.repeat_interleave(torch.arange(B * P, device=dev), counts)
-    first = torch.cumsum(counts, 0) - counts
-    local = torch.arange(total, device=dev) - first[owner]
+    owner, local = segments(counts)
     n_f = n.reshape(-1, 3)[owner]
     lo_f = t_lo.reshape(-1, 3)[owner]
     dz = local % n_f[:, 2]

@@ -12,7 +12,7 @@ from torch.autograd.function import once_differentiable
 
 from . import runtime
 from .kernels import CONSTANTS, GRAD_WIDTH, ZC, build
-from .support import SupportPlan, bin_tiles, cutoff_level
+from .support import SupportPlan, bin_tiles, cutoff_level, segments
 
 _DTYPES = {torch.float32: "f32", torch.float64: "f64"}
 TILE_XY = {"cpu": (8, 8), "cuda": (8, 8)}  # columns per tile; a tile is TILE_XY x ZC voxels
@@ -37,8 +37,7 @@ def work_items(ranges: torch.Tensor, target: int) -> torch.Tensor:
     cx = torch.minimum(nx, (target // (cy * nz)).clamp_min(1))
     kx, ky = (nx + cx - 1) // cx, (ny + cy - 1) // cy
     count = kx * ky
-    owner = torch.repeat_interleave(torch.arange(idx.numel(), device=r.device), count)
-    j = torch.arange(owner.numel(), device=r.device) - torch.repeat_interleave(torch.cumsum(count, 0) - count, count)
+    owner, j = segments(count)
     jx, jy = j // ky[owner], j % ky[owner]
     x0 = r[owner, 0] + jx * cx[owner]
     y0 = r[owner, 2] + jy * cy[owner]
