@@ -1,5 +1,6 @@
 """The mixture op: Taichi against the PyTorch twin, gradients, edge cases and bad input."""
 
+import inspect
 import math
 
 import pytest
@@ -7,6 +8,8 @@ import torch
 
 from quadtk import GridSpec, Superquadrics, superquadric_mixture
 from quadtk.core.random import random_superquadrics
+from quadtk.core.superquadrics import world_to_local
+from quadtk.ops import DEFAULT_THRESHOLD, backend_function, plan_support, reference
 
 from .conftest import requires_grad
 
@@ -48,6 +51,27 @@ def test_taichi_matches_twin_forward_and_backward(dtype):
         err = (g[name] - g_ref[name]).abs().max().item()
         limit = 1e-9 * scale if dtype == torch.float64 else 2e-5 * max(scale, 1.0)
         assert err <= limit, f"{name}: max gradient difference {err:.3g} (scale {scale:.3g})"
+
+
+def test_backend_functions_share_signature_and_return(backend):
+    """One function per backend: the same arguments, the same (log_free, weight, occupancy, probs)."""
+    fn = backend_function(backend)
+    positional = lambda f: [n for n, p in inspect.signature(f).parameters.items()  # noqa: E731
+                            if p.kind is p.POSITIONAL_OR_KEYWORD]
+    assert positional(fn) == positional(reference.mixture)
+    sq = scene(P=6)
+    rot = world_to_local(sq.quats)
+    plan = plan_support(sq.means, rot, sq.scales, sq.eps1, SMALL, DEFAULT_THRESHOLD, eps2=sq.eps2)
+    args = (sq.means, rot, sq.scales.log(), sq.eps1, sq.eps2, sq.opacity)
+    log_free, weight, occ, probs = fn(*args, sq.semantics, plan)
+    N = SMALL.num_voxels
+    assert log_free.shape == weight.shape == occ.shape == (2, N) and probs.shape == (2, 18, N)
+    assert occ.max() > 0.5
+    torch.testing.assert_close(occ, -torch.expm1(log_free))
+    torch.testing.assert_close(probs.sum(1), torch.ones(2, N, dtype=torch.float64))
+    out = superquadric_mixture(sq, SMALL, backend=backend)
+    assert torch.equal(out.probs, probs.reshape(out.probs.shape))
+    assert fn(*args, None, plan)[3] is None
 
 
 def test_semantics_off_matches(backend):

@@ -30,18 +30,19 @@ Primitive attributes travel in a packed table ``(B, P, 24)``:
 [15:18] support-box half-extent, [18] eps1, [19] eps2, [20] opacity, [21:24] ellipsoid
 coefficients``; gradients come back in ``(B, P, 21)`` (the first 21 columns); class
 probabilities in ``(B, P, C)``. Kernels are built per (dtype, C) after ``ti.init`` and cached.
+The numerical constants are the twin's (:mod:`quadtk.ops.constants`): ``T_FLOOR`` and ``Q_CAP``
+arrive as the kernel arguments ``floor`` and ``cap``, ``EXP_MAX`` and ``SEM_EPS`` are compiled in.
 """
 
 # (no `from __future__ import annotations`: Taichi reads the annotations as objects)
 
 from functools import lru_cache
 
-from .reference import EXP_MAX, Q_CAP, T_FLOOR
+from .constants import EXP_MAX, SEM_EPS
 
 TABLE_WIDTH = 24
 GRAD_WIDTH = 21
 ZC = 16  # voxels per column chunk (static: the size of the thread-local accumulators)
-SEM_EPS = 1e-9  # as quadtk.ops.mixture.SEM_EPS
 _FOLD = 1e-30  # the running product of (1 - q) is folded into a logarithm below this
 
 
@@ -361,7 +362,3 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
     prep = {sg: make_prep(sg) for sg in modes}
     bwd = {sg: make_bwd(sg) for sg in modes}
     return fwd, prep, bwd
-
-
-# Re-exported for the backend: the kernels' numerical constants are the twin's.
-CONSTANTS = {"floor": T_FLOOR, "cap": Q_CAP}

@@ -7,9 +7,11 @@ For every voxel centre ``x`` (DESIGN.md §3):
     sem(x)   = sum_i a_i q_i c_i / sum_i a_i q_i    (uniform where the denominator < 1e-9)
     P(x)     = [p_occ * sem_0..C-1, 1 - p_occ]      (channel C is empty)
 
-Two backends compute the per-voxel sums: ``"taichi"`` (kernels with a hand-written backward,
-CPU or CUDA) and ``"torch"`` (the pure-PyTorch twin, the specification); ``"auto"`` takes
-Taichi when it is installed. Both are differentiable with respect to every attribute.
+Two backends compute it, one function each with the same signature and return value
+(:func:`backend_function`): ``"taichi"`` (kernels with a hand-written backward, CPU or CUDA;
+:func:`quadtk.ops.taichi_backend.mixture`) and ``"torch"`` (the pure-PyTorch twin, the
+specification; :func:`quadtk.ops.reference.mixture`); ``"auto"`` takes Taichi when it is
+installed. Both are differentiable with respect to every attribute.
 """
 
 from __future__ import annotations
@@ -23,7 +25,6 @@ from ..core.superquadrics import Superquadrics, world_to_local
 from . import reference
 from .support import DEFAULT_THRESHOLD, check_threshold, plan_support
 
-SEM_EPS = 1e-9
 BACKENDS = ("auto", "taichi", "torch")
 
 
@@ -72,6 +73,21 @@ def resolve_backend(backend: str, device: torch.device) -> str:
     return backend
 
 
+def backend_function(backend: str):
+    """The mixture function of ``backend`` ("taichi" or "torch").
+
+    Both take ``(means, rot, log_scales, eps1, eps2, opacity, semantics, plan)`` and return
+    ``(log_free, weight, occupancy, probs)`` (see :func:`quadtk.ops.reference.mixture`).
+    """
+    if backend == "taichi":
+        from . import taichi_backend  # imports no Taichi until a kernel runs
+
+        return taichi_backend.mixture
+    if backend == "torch":
+        return reference.mixture
+    raise ValueError(f"backend must be 'taichi' or 'torch', got {backend!r}")
+
+
 def superquadric_mixture(
     sq: Superquadrics,
     grid: GridSpec,
@@ -114,38 +130,13 @@ def superquadric_mixture(
     log_scales = torch.log(sq.scales)
     plan = plan_support(sq.means, rot, sq.scales, sq.eps1, grid, threshold, eps2=sq.eps2)
     sem_in = sq.semantics if semantics else None
-    args = (sq.means, rot, log_scales, sq.eps1, sq.eps2, sq.opacity, sem_in, plan)
-    if backend == "taichi":
-        from . import taichi_backend
-
-        # the kernels also do the per-voxel assembly (occupancy, probs) and its backward
-        log_free, weight, occ, probs = taichi_backend.mixture(*args)
-        B, shape = log_free.shape[0], (log_free.shape[0], *grid.shape)
-        return MixtureOutput(
-            occupancy=occ.reshape(shape),
-            probs=None if probs is None else probs.reshape(B, probs.shape[1], *grid.shape),
-            log_free=log_free.reshape(shape),
-            weight=weight.reshape(shape),
-        )
-    log_free, weight, votes = reference.accumulate(*args, dense=dense)
-    return assemble(log_free, weight, votes, grid)
-
-
-def assemble(log_free, weight, votes, grid: GridSpec) -> MixtureOutput:
-    """Per-voxel sums ``(B, N)``, ``(B, N)``, ``(B, N, C)`` → :class:`MixtureOutput`."""
-    B = log_free.shape[0]
-    shape = (B, *grid.shape)
-    occ = -torch.expm1(log_free)
-    probs = None
-    if votes is not None:
-        C = votes.shape[-1]
-        w = weight[..., None]
-        sem = torch.where(w > SEM_EPS, votes / w.clamp_min(SEM_EPS), torch.full_like(votes, 1.0 / C))
-        probs = torch.cat([occ[..., None] * sem, (1.0 - occ)[..., None]], dim=-1)  # (B, N, C+1)
-        probs = probs.reshape(*shape, C + 1).permute(0, 4, 1, 2, 3)
+    options = {"dense": True} if dense else {}
+    log_free, weight, occ, probs = backend_function(backend)(
+        sq.means, rot, log_scales, sq.eps1, sq.eps2, sq.opacity, sem_in, plan, **options)
+    B, shape = log_free.shape[0], (log_free.shape[0], *grid.shape)
     return MixtureOutput(
         occupancy=occ.reshape(shape),
-        probs=probs,
+        probs=None if probs is None else probs.reshape(B, probs.shape[1], *grid.shape),
         log_free=log_free.reshape(shape),
         weight=weight.reshape(shape),
     )

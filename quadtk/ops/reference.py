@@ -1,20 +1,20 @@
 """The pure-PyTorch twin of the mixture op: the specification, and the fallback backend.
 
-Same inputs and outputs as the Taichi backend (:mod:`quadtk.ops.taichi_backend`), computed
-with ordinary differentiable torch ops over the primitive-voxel pairs of each primitive's
-support (or over every pair with ``dense=True``, used by tests to check the support bound).
+:func:`mixture` has the signature and the return value of the Taichi backend
+(:func:`quadtk.ops.taichi_backend.mixture`), computed with ordinary differentiable torch ops
+over the primitive-voxel pairs of each primitive's support (or over every pair with
+``dense=True``, used by tests to check the support bound), in two halves: :func:`accumulate`
+(the per-voxel sums) and :func:`assemble` (occupancy and class probabilities from them, the
+part the kernels fuse into their forward).
 """
 
 from __future__ import annotations
 
 import torch
 
+from .constants import EXP_MAX, Q_CAP, SEM_EPS, T_FLOOR
 from .support import SupportPlan, segments
 
-# Numerical constants shared with the Taichi kernels.
-T_FLOOR = 1e-6  # |t| is floored here before its logarithm (metres)
-Q_CAP = 1.0 - 1e-4  # q is capped below 1 inside log(1 - q)
-EXP_MAX = 60.0  # exponents are capped here (outside any support; keeps exp finite in float32)
 _CHUNK_PAIRS = 1 << 22
 
 
@@ -121,3 +121,40 @@ def accumulate(means, rot, log_scales, eps1, eps2, opacity, semantics, plan: Sup
         votes = torch.zeros(B * N, C, **kw).index_add(0, vi, aq[:, None] * flat(semantics)[pi])
         votes = votes.reshape(B, N, C)
     return log_free.reshape(B, N), weight.reshape(B, N), votes
+
+
+def assemble(log_free, weight, votes):
+    """Occupancy and class probabilities from the per-voxel sums of :func:`accumulate`.
+
+    Args:
+        log_free, weight: ``(B, N)``; votes: ``(B, N, C)`` or ``None``.
+    Returns:
+        ``occupancy`` ``(B, N)`` = -expm1(log_free) and ``probs`` ``(B, C + 1, N)`` =
+        ``[occupancy * sem_0..C-1, 1 - occupancy]`` with ``sem = votes / weight`` (uniform
+        where ``weight <= SEM_EPS``); ``probs`` is ``None`` without votes.
+    """
+    occ = -torch.expm1(log_free)
+    if votes is None:
+        return occ, None
+    C = votes.shape[-1]
+    w = weight[..., None]
+    sem = torch.where(w > SEM_EPS, votes / w.clamp_min(SEM_EPS), torch.full_like(votes, 1.0 / C))
+    probs = torch.cat([occ[..., None] * sem, (1.0 - occ)[..., None]], dim=-1)  # (B, N, C + 1)
+    return occ, probs.transpose(1, 2)
+
+
+def mixture(means, rot, log_scales, eps1, eps2, opacity, semantics, plan: SupportPlan, *, dense: bool = False):
+    """The mixture on the voxels of ``plan.grid``, differentiable with torch autograd.
+
+    Args:
+        means ``(B, P, 3)``, rot ``(B, P, 3, 3)`` (world to local), log_scales ``(B, P, 3)``,
+        eps1, eps2, opacity ``(B, P)``, semantics ``(B, P, C)`` or ``None``; plan: the support.
+        dense: evaluate every primitive-voxel pair instead of the support (for tests).
+    Returns:
+        ``(log_free, weight, occupancy, probs)``: ``(B, N)`` each and ``probs`` ``(B, C + 1, N)``
+        (``None`` without semantics), N = X*Y*Z in ``[x, y, z]`` order (:func:`accumulate`,
+        :func:`assemble`).
+    """
+    log_free, weight, votes = accumulate(means, rot, log_scales, eps1, eps2, opacity, semantics, plan, dense=dense)
+    occ, probs = assemble(log_free, weight, votes)
+    return log_free, weight, occ, probs

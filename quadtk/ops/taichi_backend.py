@@ -1,8 +1,9 @@
 """The Taichi backend: a ``torch.autograd.Function`` around the kernels of :mod:`.kernels`.
 
-Unlike the twin, which returns per-voxel sums for :func:`quadtk.ops.mixture.assemble`, the
-kernels finish the per-voxel assembly themselves (occupancy, class distribution, ``probs``
-channel-first) and its backward, so no ``(B, N, C + 1)`` torch temporaries are made.
+:func:`mixture` has the signature and the return value of the twin's
+(:func:`quadtk.ops.reference.mixture`). The kernels finish the per-voxel assembly themselves
+(occupancy, class distribution, ``probs`` channel-first) and its backward, so no
+``(B, N, C + 1)`` torch temporaries are made.
 """
 
 from __future__ import annotations
@@ -11,7 +12,8 @@ import torch
 from torch.autograd.function import once_differentiable
 
 from . import runtime
-from .kernels import CONSTANTS, GRAD_WIDTH, ZC, build
+from .constants import Q_CAP, T_FLOOR
+from .kernels import GRAD_WIDTH, ZC, build
 from .support import SupportPlan, bin_tiles, cutoff_level, segments
 
 _DTYPES = {torch.float32: "f32", torch.float64: "f64"}
@@ -105,7 +107,7 @@ class _MixtureFunction(torch.autograd.Function):
         fwd(
             table_k, sem, ranges, start, prims, log_free, weight, occ, probs, sem_out,
             *_grid_args(plan), X, Y, Z, tile[0], tile[1], *tiles,
-            plan.threshold, CONSTANTS["floor"], CONSTANTS["cap"], _level(plan),
+            plan.threshold, T_FLOOR, Q_CAP, _level(plan),
         )
         ctx.save_for_backward(table, sem, log_free, weight, occ, sem_out)
         ctx.plan = plan
@@ -142,7 +144,7 @@ class _MixtureFunction(torch.autograd.Function):
                 part_sem = torch.empty(W, C, **kw) if sem_grad else _dummy(**kw)[0]
                 bwd[sem_grad](
                     table, sem, plan.ranges, items, G, part, part_sem,
-                    *_grid_args(plan), Y, Z, plan.threshold, CONSTANTS["floor"], CONSTANTS["cap"], _level(plan),
+                    *_grid_args(plan), Y, Z, plan.threshold, T_FLOOR, Q_CAP, _level(plan),
                 )
                 owner = items[:, 0].long() * P + items[:, 1].long()
                 g_tab.index_add_(0, owner, part)
@@ -163,10 +165,13 @@ class _MixtureFunction(torch.autograd.Function):
         )
 
 
-def mixture(means, rot, log_scales, eps1, eps2, opacity, semantics, plan: SupportPlan, tile=None):
-    """Per-voxel ``log_free``, ``weight`` ``(B, N)``, ``occupancy`` ``(B, N)`` and ``probs``
-    ``(B, C + 1, N)`` (``None`` without semantics), as :func:`quadtk.ops.mixture.assemble` makes
-    them from the twin's sums; differentiable with respect to every attribute."""
+def mixture(means, rot, log_scales, eps1, eps2, opacity, semantics, plan: SupportPlan, *, tile=None):
+    """The mixture on the voxels of ``plan.grid``, by the Taichi kernels (CPU or CUDA).
+
+    Arguments and return value as :func:`quadtk.ops.reference.mixture` (float32 or float64);
+    differentiable with respect to every attribute. ``tile``: ``(tx, ty, 16)`` voxels per tile
+    of the forward's binning (default :func:`tile_for` the device).
+    """
     if means.dtype not in _DTYPES:
         raise ValueError(f"the Taichi backend supports float32 and float64, not {means.dtype}")
     if tile is None:
