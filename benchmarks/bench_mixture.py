@@ -132,16 +132,9 @@ def worker_count(task: dict) -> dict:
     sq = random_superquadrics(task["P"], grid, seed=0, dtype=torch.float32)
     rot = world_to_local(sq.quats)
     plan = plan_support(sq.means, rot, sq.scales, sq.eps1, grid, DEFAULT_THRESHOLD)
-    centres = grid.centers(dtype=torch.float32).reshape(-1, 3)
-    N = grid.num_voxels
-    m, R = sq.means.reshape(-1, 3), rot.reshape(-1, 3, 3)
-    ls, e1, e2 = sq.scales.log().reshape(-1, 3), sq.eps1.reshape(-1), sq.eps2.reshape(-1)
-    hull = contributing = 0
-    with torch.no_grad():
-        for pi, vi in reference._candidates(plan, False):
-            q = reference.pair_occupancy(centres[vi % N] - m[pi], R[pi], ls[pi], e1[pi], e2[pi], plan.threshold)
-            hull += int(pi.numel())
-            contributing += int((q > 0).sum())
+    hull = int(plan.candidate_voxels.sum())
+    pairs = reference.contributing_pairs(sq.means, rot, sq.scales.log(), sq.eps1, sq.eps2, plan)
+    contributing = sum(int(pi.numel()) for pi, _, _ in pairs)
     return {"hull_pairs": hull, "pairs": contributing}
 
 
