@@ -1,12 +1,13 @@
 """Grid spec, class table and superquadric container."""
 
+import numpy as np
 import pytest
 import torch
 
 from quadtk import CLASS_NAMES, PALETTE, GridSpec, ParamRanges, Superquadrics, activate, deactivate
 from quadtk.core.classes import class_index
 from quadtk.core.random import random_superquadrics
-from quadtk.core.superquadrics import matrix_to_quat, quat_to_matrix, world_to_local
+from quadtk.core.superquadrics import matrix_to_quat, matrix_to_quat_np, quat_to_matrix, quat_to_matrix_np, world_to_local
 
 
 def test_grid_presets_and_centres():
@@ -59,6 +60,21 @@ def test_rotations_round_trip():
                                torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64))
     torch.testing.assert_close(world_to_local(qz)[0] @ torch.tensor([0.0, 1.0, 0], dtype=torch.float64),
                                torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64))
+
+
+def test_numpy_rotations_are_the_torch_ones_in_float64():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        q = q if q[0] >= 0 else -q
+        assert np.allclose(matrix_to_quat_np(quat_to_matrix_np(q)), q, atol=1e-9)
+    q = rng.normal(size=(7, 4))  # not normalised: normalised first
+    R = quat_to_matrix_np(q)
+    assert R.dtype == np.float64 and R.shape == (7, 3, 3)
+    assert np.array_equal(R, quat_to_matrix(torch.from_numpy(q)).numpy())
+    assert np.array_equal(matrix_to_quat_np(R), matrix_to_quat(torch.from_numpy(R)).numpy())
+    assert matrix_to_quat_np(np.eye(3).tolist()).tolist() == [1.0, 0.0, 0.0, 0.0]
 
 
 def test_activation_round_trip():

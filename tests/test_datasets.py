@@ -12,7 +12,8 @@ from PIL import Image
 
 from quadtk.core.classes import EMPTY
 from quadtk.core.grid import GridSpec
-from quadtk.data.cameras import nuscenes_rig, project_points, quaternion_to_matrix
+from quadtk.core.superquadrics import quat_to_matrix_np
+from quadtk.data.cameras import nuscenes_rig, project_points
 from quadtk.data.datasets import (
     DatasetError,
     ImageAugConfig,
@@ -160,7 +161,7 @@ def test_reads_occ3d_with_camera_mask_in_ego_frame(tmp_path):
     assert s["frame"] == "ego"
     # an ego-frame point projects like the same point in the LiDAR frame
     fr = ds.frames[1][1]
-    R = quaternion_to_matrix(fr["lidar2ego_rotation"])
+    R = quat_to_matrix_np(fr["lidar2ego_rotation"])
     t = np.asarray(fr["lidar2ego_translation"])
     p_lidar = np.array([[6.0, 2.0, -0.5]])
     p_ego = p_lidar @ R.T + t

@@ -11,15 +11,14 @@ import pytest
 
 from quadtk.core.classes import EMPTY, PALETTE, class_index
 from quadtk.core.grid import GridSpec
+from quadtk.core.superquadrics import quat_to_matrix_np
 from quadtk.data import synth as synth_mod
 from quadtk.data.cameras import (
     CAMERA_NAMES,
     lidar2img,
-    matrix_to_quaternion,
     nuscenes_rig,
     parse_resolution,
     project_points,
-    quaternion_to_matrix,
     scale_intrinsic,
 )
 from quadtk.data.raycast import RenderStyle, raycast
@@ -71,16 +70,10 @@ def test_lidar2img_is_k_times_inverse_pose():
     assert np.allclose(uv[0], expect[:2] / expect[2])
 
 
-def test_scale_intrinsic_and_quaternions_and_resolution():
+def test_scale_intrinsic_and_resolution():
     K = np.array([[1266.4, 0, 816.3], [0, 1266.4, 491.5], [0, 0, 1]])
     K2 = scale_intrinsic(K, (900, 1600), (256, 448))  # 252 rows padded to 256
     assert K2[0, 0] == pytest.approx(1266.4 * 0.28) and K2[1, 2] == pytest.approx(491.5 * 0.28 + 2.0)
-    rng = np.random.default_rng(0)
-    for _ in range(20):
-        q = rng.normal(size=4)
-        q /= np.linalg.norm(q)
-        q = q if q[0] >= 0 else -q
-        assert np.allclose(matrix_to_quaternion(quaternion_to_matrix(q)), q, atol=1e-9)
     assert parse_resolution("224x400") == (224, 400)
     with pytest.raises(ValueError, match="HxW"):
         parse_resolution("224by400")
@@ -226,8 +219,8 @@ def test_dataset_files_layout_and_infos(tmp_path):
         assert np.asarray(cam["sensor2lidar_translation"]).shape == (3,)
         assert np.asarray(cam["cam_intrinsic"]).shape == (3, 3)
         # sensor2ego = lidar2ego o sensor2lidar
-        R_le = quaternion_to_matrix(fr["lidar2ego_rotation"])
-        assert np.allclose(quaternion_to_matrix(cam["sensor2ego_rotation"]), R_le @ cam["sensor2lidar_rotation"])
+        R_le = quat_to_matrix_np(fr["lidar2ego_rotation"])
+        assert np.allclose(quat_to_matrix_np(cam["sensor2ego_rotation"]), R_le @ cam["sensor2lidar_rotation"])
     from quadtk.io.grids import load_grid
 
     gt = load_grid(tmp_path / fr["occ_path"], format="surroundocc")

@@ -9,12 +9,14 @@ from .superquadrics import (
     activate,
     deactivate,
     matrix_to_quat,
+    matrix_to_quat_np,
     quat_to_matrix,
+    quat_to_matrix_np,
     world_to_local,
 )
 
 __all__ = [
     "CLASS_NAMES", "EMPTY", "NOISE", "NUM_CLASSES", "NUM_SEMANTIC", "PALETTE", "GridSpec",
     "ParamRanges", "RawParams", "Superquadrics", "activate", "deactivate", "matrix_to_quat",
-    "quat_to_matrix", "world_to_local",
+    "matrix_to_quat_np", "quat_to_matrix", "quat_to_matrix_np", "world_to_local",
 ]

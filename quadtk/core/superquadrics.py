@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields, replace
 
+import numpy as np
 import torch
 
 from .classes import NUM_SEMANTIC
@@ -235,6 +236,16 @@ def matrix_to_quat(r: torch.Tensor) -> torch.Tensor:
     q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     q = torch.where(q[:, :1] < 0, -q, q)
     return q.reshape(r.shape[:-2] + (4,))
+
+
+def quat_to_matrix_np(quats) -> np.ndarray:
+    """:func:`quat_to_matrix` for numpy: ``float64 (..., 3, 3)`` of quaternions ``(..., 4)``."""
+    return quat_to_matrix(torch.from_numpy(np.array(quats, dtype=np.float64))).numpy()
+
+
+def matrix_to_quat_np(r) -> np.ndarray:
+    """:func:`matrix_to_quat` for numpy: ``float64 (..., 4)`` (w, x, y, z), ``w >= 0``, of ``(..., 3, 3)``."""
+    return matrix_to_quat(torch.from_numpy(np.array(r, dtype=np.float64))).numpy()
 
 
 def world_to_local(quats: torch.Tensor) -> torch.Tensor:

@@ -207,37 +207,6 @@ def camera_axes(yaw: float) -> np.ndarray:
     return np.stack([right, down, f], axis=1)
 
 
-def quaternion_to_matrix(q) -> np.ndarray:
-    """``float64 (3, 3)`` rotation from a quaternion ``(w, x, y, z)`` (normalised first)."""
-    w, x, y, z = np.asarray(q, dtype=np.float64).reshape(4) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-def matrix_to_quaternion(R) -> np.ndarray:
-    """Quaternion ``float64 (4,)`` ``(w, x, y, z)`` with ``w >= 0`` of a rotation matrix."""
-    R = np.asarray(R, dtype=np.float64).reshape(3, 3)
-    tr = np.trace(R)
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
-    else:
-        i = int(np.argmax(np.diag(R)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * math.sqrt(max(1.0 + R[i, i] - R[j, j] - R[k, k], 1e-300))
-        q = [0.0] * 4
-        q[0] = (R[k, j] - R[j, k]) / s
-        q[1 + i] = 0.25 * s
-        q[1 + j] = (R[j, i] + R[i, j]) / s
-        q[1 + k] = (R[k, i] + R[i, k]) / s
-    q = np.asarray(q)
-    q /= np.linalg.norm(q)
-    return -q if q[0] < 0 else q
-
-
 # ---------------------------------------------------------------------------------------------
 # the rig
 # ---------------------------------------------------------------------------------------------
@@ -292,6 +261,6 @@ def parse_resolution(text: str) -> tuple[int, int]:
 
 __all__ = [
     "CAMERA_NAMES", "Camera", "LIDAR_IN_EGO", "NUSCENES_IMAGE_SIZE", "NUSCENES_RIG", "RigCamera",
-    "camera_axes", "lidar2cam", "lidar2img", "lidar_to_ego", "matrix_to_quaternion", "nuscenes_rig",
-    "parse_resolution", "project_points", "quaternion_to_matrix", "scale_intrinsic", "yaw_matrix",
+    "camera_axes", "lidar2cam", "lidar2img", "lidar_to_ego", "nuscenes_rig",
+    "parse_resolution", "project_points", "scale_intrinsic", "yaw_matrix",
 ]

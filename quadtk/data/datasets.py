@@ -54,6 +54,7 @@ import torch.nn.functional as F
 from torch.utils.data import Dataset
 
 from ..core.grid import GridSpec
+from ..core.superquadrics import quat_to_matrix_np
 from ..io.grids import GridFormatError, load_grid
 from .cameras import CAMERA_NAMES, lidar2img as _lidar2img
 
@@ -510,15 +511,13 @@ class OccupancyDataset(Dataset):
 
     def lidar2ego(self, index: int) -> np.ndarray:
         """``float64 (4, 4)`` LiDAR -> ego transform of frame ``index`` (from wxyz + translation)."""
-        from .cameras import quaternion_to_matrix
-
         _, fr = self.frames[index]
         where = self._where(index)
         q = _matrix(fr.get("lidar2ego_rotation"), (4,), f"{where}: 'lidar2ego_rotation'")
         if np.linalg.norm(q) < 1e-9:
             raise DatasetError(f"{where}: 'lidar2ego_rotation' is a zero quaternion")
         T = np.eye(4)
-        T[:3, :3] = quaternion_to_matrix(q)
+        T[:3, :3] = quat_to_matrix_np(q)
         T[:3, 3] = _matrix(fr.get("lidar2ego_translation"), (3,), f"{where}: 'lidar2ego_translation'")
         return T
 

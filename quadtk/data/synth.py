@@ -59,9 +59,10 @@ from typing import Callable
 import numpy as np
 
 from ..core.grid import GridSpec
+from ..core.superquadrics import matrix_to_quat_np
 from ..io.atomic import atomic_path
 from ..io.grids import OccupancyGrid, save_grid
-from .cameras import CAMERA_NAMES, Camera, lidar_to_ego, matrix_to_quaternion, nuscenes_rig, yaw_matrix
+from .cameras import CAMERA_NAMES, Camera, lidar_to_ego, nuscenes_rig, yaw_matrix
 from .raycast import RenderResult, RenderStyle, raycast
 from .scenes import Scene, SceneConfig, build_scene
 
@@ -230,7 +231,7 @@ def _frame_info(config: SynthConfig, index: int, scene: Scene, cameras: list[Cam
             "timestamp": timestamp,
             "sensor2lidar_rotation": cam.rotation.copy(),
             "sensor2lidar_translation": cam.translation.copy(),
-            "sensor2ego_rotation": matrix_to_quaternion(R_ce).tolist(),
+            "sensor2ego_rotation": matrix_to_quat_np(R_ce).tolist(),
             "sensor2ego_translation": (R_le @ cam.translation + t_le).tolist(),
             "cam_intrinsic": cam.intrinsic.copy(),
         }
@@ -242,9 +243,9 @@ def _frame_info(config: SynthConfig, index: int, scene: Scene, cameras: list[Cam
         "timestamp": timestamp,
         "lidar_path": paths["lidar"],
         OCC_PATH_KEY: paths["occ"],
-        "lidar2ego_rotation": matrix_to_quaternion(R_le).tolist(),
+        "lidar2ego_rotation": matrix_to_quat_np(R_le).tolist(),
         "lidar2ego_translation": t_le.tolist(),
-        "ego2global_rotation": matrix_to_quaternion(yaw_matrix(world_yaw)).tolist(),
+        "ego2global_rotation": matrix_to_quat_np(yaw_matrix(world_yaw)).tolist(),
         "ego2global_translation": ego2global_t,
         "cams": cams,
     }

@@ -49,6 +49,7 @@ import numpy as np
 
 from ..core.classes import CLASS_NAMES, EMPTY, NOISE, PALETTE
 from ..core.grid import GridSpec
+from ..core.superquadrics import quat_to_matrix_np
 
 #: f at the q = 0.5 iso-surface: exp(-f/2) = 1/2  <=>  f = 2 ln 2.
 ISO_F = 2.0 * math.log(2.0)
@@ -320,20 +321,6 @@ def _local_vertices(semi_axes: np.ndarray, eps1: np.ndarray, eps2: np.ndarray, r
     return np.concatenate([ring, poles], axis=1)
 
 
-def _quat_to_matrix_np(quats: np.ndarray) -> np.ndarray:
-    """``R(q)`` ``(N, 3, 3)`` (local -> world) of quaternions ``(N, 4)`` (w, x, y, z)."""
-    q = quats / np.maximum(np.linalg.norm(quats, axis=-1, keepdims=True), 1e-12)
-    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    return np.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        axis=-1,
-    ).reshape(-1, 3, 3)
-
-
 def superquadric_mesh(
     mean=(0.0, 0.0, 0.0),
     scale=(1.0, 1.0, 1.0),
@@ -384,7 +371,7 @@ def _mesh_arrays(means, scales, quats, eps1, eps2, resolution, level=0.5, chunk:
         sl = slice(lo, min(n, lo + chunk))
         a = iso_semi_axes(scales[sl], eps1[sl], level)
         local = _local_vertices(a, eps1[sl], eps2[sl], resolution)
-        rot = _quat_to_matrix_np(quats[sl])
+        rot = quat_to_matrix_np(quats[sl])
         out[sl] = np.einsum("nij,nvj->nvi", rot, local) + means[sl, None, :]
     return out, _template_triangles(resolution)
 
@@ -575,7 +562,7 @@ def primitives_to_labels(
     if not len(idx):
         return labels
     a = iso_semi_axes(arr["scales"][idx], arr["eps1"][idx], level)
-    rot = _quat_to_matrix_np(arr["quats"][idx])
+    rot = quat_to_matrix_np(arr["quats"][idx])
     half = np.abs(rot) @ a[:, :, None]  # (K, 3, 1): world half-extent of the rotated box
     half = half[:, :, 0]
     means = arr["means"][idx]
