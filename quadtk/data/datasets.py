@@ -55,6 +55,7 @@ from torch.utils.data import Dataset
 
 from ..core.grid import GridSpec
 from ..core.superquadrics import quat_to_matrix_np
+from ..io.errors import one_line
 from ..io.grids import GridFormatError, load_grid
 from .cameras import CAMERA_NAMES, lidar2img as _lidar2img
 
@@ -276,7 +277,7 @@ def load_infos(path: str | os.PathLike) -> tuple[list[tuple[str, dict]], dict]:
         with open(p, "rb") as f:
             data = pickle.load(f)
     except Exception as e:  # noqa: BLE001 - any unpickling failure is a bad file
-        raise DatasetError(f"{p}: cannot read the info pickle ({type(e).__name__}: {_one_line(e)})") from None
+        raise DatasetError(f"{p}: cannot read the info pickle ({one_line(e)})") from None
     if isinstance(data, dict):
         if "infos" not in data:
             raise DatasetError(f"{p}: key 'infos' missing (top-level keys: {sorted(map(str, data))})")
@@ -319,10 +320,6 @@ def _check_synth_manifest(p: Path) -> None:
             status = None
         if status != "complete":
             raise DatasetError(f"{man}: the synthetic dataset is not complete (status {status!r}); rerun quadtk synth")
-
-
-def _one_line(e: BaseException) -> str:
-    return " ".join(str(e).split()) or type(e).__name__
 
 
 def _matrix(value, shape: tuple[int, ...], where: str) -> np.ndarray:
@@ -534,7 +531,7 @@ class OccupancyDataset(Dataset):
             with Image.open(path) as im:
                 arr = np.asarray(im.convert("RGB"))
         except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as e:
-            raise DatasetError(f"{path}: cannot read image ({_one_line(e)})") from None
+            raise DatasetError(f"{path}: cannot read image ({one_line(e)})") from None
         return torch.from_numpy(arr.copy()).permute(2, 0, 1).float().div_(255.0)
 
     def _read_occ(self, index: int):
@@ -550,7 +547,7 @@ class OccupancyDataset(Dataset):
                 occ = load_grid(path, format="occ3d" if fmt == "occ3d" else "auto", mask=self.mask,
                                 allow_empty=True)
         except GridFormatError as e:
-            raise DatasetError(_one_line(e)) from None
+            raise DatasetError(str(e)) from None  # already one line naming the file
         return occ
 
     def __getitem__(self, index: int) -> dict:

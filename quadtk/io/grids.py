@@ -61,10 +61,10 @@ from typing import Callable
 
 import numpy as np
 
-
 from ..core.classes import CLASS_NAMES, EMPTY, NUM_CLASSES
 from ..core.grid import GridSpec
 from .atomic import atomic_path
+from .errors import one_line
 
 FORMATS: tuple[str, ...] = ("surroundocc", "occ3d", "dense")
 MASK_SOURCES: tuple[str, ...] = ("camera", "lidar", "none")
@@ -237,7 +237,7 @@ def _sniff(p: Path) -> str:
         with open(p, "rb") as f:
             head = f.read(8)
     except OSError as e:
-        raise GridFormatError(f"{p}: cannot read ({_one_line(e)})") from None
+        raise GridFormatError(f"{p}: cannot read ({one_line(e)})") from None
     if head.startswith(_NPY_MAGIC):
         return "npy"
     if head.startswith(_ZIP_MAGIC):
@@ -247,11 +247,6 @@ def _sniff(p: Path) -> str:
     raise GridFormatError(f"{p}: not a NumPy .npy or .npz file (unrecognised header)")
 
 
-def _one_line(e: BaseException) -> str:
-    text = str(e).strip().splitlines()
-    return f"{type(e).__name__}: {text[0]}" if text else type(e).__name__
-
-
 _READ_ERRORS = (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, KeyError, RuntimeError)
 
 
@@ -259,7 +254,7 @@ def _read_npy(p: Path, name: str) -> np.ndarray:
     try:
         arr = np.load(p, allow_pickle=False)
     except _READ_ERRORS as e:
-        raise GridFormatError(f"{name}: unreadable or corrupt .npy ({_one_line(e)})") from None
+        raise GridFormatError(f"{name}: unreadable or corrupt .npy ({one_line(e)})") from None
     if not isinstance(arr, np.ndarray):
         raise GridFormatError(f"{name}: expected one array, got {type(arr).__name__}")
     return arr
@@ -270,7 +265,7 @@ def _open_npz(p: Path):
     try:
         z = np.load(p, allow_pickle=False)
     except _READ_ERRORS as e:
-        raise GridFormatError(f"{p}: unreadable or corrupt .npz ({_one_line(e)})") from None
+        raise GridFormatError(f"{p}: unreadable or corrupt .npz ({one_line(e)})") from None
     try:
         yield z
     finally:
@@ -281,7 +276,7 @@ def _read_member(z, key: str, name: str) -> np.ndarray:
     try:
         return np.asarray(z[key])
     except _READ_ERRORS as e:
-        raise GridFormatError(f"{name}: unreadable or corrupt array {key!r} ({_one_line(e)})") from None
+        raise GridFormatError(f"{name}: unreadable or corrupt array {key!r} ({one_line(e)})") from None
 
 
 def _dense_key(keys, name: str) -> str:
