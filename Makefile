@@ -2,7 +2,6 @@
 #   make fit    set up (once) and fit superquadrics to the built-in default scene
 #   make test   set up (once) and run the test suite
 VENV ?= .venv
-export TI_SKIP_VERSION_CHECK := ON
 export QUADTK_THREADS ?= 2
 
 .PHONY: setup fit test bench

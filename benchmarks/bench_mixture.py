@@ -1,6 +1,6 @@
 """Benchmark of the mixture op: Taichi kernels against the PyTorch twin.
 
-    TI_SKIP_VERSION_CHECK=ON QUADTK_THREADS=2 .venv/bin/python -m benchmarks.bench_mixture
+    QUADTK_THREADS=2 .venv/bin/python -m benchmarks.bench_mixture
 
 On the nuScenes grid (``GridSpec.surroundocc()``: 200x200x16 voxels of 0.5 m) and the seeded
 scene ``random_superquadrics(P, grid, seed=0)`` (scales 0.5-3 m, eps in [0.25, 1.5], random
@@ -63,7 +63,6 @@ def _grid(spec):
 
 
 def _setup(threads: int):
-    os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
     import torch
 
     from quadtk.ops import runtime
@@ -170,7 +169,7 @@ def _rss_mb(pid: int) -> float:
 
 def run_worker(task: dict, *, env_extra: dict | None = None, mem_limit_mb: float = 0, timeout: float = 0) -> dict:
     """Run one task in a fresh interpreter; returns its JSON, or ``{"error": reason}``."""
-    env = dict(os.environ, TI_SKIP_VERSION_CHECK="ON", QUADTK_THREADS=str(task["threads"]))
+    env = dict(os.environ, QUADTK_THREADS=str(task["threads"]))
     env.update(env_extra or {})
     cmd = [sys.executable, "-m", "benchmarks.bench_mixture", "--worker", json.dumps(task)]
     with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
@@ -212,7 +211,8 @@ def machine() -> dict:
         load = Path("/proc/loadavg").read_text().split()[:3]
     except OSError:
         load = ["?"]
-    import taichi  # noqa: F401  (version only)
+    from importlib.metadata import version
+
     import torch
 
     return {
@@ -221,7 +221,7 @@ def machine() -> dict:
         "threads": _threads(),
         "load": " ".join(load),
         "torch": torch.__version__,
-        "taichi": ".".join(str(v) for v in taichi.__version__),
+        "taichi": version("taichi"),
         "python": platform.python_version(),
     }
 
@@ -383,7 +383,7 @@ def main(argv=None) -> dict:
     for line in notes(rows, first, info):
         console.print(line)
     grid_desc = ("32x32x8 of 0.5 m (quick)" if args.quick else "GridSpec.surroundocc() 200x200x16 of 0.5 m")
-    args_line = "TI_SKIP_VERSION_CHECK=ON QUADTK_THREADS={} .venv/bin/python -m benchmarks.bench_mixture{}".format(
+    args_line = "QUADTK_THREADS={} .venv/bin/python -m benchmarks.bench_mixture{}".format(
         info["threads"], "" if argv is None and len(sys.argv) < 2 else " " + " ".join(argv if argv is not None else sys.argv[1:]))
     section = render_markdown(rows, first, info, args_line, grid_desc, repeats)
     if not args.no_write:

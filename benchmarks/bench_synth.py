@@ -1,6 +1,6 @@
 """Benchmark of the synthetic dataset generator (``quadtk synth``) and its ray caster.
 
-    TI_SKIP_VERSION_CHECK=ON QUADTK_THREADS=2 .venv/bin/python -m benchmarks.bench_synth [--frames 20] [--full]
+    QUADTK_THREADS=2 .venv/bin/python -m benchmarks.bench_synth [--frames 20] [--full]
 
 Measures, on the SurroundOcc grid (200x200x16, 0.5 m):
 
@@ -31,7 +31,6 @@ import tempfile
 import time
 from pathlib import Path
 
-os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 os.environ.setdefault("QUADTK_THREADS", "2")
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -2,7 +2,6 @@
 
 import os
 
-os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 os.environ.setdefault("QUADTK_THREADS", "2")
 os.environ.setdefault("QUADTK_FAST_MATH", "0")
 

@@ -17,8 +17,6 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
-
 
 @dataclass
 class _Settings:
