@@ -51,6 +51,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields
+from functools import partial
+from typing import Callable
 
 import numpy as np
 
@@ -97,6 +99,28 @@ VEHICLE_SIZES = {
     CONSTRUCTION_VEHICLE: ((5.5, 7.0), (2.5, 3.0), (2.8, 3.4)),
     MOTORCYCLE: ((1.9, 2.3), (0.7, 0.9), (1.3, 1.6)),
     BICYCLE: ((1.6, 1.8), (0.55, 0.7), (1.1, 1.3)),
+}
+
+# attempts the generator makes at each object before it gives up on it (pick a spot, check it is
+# free, place); for the kinds placed in groups (one attempt may place several), attempts per
+# wanted object, shared by the whole group budget
+PLACEMENT_TRIES = {
+    "parking_lot": 40,
+    "building": 40,
+    "wall": 30,
+    "street_furniture": 30,
+    "truck_trailer": 60,
+    "vehicle": 40,
+    "parked_car": 30,
+    "roadworks": 40,
+    "barrier_row": 30,
+    "street_tree": 20,
+    "hedge": 30,
+    # in groups
+    "cones": 20,
+    "park_trees": 30,
+    "bushes": 20,
+    "pedestrians": 20,
 }
 
 
@@ -513,6 +537,36 @@ class _Builder:
         x, y = road.at(s, d)
         return (s, x, y) if self.inside(x, y) else None
 
+    def place_each(self, n: int, kind: str, attempt: Callable[[], bool]) -> None:
+        """Place ``n`` objects one by one: ``attempt()`` (True once placed) up to
+        ``PLACEMENT_TRIES[kind]`` times each."""
+        for _ in range(n):
+            for _try in range(PLACEMENT_TRIES[kind]):
+                if attempt():
+                    break
+
+    def place_groups(self, n: int, kind: str, attempt: Callable[[int], int]) -> None:
+        """Place ``n`` objects in groups: ``attempt(wanted)`` returns how many it placed, until
+        ``n`` are placed or ``PLACEMENT_TRIES[kind] * max(n, 1)`` attempts are spent."""
+        placed = 0
+        for _try in range(PLACEMENT_TRIES[kind] * max(n, 1)):
+            if placed >= n:
+                break
+            placed += attempt(n - placed)
+
+    def side(self) -> float:
+        """Left (+1) or right (-1) of a road, at random."""
+        return float(self.rng.choice([-1.0, 1.0]))
+
+    def random_point(self) -> tuple[float, float]:
+        """A uniform ``(x, y)`` over the grid's ground area."""
+        return (self.cx0 + self.uniform(-0.5, 0.5) * self.X * self.vx,
+                self.cy0 + self.uniform(-0.5, 0.5) * self.Y * self.vy)
+
+    def random_lane(self, road: Road) -> tuple[float, float]:
+        """``(offset, heading)`` of one of ``road``'s lanes, at random."""
+        return road.lanes()[int(self.rng.integers(0, 2 * road.lanes_per_direction))]
+
     def pick_road(self) -> Road:
         if len(self.roads) == 1 or self.rng.random() < 0.65:
             return self.roads[0]
@@ -588,25 +642,25 @@ class _Builder:
         self.ground[median_m] = OTHER_FLAT if self.rng.random() < 0.5 else TERRAIN
 
     def make_parking_lots(self) -> None:
-        n = self.count(self.cfg.parking_lots)
-        for _ in range(n):
-            for _try in range(40):
-                road = self.pick_road()
-                side = float(self.rng.choice([-1.0, 1.0]))
-                front, depth = self.uniform(18.0, 36.0), self.uniform(13.0, 18.0)
-                d = side * (road.half_width + road.sidewalk_width + 0.01 + depth / 2)
-                pt = self.random_road_point(road, d)
-                if pt is None:
-                    continue
-                s, x, y = pt
-                p = self.footprint(x, y, front / 2, depth / 2, road.theta)
-                g = self.ground[p.si, p.sj][p.mask]
-                if p.mask.sum() < 0.6 * front * depth / (self.vx * self.vy) or (g == TERRAIN).mean() < 0.95:
-                    continue
-                sub = self.ground[p.si, p.sj]
-                sub[p.mask & (sub == TERRAIN)] = OTHER_FLAT
-                self.lots.append((road, s, d, front, depth))
-                break
+        def attempt() -> bool:
+            road = self.pick_road()
+            side = self.side()
+            front, depth = self.uniform(18.0, 36.0), self.uniform(13.0, 18.0)
+            d = side * (road.half_width + road.sidewalk_width + 0.01 + depth / 2)
+            pt = self.random_road_point(road, d)
+            if pt is None:
+                return False
+            s, x, y = pt
+            p = self.footprint(x, y, front / 2, depth / 2, road.theta)
+            g = self.ground[p.si, p.sj][p.mask]
+            if p.mask.sum() < 0.6 * front * depth / (self.vx * self.vy) or (g == TERRAIN).mean() < 0.95:
+                return False
+            sub = self.ground[p.si, p.sj]
+            sub[p.mask & (sub == TERRAIN)] = OTHER_FLAT
+            self.lots.append((road, s, d, front, depth))
+            return True
+
+        self.place_each(self.count(self.cfg.parking_lots), "parking_lot", attempt)
 
     def lay_ground(self) -> None:
         kg, cfg = self.kg, self.cfg
@@ -626,41 +680,43 @@ class _Builder:
     def place_buildings(self) -> None:
         rng = self.rng
         slab = max(0, self.kg - self.cfg.ground_layers + 1)
-        for _ in range(self.count(self.cfg.buildings)):
-            for _try in range(40):
-                road = self.pick_road()
-                side = float(rng.choice([-1.0, 1.0]))
-                front, depth = self.uniform(8.0, 30.0), self.uniform(8.0, 22.0)
-                setback = self.uniform(0.5, 5.0) if rng.random() < 0.7 else self.uniform(5.0, 30.0)
-                d = side * (road.half_width + road.sidewalk_width + setback + depth / 2)
-                yaw = road.theta + (0.0 if rng.random() < 0.8 else self.uniform(-0.3, 0.3))
-                pt = self.random_road_point(road, d)
-                if pt is None:
-                    continue
-                _, x, y = pt
-                p = self.footprint(x, y, front / 2, depth / 2, yaw)
-                clear = self.footprint(x, y, front / 2 + 1.5, depth / 2 + 1.5, yaw)
-                if not self.is_free(p, (TERRAIN,), clear):
-                    continue
-                h = self.uniform(4.0, 9.0) if rng.random() < 0.5 else self.uniform(9.0, 30.0)
-                n = self.layers(h) + (self.kg - slab) + 1
-                self.building(p, slab, n)
-                self.add(MANMADE, x, y, (front, depth, h), yaw, slab)
-                if rng.random() < 0.4:  # a lower wing behind it: L-shaped footprint, stepped height
-                    c, s = math.cos(yaw), math.sin(yaw)
-                    wl, wd = self.uniform(0.3, 0.7) * front, self.uniform(4.0, 10.0)
-                    off_u = float(rng.choice([-1.0, 1.0])) * (front - wl) / 2
-                    off_v = side * (depth / 2 + wd / 2 - 0.25)  # away from the street
-                    wx, wy = x + off_u * c - off_v * s, y + off_u * s + off_v * c
-                    q = self.footprint(wx, wy, wl / 2, wd / 2, yaw)
-                    qc = self.footprint(wx, wy, wl / 2 + 1.0, wd / 2 + 1.0, yaw)
-                    if q is not None and self.is_free(q, (TERRAIN,), qc):
-                        hw = min(h, self.uniform(3.0, 7.0))
-                        self.building(q, slab, self.layers(hw) + (self.kg - slab) + 1)
-                        self.reserve(qc)
-                        self.add(MANMADE, wx, wy, (wl, wd, hw), yaw, slab)
-                self.reserve(clear)
-                break
+
+        def attempt() -> bool:
+            road = self.pick_road()
+            side = self.side()
+            front, depth = self.uniform(8.0, 30.0), self.uniform(8.0, 22.0)
+            setback = self.uniform(0.5, 5.0) if rng.random() < 0.7 else self.uniform(5.0, 30.0)
+            d = side * (road.half_width + road.sidewalk_width + setback + depth / 2)
+            yaw = road.theta + (0.0 if rng.random() < 0.8 else self.uniform(-0.3, 0.3))
+            pt = self.random_road_point(road, d)
+            if pt is None:
+                return False
+            _, x, y = pt
+            p = self.footprint(x, y, front / 2, depth / 2, yaw)
+            clear = self.footprint(x, y, front / 2 + 1.5, depth / 2 + 1.5, yaw)
+            if not self.is_free(p, (TERRAIN,), clear):
+                return False
+            h = self.uniform(4.0, 9.0) if rng.random() < 0.5 else self.uniform(9.0, 30.0)
+            n = self.layers(h) + (self.kg - slab) + 1
+            self.building(p, slab, n)
+            self.add(MANMADE, x, y, (front, depth, h), yaw, slab)
+            if rng.random() < 0.4:  # a lower wing behind it: L-shaped footprint, stepped height
+                c, s = math.cos(yaw), math.sin(yaw)
+                wl, wd = self.uniform(0.3, 0.7) * front, self.uniform(4.0, 10.0)
+                off_u = self.side() * (front - wl) / 2
+                off_v = side * (depth / 2 + wd / 2 - 0.25)  # away from the street
+                wx, wy = x + off_u * c - off_v * s, y + off_u * s + off_v * c
+                q = self.footprint(wx, wy, wl / 2, wd / 2, yaw)
+                qc = self.footprint(wx, wy, wl / 2 + 1.0, wd / 2 + 1.0, yaw)
+                if q is not None and self.is_free(q, (TERRAIN,), qc):
+                    hw = min(h, self.uniform(3.0, 7.0))
+                    self.building(q, slab, self.layers(hw) + (self.kg - slab) + 1)
+                    self.reserve(qc)
+                    self.add(MANMADE, wx, wy, (wl, wd, hw), yaw, slab)
+            self.reserve(clear)
+            return True
+
+        self.place_each(self.count(self.cfg.buildings), "building", attempt)
 
     def building(self, p: _Patch, k0: int, n: int) -> None:
         """A building on footprint ``p`` from layer ``k0``, ``n`` layers high.
@@ -681,53 +737,53 @@ class _Builder:
             self.fill(_Patch(p.si, p.sj, inner), k0 + n - 1, 1, MANMADE)
 
     def place_walls(self) -> None:
-        for _ in range(self.count(self.cfg.walls)):
-            for _try in range(30):
-                road = self.pick_road()
-                side = float(self.rng.choice([-1.0, 1.0]))
-                length = self.uniform(8.0, 25.0)
-                d = side * (road.half_width + road.sidewalk_width + self.uniform(0.5, 2.0))
-                pt = self.random_road_point(road, d)
-                if pt is None:
-                    continue
-                _, x, y = pt
-                p = self.footprint(x, y, length / 2, 0.25, road.theta)
-                clear = self.footprint(x, y, length / 2 + 0.5, 0.75, road.theta)
-                if not self.is_free(p, (TERRAIN,), clear):
-                    continue
-                h = self.uniform(1.2, 3.0)
-                b = self.base(p)
-                self.fill(p, b, self.layers(h), MANMADE)
-                self.reserve(clear)
-                self.add(MANMADE, x, y, (length, 0.5, h), road.theta, b)
-                break
+        def attempt() -> bool:
+            road = self.pick_road()
+            side = self.side()
+            length = self.uniform(8.0, 25.0)
+            d = side * (road.half_width + road.sidewalk_width + self.uniform(0.5, 2.0))
+            pt = self.random_road_point(road, d)
+            if pt is None:
+                return False
+            _, x, y = pt
+            p = self.footprint(x, y, length / 2, 0.25, road.theta)
+            clear = self.footprint(x, y, length / 2 + 0.5, 0.75, road.theta)
+            if not self.is_free(p, (TERRAIN,), clear):
+                return False
+            h = self.uniform(1.2, 3.0)
+            b = self.base(p)
+            self.fill(p, b, self.layers(h), MANMADE)
+            self.reserve(clear)
+            self.add(MANMADE, x, y, (length, 0.5, h), road.theta, b)
+            return True
+
+        self.place_each(self.count(self.cfg.walls), "wall", attempt)
 
     def place_street_furniture(self) -> None:
         """Street lights (some carry a sign plate) and traffic lights with an arm at junctions."""
-        rng = self.rng
+        def attempt(kind: str) -> bool:
+            road = self.pick_road()
+            d = self.side() * (road.half_width + 0.4)
+            pt = self.random_road_point(road, d)
+            if pt is None:
+                return False
+            _, x, y = pt
+            p = self.cell_patch(x, y)
+            if not self.is_free(p, (SIDEWALK,)):
+                return False
+            b = self.base(p)
+            h = self.uniform(5.0, 9.0) if kind == "light" else self.uniform(2.5, 3.5)
+            nl = self.layers(h)
+            self.fill(p, b, nl, MANMADE)
+            self.reserve(self.footprint(x, y, 0.75, 0.75, 0.0))
+            if kind == "sign":  # a plate across the top of the pole, facing the road
+                plate = self.footprint(x, y, 0.5, 0.25, road.theta + math.pi / 2)
+                self.fill(plate, b + nl, 2, MANMADE)
+            self.add(MANMADE, x, y, (0.3, 0.3, h), 0.0, b)
+            return True
+
         for kind, n in (("light", self.count(self.cfg.street_lights)), ("sign", self.count(self.cfg.signs))):
-            for _ in range(n):
-                for _try in range(30):
-                    road = self.pick_road()
-                    side = float(rng.choice([-1.0, 1.0]))
-                    d = side * (road.half_width + 0.4)
-                    pt = self.random_road_point(road, d)
-                    if pt is None:
-                        continue
-                    _, x, y = pt
-                    p = self.cell_patch(x, y)
-                    if not self.is_free(p, (SIDEWALK,)):
-                        continue
-                    b = self.base(p)
-                    h = self.uniform(5.0, 9.0) if kind == "light" else self.uniform(2.5, 3.5)
-                    nl = self.layers(h)
-                    self.fill(p, b, nl, MANMADE)
-                    self.reserve(self.footprint(x, y, 0.75, 0.75, 0.0))
-                    if kind == "sign":  # a plate across the top of the pole, facing the road
-                        plate = self.footprint(x, y, 0.5, 0.25, road.theta + math.pi / 2)
-                        self.fill(plate, b + nl, 2, MANMADE)
-                    self.add(MANMADE, x, y, (0.3, 0.3, h), 0.0, b)
-                    break
+            self.place_each(n, "street_furniture", partial(attempt, kind))
         if len(self.roads) > 1:  # traffic lights on two corners of the junction
             main, cross = self.roads[0], self.roads[1]
             s_c = main.along(*cross.point)
@@ -797,64 +853,67 @@ class _Builder:
 
     def place_traffic(self) -> None:
         cfg = self.cfg
+
+        def truck_trailer() -> bool:
+            road = self.pick_road()
+            d, heading = self.random_lane(road)
+            pt = self.random_road_point(road, d, margin=10.0)
+            if pt is None:
+                return False
+            _, x, y = pt
+            yaw = heading + self.uniform(-0.03, 0.03)
+            tl, tw, th = self.jitter_size(TRAILER)
+            cab = (self.uniform(5.5, 6.5), tw, self.uniform(3.0, 3.4))
+            c, s = math.cos(yaw), math.sin(yaw)
+            off = 0.5 * (tl + cab[0]) - 1.5  # the tractor's chassis runs under the trailer front
+            cx, cy = x + off * c, y + off * s
+            mx, my, half = x + 0.5 * off * c, y + 0.5 * off * s, 0.5 * (tl + cab[0])
+            body = self.footprint(mx, my, half, tw / 2, yaw)
+            span = self.footprint(mx, my, half + 1.0, tw / 2 + 0.5, yaw)
+            if not self.is_free(body, (DRIVEABLE,), span):
+                return False
+            self.vehicle(TRUCK, cx, cy, yaw, cab, clearance=0.0)
+            self.reserved[span.si, span.sj] &= ~span.mask  # let the trailer abut its tractor
+            self.vehicle(TRAILER, x, y, yaw, (tl, tw, th), clearance=0.0)
+            self.reserve(span)
+            return True
+
+        def in_lane(label: int) -> bool:
+            road = self.pick_road()
+            d, heading = self.random_lane(road)
+            if label == BICYCLE:  # ride near the kerb
+                d = math.copysign(road.half_width - 0.6, d)
+            elif label == MOTORCYCLE:
+                d += self.uniform(-0.8, 0.8)
+            pt = self.random_road_point(road, d, margin=3.0)
+            if pt is None:
+                return False
+            _, x, y = pt
+            yaw = heading + self.uniform(-0.05, 0.05)
+            return self.vehicle(label, x, y, yaw, self.jitter_size(label))
+
         # truck + trailer combinations first (longest), then buses, trucks, cars, two-wheelers.
-        for _ in range(self.count(cfg.trailers)):
-            for _try in range(60):
-                road = self.pick_road()
-                d, heading = road.lanes()[int(self.rng.integers(0, 2 * road.lanes_per_direction))]
-                pt = self.random_road_point(road, d, margin=10.0)
-                if pt is None:
-                    continue
-                _, x, y = pt
-                yaw = heading + self.uniform(-0.03, 0.03)
-                tl, tw, th = self.jitter_size(TRAILER)
-                cab = (self.uniform(5.5, 6.5), tw, self.uniform(3.0, 3.4))
-                c, s = math.cos(yaw), math.sin(yaw)
-                off = 0.5 * (tl + cab[0]) - 1.5  # the tractor's chassis runs under the trailer front
-                cx, cy = x + off * c, y + off * s
-                mx, my, half = x + 0.5 * off * c, y + 0.5 * off * s, 0.5 * (tl + cab[0])
-                body = self.footprint(mx, my, half, tw / 2, yaw)
-                span = self.footprint(mx, my, half + 1.0, tw / 2 + 0.5, yaw)
-                if not self.is_free(body, (DRIVEABLE,), span):
-                    continue
-                self.vehicle(TRUCK, cx, cy, yaw, cab, clearance=0.0)
-                self.reserved[span.si, span.sj] &= ~span.mask  # let the trailer abut its tractor
-                self.vehicle(TRAILER, x, y, yaw, (tl, tw, th), clearance=0.0)
-                self.reserve(span)
-                break
+        self.place_each(self.count(cfg.trailers), "truck_trailer", truck_trailer)
         for label, n in ((BUS, cfg.buses), (TRUCK, cfg.trucks), (CAR, cfg.cars),
                          (MOTORCYCLE, cfg.motorcycles), (BICYCLE, cfg.bicycles)):
-            for _ in range(self.count(n)):
-                for _try in range(40):
-                    road = self.pick_road()
-                    d, heading = road.lanes()[int(self.rng.integers(0, 2 * road.lanes_per_direction))]
-                    if label == BICYCLE:  # ride near the kerb
-                        d = math.copysign(road.half_width - 0.6, d)
-                    elif label == MOTORCYCLE:
-                        d += self.uniform(-0.8, 0.8)
-                    pt = self.random_road_point(road, d, margin=3.0)
-                    if pt is None:
-                        continue
-                    _, x, y = pt
-                    yaw = heading + self.uniform(-0.05, 0.05)
-                    if self.vehicle(label, x, y, yaw, self.jitter_size(label)):
-                        break
+            self.place_each(self.count(n), "vehicle", partial(in_lane, label))
 
     def place_parked_cars(self) -> None:
         rng = self.rng
-        for _ in range(self.count(self.cfg.parked_cars)):  # at the kerb, in the outer lane
-            for _try in range(30):
-                road = self.pick_road()
-                side = float(rng.choice([-1.0, 1.0]))
-                size = self.jitter_size(CAR)
-                d = side * (road.half_width - size[1] / 2 - 0.3)
-                pt = self.random_road_point(road, d, margin=3.0)
-                if pt is None:
-                    continue
-                _, x, y = pt
-                heading = road.theta if side < 0 else road.theta + math.pi
-                if self.vehicle(CAR, x, y, heading + self.uniform(-0.04, 0.04), size, clearance=0.5):
-                    break
+
+        def at_kerb() -> bool:  # in the outer lane
+            road = self.pick_road()
+            side = self.side()
+            size = self.jitter_size(CAR)
+            d = side * (road.half_width - size[1] / 2 - 0.3)
+            pt = self.random_road_point(road, d, margin=3.0)
+            if pt is None:
+                return False
+            _, x, y = pt
+            heading = road.theta if side < 0 else road.theta + math.pi
+            return self.vehicle(CAR, x, y, heading + self.uniform(-0.04, 0.04), size, clearance=0.5)
+
+        self.place_each(self.count(self.cfg.parked_cars), "parked_car", at_kerb)
         for road, s, d, front, depth in self.lots:  # rows of perpendicular bays in each lot
             for row in (-1.0, 1.0):
                 dd = d + row * (depth / 2 - 3.0)
@@ -871,76 +930,71 @@ class _Builder:
 
     def place_roadworks(self) -> None:
         """A closed stretch of an outer lane: construction vehicle, cones, a barrier across."""
-        rng = self.rng
-        for _ in range(self.count(self.cfg.construction_vehicles)):
-            for _try in range(40):
-                road = self.pick_road()
-                d, heading = road.lanes()[-2 + int(rng.integers(0, 2))]  # an outermost lane
-                length = self.uniform(16.0, 24.0)
-                pt = self.random_road_point(road, d, margin=length / 2)
-                if pt is None:
-                    continue
-                s, x, y = pt
-                zone = self.footprint(x, y, length / 2, road.lane_width / 2, road.theta)
-                if not self.is_free(zone, (DRIVEABLE,)) or self.reserved[zone.si, zone.sj][zone.mask].any():
-                    continue
-                yaw = heading + self.uniform(-0.4, 0.4)
-                if not self.vehicle(CONSTRUCTION_VEHICLE, x, y, yaw, self.jitter_size(CONSTRUCTION_VEHICLE), clearance=0.3):
-                    continue
-                inner = d - math.copysign(road.lane_width / 2 - 0.2, d)  # cones on the lane line
-                k = 0
-                for t in np.arange(-length / 2, length / 2 + 1e-6, 2.5):
-                    cx, cy = road.at(s + float(t), inner)
-                    p = self.cell_patch(cx, cy)
-                    if p is not None and self.is_free(p, (DRIVEABLE,)):
-                        self.fill(p, self.base(p), self.layers(0.7), TRAFFIC_CONE)
-                        self.add(TRAFFIC_CONE, cx, cy, (0.4, 0.4, 0.7), 0.0, self.base(p))
-                        self.reserve(p)
-                        k += 1
-                end = s - math.cos(heading - road.theta) * (length / 2 + 0.5)  # barrier facing traffic
-                bx, by = road.at(end, d)
-                p = self.footprint(bx, by, 0.3, road.lane_width / 2 - 0.3, road.theta)
+        def attempt() -> bool:
+            road = self.pick_road()
+            d, heading = road.lanes()[-2 + int(self.rng.integers(0, 2))]  # an outermost lane
+            length = self.uniform(16.0, 24.0)
+            pt = self.random_road_point(road, d, margin=length / 2)
+            if pt is None:
+                return False
+            s, x, y = pt
+            zone = self.footprint(x, y, length / 2, road.lane_width / 2, road.theta)
+            if not self.is_free(zone, (DRIVEABLE,)) or self.reserved[zone.si, zone.sj][zone.mask].any():
+                return False
+            yaw = heading + self.uniform(-0.4, 0.4)
+            if not self.vehicle(CONSTRUCTION_VEHICLE, x, y, yaw, self.jitter_size(CONSTRUCTION_VEHICLE), clearance=0.3):
+                return False
+            inner = d - math.copysign(road.lane_width / 2 - 0.2, d)  # cones on the lane line
+            for t in np.arange(-length / 2, length / 2 + 1e-6, 2.5):
+                cx, cy = road.at(s + float(t), inner)
+                p = self.cell_patch(cx, cy)
                 if p is not None and self.is_free(p, (DRIVEABLE,)):
-                    self.fill(p, self.base(p), self.layers(1.0), BARRIER)
+                    self.fill(p, self.base(p), self.layers(0.7), TRAFFIC_CONE)
+                    self.add(TRAFFIC_CONE, cx, cy, (0.4, 0.4, 0.7), 0.0, self.base(p))
                     self.reserve(p)
-                    self.add(BARRIER, bx, by, (0.6, road.lane_width - 0.6, 1.0), road.theta, self.base(p))
-                self.reserve(zone)
-                break
+            end = s - math.cos(heading - road.theta) * (length / 2 + 0.5)  # barrier facing traffic
+            bx, by = road.at(end, d)
+            p = self.footprint(bx, by, 0.3, road.lane_width / 2 - 0.3, road.theta)
+            if p is not None and self.is_free(p, (DRIVEABLE,)):
+                self.fill(p, self.base(p), self.layers(1.0), BARRIER)
+                self.reserve(p)
+                self.add(BARRIER, bx, by, (0.6, road.lane_width - 0.6, 1.0), road.theta, self.base(p))
+            self.reserve(zone)
+            return True
+
+        self.place_each(self.count(self.cfg.construction_vehicles), "roadworks", attempt)
 
     def place_barrier_rows(self) -> None:
-        for _ in range(self.count(self.cfg.barrier_rows)):
-            for _try in range(30):
-                road = self.pick_road()
-                side = float(self.rng.choice([-1.0, 1.0]))
-                length = self.uniform(8.0, 30.0)
-                d = side * (road.half_width - 0.3)
-                pt = self.random_road_point(road, d, margin=length / 2)
-                if pt is None:
-                    continue
-                _, x, y = pt
-                p = self.footprint(x, y, length / 2, 0.3, road.theta)
-                clear = self.footprint(x, y, length / 2 + 1.0, 0.8, road.theta)
-                if not self.is_free(p, (DRIVEABLE,), clear):
-                    continue
-                b = self.base(p)
-                self.fill(p, b, self.layers(1.0), BARRIER)
-                self.reserve(clear)
-                self.add(BARRIER, x, y, (length, 0.6, 1.0), road.theta, b)
-                break
+        def attempt() -> bool:
+            road = self.pick_road()
+            side = self.side()
+            length = self.uniform(8.0, 30.0)
+            d = side * (road.half_width - 0.3)
+            pt = self.random_road_point(road, d, margin=length / 2)
+            if pt is None:
+                return False
+            _, x, y = pt
+            p = self.footprint(x, y, length / 2, 0.3, road.theta)
+            clear = self.footprint(x, y, length / 2 + 1.0, 0.8, road.theta)
+            if not self.is_free(p, (DRIVEABLE,), clear):
+                return False
+            b = self.base(p)
+            self.fill(p, b, self.layers(1.0), BARRIER)
+            self.reserve(clear)
+            self.add(BARRIER, x, y, (length, 0.6, 1.0), road.theta, b)
+            return True
+
+        self.place_each(self.count(self.cfg.barrier_rows), "barrier_row", attempt)
 
     def place_cones(self) -> None:
         """Small groups of cones at the road edge."""
-        n = self.count(self.cfg.traffic_cones)
-        placed = 0
-        for _try in range(20 * max(n, 1)):
-            if placed >= n:
-                break
+        def group(wanted: int) -> int:  # a group of 1-3 may overshoot what is wanted
             road = self.pick_road()
-            side = float(self.rng.choice([-1.0, 1.0]))
+            side = self.side()
             pt = self.random_road_point(road, side * (road.half_width - 0.5), margin=2.0)
             if pt is None:
-                continue
-            s0 = pt[0]
+                return 0
+            s0, placed = pt[0], 0
             for k in range(int(self.rng.integers(1, 4))):
                 x, y = road.at(s0 + 1.5 * k, side * (road.half_width - 0.5))
                 p = self.cell_patch(x, y)
@@ -950,6 +1004,9 @@ class _Builder:
                     self.reserve(p)
                     self.add(TRAFFIC_CONE, x, y, (0.4, 0.4, 0.7), 0.0, b)
                     placed += 1
+            return placed
+
+        self.place_groups(self.count(self.cfg.traffic_cones), "cones", group)
 
     # -- vegetation and people ------------------------------------------------------------------
     def tree(self, x, y, allowed, small=False) -> bool:
@@ -971,79 +1028,81 @@ class _Builder:
 
     def place_vegetation(self) -> None:
         rng, cfg = self.rng, self.cfg
-        for _ in range(self.count(cfg.street_trees)):
-            for _try in range(20):
-                road = self.pick_road()
-                side = float(rng.choice([-1.0, 1.0]))
-                pt = self.random_road_point(road, side * (road.half_width + 0.7 * road.sidewalk_width))
-                if pt is not None and self.tree(pt[1], pt[2], (SIDEWALK,)):
-                    break
-        n_park, placed = self.count(cfg.park_trees), 0
-        for _try in range(30 * max(n_park, 1)):
-            if placed >= n_park:
-                break
-            x, y = self.cx0 + self.uniform(-0.5, 0.5) * self.X * self.vx, self.cy0 + self.uniform(-0.5, 0.5) * self.Y * self.vy
+
+        def street_tree() -> bool:
+            road = self.pick_road()
+            pt = self.random_road_point(road, self.side() * (road.half_width + 0.7 * road.sidewalk_width))
+            return pt is not None and self.tree(pt[1], pt[2], (SIDEWALK,))
+
+        def park_trees(wanted: int) -> int:  # a tree and a cluster of up to 3 smaller ones
+            x, y = self.random_point()
             if not self.tree(x, y, (TERRAIN,)):
-                continue
-            placed += 1
-            for _ in range(int(rng.integers(0, 4))):  # a cluster
-                if placed < n_park and self.tree(x + self.uniform(-6, 6), y + self.uniform(-6, 6), (TERRAIN,), small=True):
+                return 0
+            placed = 1
+            for _ in range(int(rng.integers(0, 4))):
+                if placed < wanted and self.tree(x + self.uniform(-6, 6), y + self.uniform(-6, 6), (TERRAIN,), small=True):
                     placed += 1
-        for _ in range(self.count(cfg.hedges)):
-            for _try in range(30):
-                road = self.pick_road()
-                side = float(rng.choice([-1.0, 1.0]))
-                length, width = self.uniform(5.0, 20.0), self.uniform(0.8, 1.3)
-                pt = self.random_road_point(road, side * (road.half_width + road.sidewalk_width + 0.8), margin=length / 2)
-                if pt is None:
-                    continue
-                _, x, y = pt
-                p = self.footprint(x, y, length / 2, width / 2, road.theta)
-                clear = self.footprint(x, y, length / 2 + 0.5, width / 2 + 0.3, road.theta)
-                if not self.is_free(p, (TERRAIN,), clear):
-                    continue
-                self.fill(p, self.base(p), self.layers(self.uniform(1.0, 1.6)), VEGETATION)
-                self.reserve(clear)
-                break
-        n_bush, placed = self.count(cfg.bushes), 0
-        for _try in range(20 * max(n_bush, 1)):
-            if placed >= n_bush:
-                break
-            x, y = self.cx0 + self.uniform(-0.5, 0.5) * self.X * self.vx, self.cy0 + self.uniform(-0.5, 0.5) * self.Y * self.vy
+            return placed
+
+        def hedge() -> bool:
+            road = self.pick_road()
+            side = self.side()
+            length, width = self.uniform(5.0, 20.0), self.uniform(0.8, 1.3)
+            pt = self.random_road_point(road, side * (road.half_width + road.sidewalk_width + 0.8), margin=length / 2)
+            if pt is None:
+                return False
+            _, x, y = pt
+            p = self.footprint(x, y, length / 2, width / 2, road.theta)
+            clear = self.footprint(x, y, length / 2 + 0.5, width / 2 + 0.3, road.theta)
+            if not self.is_free(p, (TERRAIN,), clear):
+                return False
+            self.fill(p, self.base(p), self.layers(self.uniform(1.0, 1.6)), VEGETATION)
+            self.reserve(clear)
+            return True
+
+        def bush(wanted: int) -> int:
+            x, y = self.random_point()
             r = self.uniform(0.6, 1.3)
             p = self.footprint(x, y, r, r, 0.0, power=2)
             if not self.is_free(p, (TERRAIN,)):
-                continue
+                return 0
             b = self.base(p)
             # centred on the ground surface: only the part above it is drawn, resting on it
             self.ellipsoid(x, y, self.zs[b] - 0.5 * self.vz, r, r, self.uniform(0.8, 1.4) * r + 0.5 * self.vz, VEGETATION, b)
             self.reserve(p)
-            placed += 1
+            return 1
+
+        self.place_each(self.count(cfg.street_trees), "street_tree", street_tree)
+        self.place_groups(self.count(cfg.park_trees), "park_trees", park_trees)
+        self.place_each(self.count(cfg.hedges), "hedge", hedge)
+        self.place_groups(self.count(cfg.bushes), "bushes", bush)
 
     def place_pedestrians(self) -> None:
         rng = self.rng
         free = np.flatnonzero((self.ground == SIDEWALK).ravel() & ~self.reserved.ravel())
-        n, placed = self.count(self.cfg.pedestrians), 0
         if free.size == 0:
             return
-        for _try in range(20 * max(n, 1)):
-            if placed >= n:
-                break
+
+        def group(wanted: int) -> int:  # one, or a group of 2-3 side by side
             i, j = np.unravel_index(int(free[int(rng.integers(0, free.size))]), (self.X, self.Y))
             x = float(self.xs[i]) + self.uniform(-0.45, 0.45) * self.vx
             y = float(self.ys[j]) + self.uniform(-0.45, 0.45) * self.vy
-            group = 1 if rng.random() < 0.6 else int(rng.integers(2, 4))
+            size = 1 if rng.random() < 0.6 else int(rng.integers(2, 4))
             yaw = self.uniform(-math.pi, math.pi)
-            for g in range(group):
+            placed = 0
+            for g in range(size):
                 px, py = x + 0.8 * g * math.cos(yaw + 1.3), y + 0.8 * g * math.sin(yaw + 1.3)
                 p = self.footprint(px, py, 0.3, 0.3, yaw)
-                if placed < n and self.is_free(p, (SIDEWALK,)):
+                if placed < wanted and self.is_free(p, (SIDEWALK,)):
                     b = self.base(p)
                     h = self.uniform(1.55, 1.9)
                     self.fill(p, b, self.layers(h), PEDESTRIAN)
                     self.reserve(p)
                     self.add(PEDESTRIAN, px, py, (0.6, 0.6, h), yaw, b)
                     placed += 1
+            return placed
+
+        self.place_groups(self.count(self.cfg.pedestrians), "pedestrians", group)
 
     def add_noise(self) -> None:
         """Relabel a few static-surface voxels as noise (class 0)."""
