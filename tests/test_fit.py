@@ -237,14 +237,12 @@ def test_cli_dataset_mode_resumes_shards_and_reports_failures(tmp_path):
 
 def test_cli_fits_surroundocc_and_occ3d_files(tmp_path):
     """The real formats end to end: SurroundOcc rows and Occ3D labels.npz with its camera mask."""
-    from quadtk.data import dense_to_sparse
-
     _, labels = known_scene()
     runner = CliRunner()
     # SurroundOcc: (M, 4) rows on the SurroundOcc grid; put the known scene near the ego
     full = np.full((200, 200, 16), 17, np.uint8)
     full[84:116, 84:116, 2:14] = labels.numpy()
-    np.save(tmp_path / "frame.npy", dense_to_sparse(full))
+    np.save(tmp_path / "frame.npy", OccupancyGrid(full, GridSpec.surroundocc()).to_sparse())
     out = tmp_path / "so"
     res = runner.invoke(_app(), ["fit", str(tmp_path / "frame.npy"), "--out", str(out), "-p", "8", "--iters", "3",
                                  "--quiet", "--save-prediction"])

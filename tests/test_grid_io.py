@@ -9,7 +9,7 @@ import pytest
 
 from quadtk.core.classes import EMPTY, NOISE
 from quadtk.core.grid import GridSpec
-from quadtk.data.scenes import dense_to_sparse, generate_scene
+from quadtk.data.scenes import generate_scene
 from quadtk.io import grids as grids_mod
 from quadtk.io.grids import DEFAULT_OCCUPIED_CLASS, GridFormatError, OccupancyGrid, load_grid, save_grid
 
@@ -19,6 +19,11 @@ LIDAR_NAME = "n015-2018-07-18-11-07-57+0800__LIDAR_TOP__1531883530449377.pcd.bin
 @pytest.fixture(scope="module")
 def scene():
     return generate_scene(5)
+
+
+def rows_of(labels) -> np.ndarray:
+    """SurroundOcc rows of a volume on the SurroundOcc grid."""
+    return OccupancyGrid(labels, GridSpec.surroundocc()).to_sparse()
 
 
 def occ3d_volume(seed=3):
@@ -41,7 +46,7 @@ def write_occ3d(root, sem, lidar, cam, **extra):
 def test_surroundocc_real_layout_round_trip(tmp_path, scene):
     path = tmp_path / "nuscenes_occ" / "samples" / LIDAR_NAME
     path.parent.mkdir(parents=True)
-    rows = dense_to_sparse(scene)
+    rows = rows_of(scene)
     np.save(path, rows)
     occ = load_grid(path)
     assert occ.format == "surroundocc" and occ.grid == GridSpec.surroundocc()
@@ -52,9 +57,38 @@ def test_surroundocc_real_layout_round_trip(tmp_path, scene):
     assert np.array_equal(load_grid(out).labels, scene)
 
 
+def test_sparse_rows_round_trip():
+    L = generate_scene(2)
+    pts = rows_of(L)
+    assert pts.ndim == 2 and pts.shape[1] == 4 and pts.dtype == np.int64
+    assert pts.shape[0] == int((L != EMPTY).sum())
+    assert not (pts[:, 3] == EMPTY).any()
+    back = OccupancyGrid.from_sparse(pts)
+    assert back.grid == GridSpec.surroundocc() and np.array_equal(back.labels, L) and back.source == ""
+    # float rows with integer values are accepted, the later duplicate wins
+    rows = np.array([[0, 0, 0, 4], [1, 2, 3, 0], [0, 0, 0, 5]], dtype=np.float32)
+    d = OccupancyGrid.from_sparse(rows, GridSpec((0.0, 0.0, 0.0), 1.0, (2, 3, 4))).labels
+    assert d[0, 0, 0] == 5 and d[1, 2, 3] == 0 and (d == EMPTY).sum() == 2 * 3 * 4 - 2
+
+
+@pytest.mark.parametrize(
+    "rows, match",
+    [
+        (np.zeros((3, 3), np.int64), "shape"),
+        (np.array([[0, 0, 0, 1.5]]), "non-integer"),
+        (np.array([[0, 9, 0, 1]]), "y indices"),
+        (np.array([[0, 0, 0, 18]]), "labels"),
+        (np.array([[-1, 0, 0, 1]]), "x indices"),
+    ],
+)
+def test_sparse_rows_are_checked(rows, match):
+    with pytest.raises(ValueError, match=f"^frame.npy: .*{match}"):
+        OccupancyGrid.from_sparse(rows, GridSpec((0.0, 0.0, 0.0), 1.0, (4, 4, 4)), source="frame.npy")
+
+
 def test_surroundocc_float_rows_and_other_grid(tmp_path, scene):
     path = tmp_path / "gt.npy"
-    rows = dense_to_sparse(scene).astype(np.float32)  # some tools save float32 rows
+    rows = rows_of(scene).astype(np.float32)  # some tools save float32 rows
     np.save(path, rows[::-1])  # order does not matter
     assert np.array_equal(load_grid(path).labels, scene)
     crop = GridSpec((0.0, 0.0, -5.0), 0.5, (200, 200, 16))
@@ -155,7 +189,7 @@ def test_binary_occupancy(tmp_path):
 
 def test_content_not_extension_decides(tmp_path, scene):
     path = tmp_path / "frame.bin"
-    np.save(open(path, "wb"), dense_to_sparse(scene))
+    np.save(open(path, "wb"), rows_of(scene))
     assert load_grid(path).format == "surroundocc"
     np.savez(open(path, "wb"), scene)  # stored as arr_0
     assert load_grid(path).format == "dense"
@@ -253,7 +287,7 @@ def test_missing_file_and_directory(tmp_path):
 
 
 def test_explicit_format_mismatch(tmp_path, scene):
-    np.save(tmp_path / "rows.npy", dense_to_sparse(scene))
+    np.save(tmp_path / "rows.npy", rows_of(scene))
     with pytest.raises(GridFormatError, match="rows.npy.*npz"):
         load_grid(tmp_path / "rows.npy", format="occ3d")
     with pytest.raises(GridFormatError, match="3-D"):

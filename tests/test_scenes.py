@@ -25,10 +25,8 @@ from quadtk.data.scenes import (
     SceneConfig,
     build_scene,
     default_scene,
-    dense_to_sparse,
     generate_scene,
     resolve_ground,
-    sparse_to_dense,
 )
 
 SEEDS = (0, 1, 2, 7, 11)
@@ -230,32 +228,3 @@ def test_occ3d_and_cropped_grids():
     small = generate_scene(1, crop)
     assert small.shape == (64, 48, 16)
     assert np.isin(small[:, :, 6], GROUND_CLASSES).mean() > 0.5
-
-
-# -- sparse <-> dense -------------------------------------------------------------------------
-def test_dense_sparse_round_trip(scenes):
-    L = scenes[2].labels
-    pts = dense_to_sparse(L)
-    assert pts.ndim == 2 and pts.shape[1] == 4 and pts.dtype == np.int64
-    assert pts.shape[0] == int((L != EMPTY).sum())
-    assert not (pts[:, 3] == EMPTY).any()
-    assert np.array_equal(sparse_to_dense(pts, L.shape), L)
-    # float rows with integer values are accepted, the later duplicate wins
-    rows = np.array([[0, 0, 0, 4], [1, 2, 3, 0], [0, 0, 0, 5]], dtype=np.float32)
-    d = sparse_to_dense(rows, (2, 3, 4))
-    assert d[0, 0, 0] == 5 and d[1, 2, 3] == 0 and (d == EMPTY).sum() == 2 * 3 * 4 - 2
-
-
-@pytest.mark.parametrize(
-    "rows, match",
-    [
-        (np.zeros((3, 3), np.int64), "shape"),
-        (np.array([[0, 0, 0, 1.5]]), "integers"),
-        (np.array([[0, 9, 0, 1]]), "y indices"),
-        (np.array([[0, 0, 0, 18]]), "labels"),
-        (np.array([[-1, 0, 0, 1]]), "x indices"),
-    ],
-)
-def test_sparse_to_dense_rejects_bad_rows(rows, match):
-    with pytest.raises(ValueError, match=match):
-        sparse_to_dense(rows, (4, 4, 4))

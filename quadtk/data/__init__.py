@@ -26,10 +26,8 @@ from .scenes import (
     SceneObject,
     build_scene,
     default_scene,
-    dense_to_sparse,
     generate_scene,
     resolve_ground,
-    sparse_to_dense,
 )
 from .synth import SynthConfig, SynthError, generate_dataset, synth_frame
 
@@ -37,6 +35,6 @@ __all__ = [
     "CAMERA_NAMES", "Camera", "DatasetError", "GROUND_CLASSES", "ImageAugConfig", "MultiViewTransform",
     "OccupancyDataset", "RenderResult", "RenderStyle", "Road", "Scene", "SceneConfig", "SceneObject",
     "SynthConfig", "SynthError", "VEHICLE_CLASSES", "apply_image_affine", "build_scene", "collate_occupancy",
-    "default_scene", "dense_to_sparse", "generate_dataset", "generate_scene", "lidar2img", "load_infos",
-    "nuscenes_rig", "raycast", "resolve_ground", "sparse_to_dense", "synth_frame",
+    "default_scene", "generate_dataset", "generate_scene", "lidar2img", "load_infos",
+    "nuscenes_rig", "raycast", "resolve_ground", "synth_frame",
 ]

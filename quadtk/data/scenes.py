@@ -39,11 +39,13 @@ same seed gives the same volume bit for bit (for a given numpy version). One 200
 takes about 0.1-0.2 s on one CPU core.
 
 Example:
-    >>> from quadtk.data.scenes import generate_scene, dense_to_sparse
+    >>> from quadtk.core import GridSpec
+    >>> from quadtk.data.scenes import generate_scene
+    >>> from quadtk.io import OccupancyGrid
     >>> labels = generate_scene(0)
     >>> labels.shape, labels.dtype
     ((200, 200, 16), dtype('uint8'))
-    >>> dense_to_sparse(labels).shape[1]
+    >>> OccupancyGrid(labels, GridSpec.surroundocc()).to_sparse().shape[1]  # SurroundOcc rows
     4
 """
 
@@ -56,7 +58,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..core.classes import CLASS_NAMES, EMPTY, NOISE, NUM_CLASSES
+from ..core.classes import CLASS_NAMES, EMPTY, NOISE
 from ..core.grid import GridSpec
 
 _C = {name: i for i, name in enumerate(CLASS_NAMES)}
@@ -313,60 +315,6 @@ def default_scene() -> tuple[np.ndarray, GridSpec]:
     """
     grid = GridSpec.surroundocc()
     return generate_scene(0, grid), grid
-
-
-def dense_to_sparse(labels: np.ndarray) -> np.ndarray:
-    """Occupied voxels of a dense label volume as SurroundOcc-style rows.
-
-    Args:
-        labels: integer array ``(X, Y, Z)`` with labels 0..17 (17 = empty).
-
-    Returns:
-        ``np.int64 (M, 4)`` rows ``[x, y, z, label]`` of every voxel whose label is not 17,
-        in C order of ``(x, y, z)``.
-    """
-    labels = np.asarray(labels)
-    if labels.ndim != 3:
-        raise ValueError(f"labels must be a 3-D (X, Y, Z) volume, got shape {labels.shape}")
-    idx = np.nonzero(labels != EMPTY)
-    out = np.empty((idx[0].size, 4), dtype=np.int64)
-    out[:, 0], out[:, 1], out[:, 2] = idx
-    out[:, 3] = labels[idx]
-    return out
-
-
-def sparse_to_dense(points: np.ndarray, grid_shape: tuple[int, int, int]) -> np.ndarray:
-    """Dense ``uint8`` volume of ``grid_shape`` from rows ``[x, y, z, label]``.
-
-    Args:
-        points: integer array ``(M, 4)``; labels in 0..17. Unlisted voxels are empty (17); when
-            a voxel is listed twice the later row wins.
-        grid_shape: ``(X, Y, Z)``.
-
-    Returns:
-        ``np.uint8 (X, Y, Z)``.
-
-    Raises:
-        ValueError: bad shape, non-integer values, an index outside the grid or a label > 17.
-    """
-    pts = np.asarray(points)
-    shape = tuple(int(s) for s in grid_shape)
-    if len(shape) != 3 or min(shape) < 1:
-        raise ValueError(f"grid_shape must be three positive integers, got {grid_shape}")
-    if pts.ndim != 2 or pts.shape[1] != 4:
-        raise ValueError(f"points must have shape (M, 4), got {pts.shape}")
-    if pts.dtype.kind not in "iu":
-        if pts.dtype.kind != "f" or not np.all(np.isfinite(pts)) or not np.all(pts == np.round(pts)):
-            raise ValueError("points must hold integers")
-        pts = pts.astype(np.int64)
-    for a in range(3):
-        if pts.size and (pts[:, a].min() < 0 or pts[:, a].max() >= shape[a]):
-            raise ValueError(f"points have {'xyz'[a]} indices outside 0..{shape[a] - 1}")
-    if pts.size and (pts[:, 3].min() < 0 or pts[:, 3].max() >= NUM_CLASSES):
-        raise ValueError(f"labels must be in 0..{NUM_CLASSES - 1}")
-    out = np.full(shape, EMPTY, dtype=np.uint8)
-    out[pts[:, 0], pts[:, 1], pts[:, 2]] = pts[:, 3].astype(np.uint8)
-    return out
 
 
 def resolve_ground(grid: GridSpec, ground_z: float | None = None) -> tuple[float, int]:

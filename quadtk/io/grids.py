@@ -139,6 +139,19 @@ class OccupancyGrid:
     def num_occupied(self) -> int:
         return int(np.count_nonzero(self.labels != EMPTY))
 
+    @classmethod
+    def from_sparse(cls, rows, grid: GridSpec | None = None, source: str = "") -> "OccupancyGrid":
+        """The grid of SurroundOcc rows ``(M, 4)`` ``[x, y, z, label]`` (the inverse of :meth:`to_sparse`).
+
+        Labels are 0..16 (integers, or floats holding them); unlisted voxels are empty (17); a
+        voxel listed twice takes the label of its later row. ``grid`` defaults to
+        :meth:`GridSpec.surroundocc`. A bad shape or value raises :class:`GridFormatError`
+        naming ``source`` (or "rows").
+        """
+        occ = _from_surroundocc(np.asarray(rows), source or "rows", grid)
+        occ.source = source
+        return occ
+
     def to_sparse(self) -> np.ndarray:
         """``np.int64 (M, 4)`` rows ``[x, y, z, label]`` of the non-empty voxels (C order)."""
         idx = np.nonzero(self.labels != EMPTY)
