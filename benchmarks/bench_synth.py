@@ -146,7 +146,7 @@ def section(render: dict, pieces: dict, e2e: dict, threads: int, load_before: st
         "|---|---|",
         f"| ray cast six 256x448 views of one scene (median; target <= 1 s) | {render['median_s']:.3f} s (min {render['min_s']:.3f} s) |",
         f"| first ray cast in the process (kernel build, offline cache warm or cold) | {render['first_s']:.2f} s |",
-        f"| one frame at the default 224x400: scene generation | {pieces['scene_s']:.3f} s |",
+        f"| one frame at the default 224x400: scene generation (median; target < 1 s) | {pieces['scene_s']:.3f} s |",
         f"| ... ray cast six views | {pieces['render_s']:.3f} s |",
         f"| ... JPEG-encode six views | {pieces['jpeg_s']:.3f} s |",
         f"| ... write the SurroundOcc `.npy` | {pieces['npy_s']:.3f} s |",

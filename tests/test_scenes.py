@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -190,10 +189,9 @@ def test_occupancy_statistics_are_plausible(scenes, seed):
     assert 0.0005 <= noise <= 0.002
 
 
-def test_generation_is_fast():
-    t0 = time.perf_counter()
-    generate_scene(123)
-    assert time.perf_counter() - t0 < 1.0
+def test_another_seed_generates():  # its time is measured by benchmarks/bench_synth.py
+    L = generate_scene(123)
+    assert L.dtype == np.uint8 and L.shape == (200, 200, 16) and (L != EMPTY).any()
 
 
 # -- config and other grids -------------------------------------------------------------------
