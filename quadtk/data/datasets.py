@@ -15,7 +15,8 @@
 
 Image paths (``cams[name]["data_path"]``) may be absolute, relative to ``data_root``, or carry
 a prefix such as ``./data/nuscenes/`` (the part from ``samples/`` or ``sweeps/`` on is then
-joined to ``data_root``).
+joined to ``data_root``; :func:`quadtk.io.infos.resolve_path`). The pickle itself is read by
+:func:`quadtk.io.infos.load_infos`; the image transforms are :mod:`quadtk.data.transforms`.
 
 Every sample is a dict (N = number of cameras, 6 by default)::
 
@@ -40,289 +41,28 @@ file and, where it applies, the frame and the key.
 
 from __future__ import annotations
 
-import math
 import os
-import pickle
-import re
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch.utils.data import Dataset
 
 from ..core.grid import GridSpec
 from ..core.superquadrics import quat_to_matrix_np
 from ..io.errors import one_line
 from ..io.grids import GridFormatError, load_grid
+from ..io.infos import DatasetError, load_infos, resolve_path
 from .cameras import CAMERA_NAMES, lidar2img as _lidar2img
+from .transforms import MultiViewTransform
 
 OCC_FORMATS: tuple[str, ...] = ("auto", "surroundocc", "occ3d")
-CROP_ANCHORS: tuple[str, ...] = ("top", "center", "bottom")
-#: ImageNet mean / std (RGB, [0, 1] scale), for ``ImageAugConfig(normalize=IMAGENET)``.
-IMAGENET: tuple[tuple[float, float, float], tuple[float, float, float]] = (
-    (0.485, 0.456, 0.406), (0.229, 0.224, 0.225))
 _CAM_KEYS = ("data_path", "sensor2lidar_rotation", "sensor2lidar_translation", "cam_intrinsic")
 
 
-class DatasetError(ValueError):
-    """A dataset file is missing, unreadable or malformed; the one-line message names it."""
-
-
-# ---------------------------------------------------------------------------------------------
-# image-space geometry
-# ---------------------------------------------------------------------------------------------
-def apply_image_affine(affine, intrinsics=None, lidar2img=None):
-    """Update projection matrices for an image-space affine map ``x' = A x``.
-
-    ``A`` acts on homogeneous pixel coordinates ``(u, v, 1)`` (continuous convention of
-    :mod:`quadtk.data.cameras`) and has last row ``(0, 0, 1)``: resizes, crops and flips.
-
-    Args:
-        affine: ``(..., 3, 3)`` tensor or array.
-        intrinsics: ``(..., 3, 3)`` K, or None.
-        lidar2img: ``(..., 4, 4)`` projections, or None.
-
-    Returns:
-        ``(A @ K, A4 @ lidar2img)`` with ``A4 = diag(A, 1)`` (entries None where the input was),
-        as float tensors of the promoted dtype.
-    """
-    A = torch.as_tensor(affine)
-    K_out = L_out = None
-    if intrinsics is not None:
-        K = torch.as_tensor(intrinsics)
-        dt = torch.promote_types(A.dtype, K.dtype)
-        K_out = A.to(dt) @ K.to(dt)
-    if lidar2img is not None:
-        L = torch.as_tensor(lidar2img)
-        dt = torch.promote_types(A.dtype, L.dtype)
-        A4 = torch.zeros(A.shape[:-2] + (4, 4), dtype=dt)
-        A4[..., :3, :3] = A.to(dt)
-        A4[..., 3, 3] = 1.0
-        L_out = A4 @ L.to(dt)
-    return K_out, L_out
-
-
-def resize_crop_flip_affine(scale: tuple[float, float], top: int, left: int, flip: bool, out_width: int) -> np.ndarray:
-    """``float64 (3, 3)``: scale by ``(sx, sy)``, crop at ``(top, left)``, then mirror ``u -> W - u``."""
-    sx, sy = scale
-    A = np.array([[sx, 0.0, -left], [0.0, sy, -top], [0.0, 0.0, 1.0]])
-    if flip:
-        A = np.array([[-1.0, 0.0, out_width], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]) @ A
-    return A
-
-
-def crop_pad(image: torch.Tensor, top: int, left: int, height: int, width: int) -> torch.Tensor:
-    """Window ``[top, top + height) x [left, left + width)`` of ``(C, H, W)``, zero outside."""
-    C, H, W = image.shape
-    out = image.new_zeros((C, height, width))
-    y0, y1 = max(top, 0), min(top + height, H)
-    x0, x1 = max(left, 0), min(left + width, W)
-    if y1 > y0 and x1 > x0:
-        out[:, y0 - top : y1 - top, x0 - left : x1 - left] = image[:, y0:y1, x0:x1]
-    return out
-
-
-@dataclass(frozen=True)
-class ImageAugConfig:
-    """Image transform of :class:`MultiViewTransform`.
-
-    Attributes:
-        size: output ``(height, width)``; None keeps each input's size.
-        scale_range: training only: the resize factor is ``s0 * U(lo, hi)`` where ``s0`` is the
-            smallest scale at which the image covers ``size``; evaluation uses ``s0``.
-        crop_anchor: evaluation crop: keep the "top", "center" or "bottom" rows (the column
-            window is centred); training draws the window uniformly.
-        flip_prob: training only: probability of a horizontal flip per camera.
-        color_jitter: training only: ``(brightness, contrast, saturation, hue)`` of
-            ``torchvision.transforms.v2.ColorJitter`` per camera (global torch RNG), or None.
-        normalize: ``(mean, std)`` per RGB channel applied last, or None (keep [0, 1]).
-    """
-
-    size: tuple[int, int] | None = None
-    scale_range: tuple[float, float] = (1.0, 1.0)
-    crop_anchor: str = "bottom"
-    flip_prob: float = 0.0
-    color_jitter: tuple[float, float, float, float] | None = None
-    normalize: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
-
-    def __post_init__(self) -> None:
-        if self.size is not None and (len(self.size) != 2 or min(self.size) < 1):
-            raise ValueError(f"ImageAugConfig.size must be (height, width) >= 1, got {self.size}")
-        lo, hi = self.scale_range
-        if not 0 < lo <= hi:
-            raise ValueError(f"ImageAugConfig.scale_range must satisfy 0 < lo <= hi, got {self.scale_range}")
-        if self.crop_anchor not in CROP_ANCHORS:
-            raise ValueError(f"ImageAugConfig.crop_anchor must be one of {CROP_ANCHORS}, got {self.crop_anchor!r}")
-        if not 0.0 <= self.flip_prob <= 1.0:
-            raise ValueError(f"ImageAugConfig.flip_prob must be in [0, 1], got {self.flip_prob}")
-
-    @classmethod
-    def train(cls, size: tuple[int, int] | None = None) -> "ImageAugConfig":
-        """A training preset: resize 0.94-1.10, random crop, flips, mild colour jitter."""
-        return cls(size=size, scale_range=(0.94, 1.10), flip_prob=0.5, color_jitter=(0.3, 0.3, 0.3, 0.03))
-
-
-class MultiViewTransform:
-    """Resize / crop / flip (+ photometric jitter) of each camera image, with its projections.
-
-    ``train=False`` is deterministic: scale ``s0``, crop at ``crop_anchor``, no flip, no jitter.
-
-    Args:
-        config: the transform settings.
-        train: draw random scale, crop, flip and jitter.
-        generator: ``torch.Generator`` for the geometric draws (default: the global RNG).
-    """
-
-    def __init__(self, config: ImageAugConfig | None = None, train: bool = False, generator: torch.Generator | None = None):
-        self.config = ImageAugConfig() if config is None else config
-        self.train = bool(train)
-        self.generator = generator
-        self._jitter = None
-        if self.train and self.config.color_jitter is not None:
-            from torchvision.transforms import v2
-
-            b, c, s, h = self.config.color_jitter
-            self._jitter = v2.ColorJitter(brightness=b, contrast=c, saturation=s, hue=h)
-
-    def _rand(self) -> float:
-        return float(torch.rand((), generator=self.generator))
-
-    def plan(self, height: int, width: int) -> tuple[np.ndarray, tuple[int, int], tuple[int, int], tuple[int, int], bool]:
-        """Draw the geometry for one ``height x width`` image.
-
-        Returns:
-            ``(affine (3, 3), resized (rh, rw), crop (top, left), out (h, w), flip)``.
-        """
-        cfg = self.config
-        h, w = cfg.size if cfg.size is not None else (height, width)
-        s = max(h / height, w / width)
-        if self.train:
-            lo, hi = cfg.scale_range
-            s *= lo + (hi - lo) * self._rand()
-        rh, rw = max(1, round(height * s)), max(1, round(width * s))
-        if self.train:
-            top = min(0, rh - h) + int(math.floor(self._rand() * (abs(rh - h) + 1)))
-            left = min(0, rw - w) + int(math.floor(self._rand() * (abs(rw - w) + 1)))
-            flip = self._rand() < cfg.flip_prob
-        else:
-            top = {"top": 0, "center": (rh - h) // 2, "bottom": rh - h}[cfg.crop_anchor]
-            left = (rw - w) // 2
-            flip = False
-        A = resize_crop_flip_affine((rw / width, rh / height), top, left, flip, w)
-        return A, (rh, rw), (top, left), (h, w), flip
-
-    def __call__(self, images: Sequence[torch.Tensor], intrinsics, lidar2img):
-        """Transform the images of one frame.
-
-        Args:
-            images: N float tensors ``(3, H_i, W_i)`` in [0, 1].
-            intrinsics: ``(N, 3, 3)``.
-            lidar2img: ``(N, 4, 4)``.
-
-        Returns:
-            ``(images (N, 3, h, w), intrinsics (N, 3, 3), lidar2img (N, 4, 4), affine (N, 3, 3))``
-            (matrices in float64).
-        """
-        outs, affs = [], []
-        for img in images:
-            _, H, W = img.shape
-            A, (rh, rw), (top, left), (h, w), flip = self.plan(H, W)
-            x = img
-            if (rh, rw) != (H, W):
-                x = F.interpolate(x[None], size=(rh, rw), mode="bilinear", align_corners=False,
-                                  antialias=rh < H or rw < W)[0].clamp_(0.0, 1.0)
-            if (top, left, h, w) != (0, 0, rh, rw):
-                x = crop_pad(x, top, left, h, w)
-            if flip:
-                x = torch.flip(x, dims=(-1,))
-            if self._jitter is not None:
-                x = self._jitter(x)
-            outs.append(x)
-            affs.append(A)
-        if len({tuple(o.shape) for o in outs}) > 1:
-            raise DatasetError(f"camera images have different sizes {[tuple(o.shape[1:]) for o in outs]}; "
-                               "set ImageAugConfig.size")
-        out = torch.stack(outs)
-        if self.config.normalize is not None:
-            mean, std = (torch.tensor(v, dtype=out.dtype).view(1, 3, 1, 1) for v in self.config.normalize)
-            out = (out - mean) / std
-        A = torch.from_numpy(np.stack(affs))
-        K, L = apply_image_affine(A, torch.as_tensor(np.asarray(intrinsics), dtype=torch.float64),
-                                  torch.as_tensor(np.asarray(lidar2img), dtype=torch.float64))
-        return out, K, L, A
-
-
-# ---------------------------------------------------------------------------------------------
-# infos
-# ---------------------------------------------------------------------------------------------
-def load_infos(path: str | os.PathLike) -> tuple[list[tuple[str, dict]], dict]:
-    """Read an info pickle: ``infos`` as a flat list of frames or a dict scene -> frames.
-
-    Returns:
-        ``(frames, metadata)``: ``frames`` a list of ``(scene name, frame dict)`` in file order
-        (for a flat list the scene is the frame's ``scene_name`` / ``scene_token``, else "");
-        ``metadata`` the pickle's ``metadata`` dict (or ``{}``).
-
-    Raises:
-        DatasetError: missing or unreadable file, no ``infos`` key, frames that are not dicts.
-    """
-    p = Path(path)
-    if not p.is_file():
-        raise DatasetError(f"{p}: info file not found")
-    _check_synth_manifest(p)
-    try:
-        with open(p, "rb") as f:
-            data = pickle.load(f)
-    except Exception as e:  # noqa: BLE001 - any unpickling failure is a bad file
-        raise DatasetError(f"{p}: cannot read the info pickle ({one_line(e)})") from None
-    if isinstance(data, dict):
-        if "infos" not in data:
-            raise DatasetError(f"{p}: key 'infos' missing (top-level keys: {sorted(map(str, data))})")
-        infos, meta = data["infos"], data.get("metadata") or {}
-    elif isinstance(data, list):
-        infos, meta = data, {}
-    else:
-        raise DatasetError(f"{p}: expected a dict with key 'infos', got {type(data).__name__}")
-    frames: list[tuple[str, dict]] = []
-    if isinstance(infos, dict):
-        for scene, seq in infos.items():
-            if not isinstance(seq, (list, tuple)):
-                raise DatasetError(f"{p}: infos[{scene!r}] must be a list of frames, got {type(seq).__name__}")
-            frames.extend((str(scene), fr) for fr in seq)
-    elif isinstance(infos, (list, tuple)):
-        for fr in infos:
-            scene = fr.get("scene_name", fr.get("scene_token", "")) if isinstance(fr, dict) else ""
-            frames.append((str(scene), fr))
-    else:
-        raise DatasetError(f"{p}: key 'infos' must be a list or a dict of lists, got {type(infos).__name__}")
-    for i, (_, fr) in enumerate(frames):
-        if not isinstance(fr, dict):
-            raise DatasetError(f"{p}: frame {i} must be a dict, got {type(fr).__name__}")
-    if not isinstance(meta, dict):
-        meta = {}
-    return frames, meta
-
-
-def _check_synth_manifest(p: Path) -> None:
-    m = re.fullmatch(r"synth_infos_(.+)\.pkl", p.name)
-    if not m:
-        return
-    man = p.with_name(f"synth_{m.group(1)}.manifest.json")
-    if man.exists():
-        import json
-
-        try:
-            status = json.loads(man.read_text()).get("status")
-        except (OSError, ValueError, AttributeError):
-            status = None
-        if status != "complete":
-            raise DatasetError(f"{man}: the synthetic dataset is not complete (status {status!r}); rerun quadtk synth")
-
-
 def _matrix(value, shape: tuple[int, ...], where: str) -> np.ndarray:
+    """``value`` as a finite float64 array of ``shape``, or a DatasetError naming ``where``."""
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
@@ -333,28 +73,6 @@ def _matrix(value, shape: tuple[int, ...], where: str) -> np.ndarray:
     if not np.all(np.isfinite(arr)):
         raise DatasetError(f"{where} has non-finite values")
     return arr
-
-
-def resolve_path(root: Path, stored: str) -> Path:
-    """Where a path stored in an info file lives.
-
-    Tries: the path itself if absolute and present; ``root / stored``; ``root`` joined with the
-    part from ``samples/`` / ``sweeps/`` / ``gts/`` on (real infos carry ``./data/nuscenes/...``).
-    Returns ``root / stored`` (or the absolute path) when nothing exists.
-    """
-    p = Path(stored)
-    if p.is_absolute() and p.exists():
-        return p
-    cand = root / p
-    if cand.exists():
-        return cand
-    parts = p.parts
-    for anchor in ("samples", "sweeps", "gts"):
-        if anchor in parts:
-            alt = root.joinpath(*parts[parts.index(anchor):])
-            if alt.exists():
-                return alt
-    return p if p.is_absolute() else cand
 
 
 # ---------------------------------------------------------------------------------------------
@@ -614,8 +332,4 @@ def collate_occupancy(batch: list[dict]) -> dict:
     return out
 
 
-__all__ = [
-    "CROP_ANCHORS", "DatasetError", "IMAGENET", "ImageAugConfig", "MultiViewTransform", "OCC_FORMATS",
-    "OccupancyDataset", "apply_image_affine", "collate_occupancy", "crop_pad", "load_infos",
-    "resize_crop_flip_affine", "resolve_path",
-]
+__all__ = ["OCC_FORMATS", "OccupancyDataset", "collate_occupancy"]

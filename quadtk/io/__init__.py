@@ -1,4 +1,5 @@
-"""File I/O: ground-truth occupancy grids (SurroundOcc, Occ3D-nuScenes, dense volumes) and primitives files."""
+"""File I/O: ground-truth occupancy grids (SurroundOcc, Occ3D-nuScenes, dense volumes), info
+pickles and primitives files."""
 
 from .grids import (
     DEFAULT_OCCUPIED_CLASS,
@@ -9,9 +10,11 @@ from .grids import (
     load_grid,
     save_grid,
 )
+from .infos import DatasetError, load_infos, resolve_path
 from .primitives import PrimitivesFormatError, load_primitives, save_primitives
 
 __all__ = [
     "DEFAULT_OCCUPIED_CLASS", "FORMATS", "GridFormatError", "MASK_SOURCES", "OccupancyGrid",
-    "load_grid", "save_grid", "PrimitivesFormatError", "load_primitives", "save_primitives",
+    "load_grid", "save_grid", "DatasetError", "load_infos", "resolve_path", "PrimitivesFormatError",
+    "load_primitives", "save_primitives",
 ]
