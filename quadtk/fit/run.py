@@ -15,12 +15,11 @@ from __future__ import annotations
 
 import json
 import os
-import pickle
 import time
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable
 
 import numpy as np
 import torch
@@ -28,6 +27,7 @@ import torch
 from ..core.grid import GridSpec
 from ..io import OccupancyGrid, load_grid, save_grid, save_primitives
 from ..io.atomic import atomic_path
+from ..io.infos import load_infos, resolve_path
 from .config import FitConfig
 from .fitter import FitResult, fit
 
@@ -126,8 +126,9 @@ def dataset_frames(source: Path) -> list[tuple[str, Path]]:
 
     A folder: every ``.npy``/``.npz`` below it (name = its path relative to the folder, without
     suffix; Occ3D ``labels.npz`` files are named by their folder). An infos pickle (``infos``:
-    scene → frames, or a list): each frame's ``occ_path`` (relative to the pickle's folder),
-    named by its ``token``.
+    scene → frames, or a list; :func:`quadtk.io.infos.load_infos`): each frame's ``occ_path``
+    (relative to the pickle's folder, :func:`quadtk.io.infos.resolve_path`), named by its
+    ``token``.
     """
     if source.is_dir():
         files = sorted(p for p in source.rglob("*") if p.suffix in GRID_SUFFIXES and p.is_file())
@@ -137,21 +138,12 @@ def dataset_frames(source: Path) -> list[tuple[str, Path]]:
             name = str(rel.parent) if p.name == "labels.npz" else str(rel.with_suffix(""))
             frames.append((name.replace(os.sep, "__"), p))
         return frames
-    try:
-        with open(source, "rb") as f:
-            data = pickle.load(f)
-    except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ImportError) as e:
-        raise ValueError(f"{source}: not a readable infos pickle ({e})") from None
-    if not isinstance(data, dict) or "infos" not in data:
-        raise ValueError(f"{source}: infos pickle has no 'infos' key")
-    infos = data["infos"]
-    frames_in: Iterable = (f for scene in infos.values() for f in scene) if isinstance(infos, dict) else infos
     frames = []
-    for i, fr in enumerate(frames_in):
-        if not isinstance(fr, dict) or "occ_path" not in fr:
+    for i, (_, fr) in enumerate(load_infos(source)[0]):
+        if "occ_path" not in fr:
             raise ValueError(f"{source}: frame {i} has no 'occ_path' key")
         name = str(fr.get("token", f"frame{i:06d}"))
-        frames.append((name, (source.parent / fr["occ_path"]).resolve()))
+        frames.append((name, resolve_path(source.parent, str(fr["occ_path"])).resolve()))
     return sorted(frames)
 
 
