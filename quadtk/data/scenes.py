@@ -515,6 +515,19 @@ class _Builder:
         """``(offset, heading)`` of one of ``road``'s lanes, at random."""
         return road.lanes()[int(self.rng.integers(0, 2 * road.lanes_per_direction))]
 
+    def free_strip(self, road: Road, d: float, length: float, width: float, clear: tuple[float, float],
+                   allowed, margin: float = 0.0) -> tuple[float, float, _Patch, _Patch] | None:
+        """A strip ``length x width`` along ``road`` at offset ``d`` and a random point of it
+        (:meth:`random_road_point`): ``(x, y, footprint, clearance)`` (clearance half-extents
+        ``clear``) if the footprint is on ``allowed`` ground and the clearance unreserved, else None."""
+        pt = self.random_road_point(road, d, margin)
+        if pt is None:
+            return None
+        _, x, y = pt
+        p = self.footprint(x, y, length / 2, width / 2, road.theta)
+        c = self.footprint(x, y, *clear, road.theta)
+        return (x, y, p, c) if self.is_free(p, allowed, c) else None
+
     def pick_road(self) -> Road:
         if len(self.roads) == 1 or self.rng.random() < 0.65:
             return self.roads[0]
@@ -690,14 +703,10 @@ class _Builder:
             side = self.side()
             length = self.uniform(8.0, 25.0)
             d = side * (road.half_width + road.sidewalk_width + self.uniform(0.5, 2.0))
-            pt = self.random_road_point(road, d)
-            if pt is None:
+            strip = self.free_strip(road, d, length, 0.5, (length / 2 + 0.5, 0.75), (TERRAIN,))
+            if strip is None:
                 return False
-            _, x, y = pt
-            p = self.footprint(x, y, length / 2, 0.25, road.theta)
-            clear = self.footprint(x, y, length / 2 + 0.5, 0.75, road.theta)
-            if not self.is_free(p, (TERRAIN,), clear):
-                return False
+            x, y, p, clear = strip
             h = self.uniform(1.2, 3.0)
             b = self.base(p)
             self.fill(p, b, self.layers(h), MANMADE)
@@ -918,14 +927,10 @@ class _Builder:
             side = self.side()
             length = self.uniform(8.0, 30.0)
             d = side * (road.half_width - 0.3)
-            pt = self.random_road_point(road, d, margin=length / 2)
-            if pt is None:
+            strip = self.free_strip(road, d, length, 0.6, (length / 2 + 1.0, 0.8), (DRIVEABLE,), margin=length / 2)
+            if strip is None:
                 return False
-            _, x, y = pt
-            p = self.footprint(x, y, length / 2, 0.3, road.theta)
-            clear = self.footprint(x, y, length / 2 + 1.0, 0.8, road.theta)
-            if not self.is_free(p, (DRIVEABLE,), clear):
-                return False
+            x, y, p, clear = strip
             b = self.base(p)
             self.fill(p, b, self.layers(1.0), BARRIER)
             self.reserve(clear)
@@ -996,14 +1001,12 @@ class _Builder:
             road = self.pick_road()
             side = self.side()
             length, width = self.uniform(5.0, 20.0), self.uniform(0.8, 1.3)
-            pt = self.random_road_point(road, side * (road.half_width + road.sidewalk_width + 0.8), margin=length / 2)
-            if pt is None:
+            d = side * (road.half_width + road.sidewalk_width + 0.8)
+            strip = self.free_strip(road, d, length, width, (length / 2 + 0.5, width / 2 + 0.3), (TERRAIN,),
+                                    margin=length / 2)
+            if strip is None:
                 return False
-            _, x, y = pt
-            p = self.footprint(x, y, length / 2, width / 2, road.theta)
-            clear = self.footprint(x, y, length / 2 + 0.5, width / 2 + 0.3, road.theta)
-            if not self.is_free(p, (TERRAIN,), clear):
-                return False
+            _, _, p, clear = strip
             self.fill(p, self.base(p), self.layers(self.uniform(1.0, 1.6)), VEGETATION)
             self.reserve(clear)
             return True
