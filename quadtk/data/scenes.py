@@ -565,7 +565,7 @@ class _Builder:
         main = Road((px, py), theta, n, cfg.lane_width, median, sw)
         self.roads.append(main)
         if rng.random() < cfg.crossing_road_probability:
-            s_c = float(rng.choice([-1.0, 1.0])) * self.uniform(14.0, 0.38 * self.X * self.vx)
+            s_c = self.side() * self.uniform(14.0, 0.38 * self.X * self.vx)
             theta2 = theta + math.pi / 2 + self.uniform(-0.2, 0.2)
             n2 = int(rng.integers(1, 3))
             cx, cy = main.at(s_c, 0.0)
