@@ -26,15 +26,16 @@ def occupancy_nll(probs: torch.Tensor, target: torch.Tensor, weights: torch.Tens
         probs: ``(N, C)`` probabilities; target: ``(N,)`` labels in 0..C-1; weights: ``(C,)``;
         valid: ``(N,)`` bool, voxels that count (noise is always left out).
     """
-    logp = torch.log(probs.clamp(PROB_EPS, 1 - PROB_EPS))
     keep = target != NOISE
     if valid is not None:
         keep = keep & valid
-    logp, t = logp[keep], target[keep]
-    if t.numel() == 0:
+    idx = torch.nonzero(keep).reshape(-1)
+    if idx.numel() == 0:
         return probs.sum() * 0
+    t = target[idx]
+    # only the target class's probability enters: gather it first (no (N, C) temporaries)
+    picked = -torch.log(probs[idx, t].clamp(PROB_EPS, 1 - PROB_EPS))
     w = torch.ones(probs.shape[1], dtype=probs.dtype, device=probs.device) if weights is None else weights
-    picked = -logp.gather(1, t[:, None])[:, 0]
     wt = w[t]
     return (picked * wt).sum() / wt.sum()
 
@@ -158,8 +159,12 @@ def head_loss(out, target, mask=None, weights=None) -> torch.Tensor:
     p, t, log_free, occ, valid = _per_voxel(out, target, mask)
     w = _weights(weights, p)
     nll = occupancy_nll(p.T, t, w, valid)
-    keep = valid & (t != EMPTY)
-    return 10.0 * nll + lovasz_softmax(p[:, keep].T, t[keep])
+    idx = torch.nonzero(valid & (t != EMPTY)).reshape(-1)
+    if idx.numel() == 0:
+        return 10.0 * nll
+    tk = t[idx]
+    classes = torch.nonzero(torch.bincount(tk, minlength=p.shape[0])).reshape(-1).tolist()
+    return 10.0 * nll + lovasz_softmax_batched(p.index_select(1, idx), tk, classes)
 
 
 def sharpen(probs_a: torch.Tensor, occ_a: torch.Tensor, log_free_a: torch.Tensor, k: float) -> torch.Tensor:
