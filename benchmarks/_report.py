@@ -47,3 +47,80 @@ def loadavg() -> str:
     """The 1, 5 and 15 minute load averages, as text."""
     p = Path("/proc/loadavg")
     return " ".join(p.read_text().split()[:3]) if p.exists() else "?"
+
+
+def maxrss_mb() -> float:
+    """This process's resident-set high-water mark in MB (``ru_maxrss``; includes the runtime)."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # kB on Linux
+
+
+def rss_mb(pid: int) -> float:
+    """Current resident set of process ``pid`` in MB (0 when it cannot be read)."""
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return 0.0
+
+
+def run_worker(module: str, task: dict, *, env_extra: dict | None = None, mem_limit_mb: float = 0,
+               timeout: float = 0) -> dict:
+    """Run ``python -m <module> --worker <task JSON>`` in a fresh interpreter and return the JSON
+    of its last output line, or ``{"error": reason}`` (non-zero exit, or killed for passing
+    ``mem_limit_mb`` of RSS or ``timeout`` seconds)."""
+    import json
+    import os
+    import subprocess
+    import sys
+    import tempfile
+    import time
+
+    env = dict(os.environ, QUADTK_THREADS=str(task["threads"]))
+    env.update(env_extra or {})
+    cmd = [sys.executable, "-m", module, "--worker", json.dumps(task)]
+    root = Path(__file__).resolve().parents[1]
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen(cmd, cwd=str(root), env=env, stdout=out, stderr=err, text=True)
+        t0 = time.monotonic()
+        reason = None
+        while proc.poll() is None:
+            time.sleep(0.2)
+            if mem_limit_mb and rss_mb(proc.pid) > mem_limit_mb:
+                reason = f"RSS passed {mem_limit_mb / 1024:.0f} GB"
+            elif timeout and time.monotonic() - t0 > timeout:
+                reason = f"ran past {timeout:.0f} s"
+            if reason:
+                proc.kill()
+                proc.wait()
+                return {"error": reason}
+        out.seek(0)
+        err.seek(0)
+        text = out.read().strip().splitlines()
+        if proc.returncode != 0 or not text:
+            tail = err.read().strip().splitlines()[-3:]
+            return {"error": f"exit {proc.returncode}: {' / '.join(tail)}"}
+        return json.loads(text[-1])
+
+
+def machine() -> dict:
+    """CPU model, cores, threads used, load average and library versions, for a section's header."""
+    import os
+    import platform
+    from importlib.metadata import version
+
+    import torch
+
+    return {
+        "model": cpu_model(),
+        "cores": os.cpu_count(),
+        "threads": max(1, int(os.environ.get("QUADTK_THREADS", "2"))),
+        "load": loadavg(),
+        "torch": torch.__version__,
+        "taichi": version("taichi"),
+        "python": platform.python_version(),
+    }

@@ -29,9 +29,7 @@ import argparse
 import datetime as _dt
 import json
 import os
-import platform
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -40,7 +38,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script: make the project importable
     sys.path.insert(0, str(ROOT))
-from benchmarks._report import markers, write_section  # noqa: E402
+from benchmarks._report import machine, markers, maxrss_mb as _maxrss_mb, write_section  # noqa: E402
+from benchmarks._report import run_worker as _run_worker  # noqa: E402
 
 MARK_START, MARK_END = markers("bench_mixture")
 DEFAULT_SIZES = (1600, 6400, 12800)
@@ -71,12 +70,6 @@ def _setup(threads: int):
         runtime.configure(threads=threads)
     torch.set_num_threads(threads)
     return torch
-
-
-def _maxrss_mb() -> float:
-    import resource
-
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # kB on Linux
 
 
 def _clock():
@@ -156,74 +149,8 @@ WORKERS = {"time": worker_time, "count": worker_count, "first": worker_first}
 # parent side
 
 
-def _rss_mb(pid: int) -> float:
-    try:
-        with open(f"/proc/{pid}/status") as fh:
-            for line in fh:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return 0.0
-
-
-def run_worker(task: dict, *, env_extra: dict | None = None, mem_limit_mb: float = 0, timeout: float = 0) -> dict:
-    """Run one task in a fresh interpreter; returns its JSON, or ``{"error": reason}``."""
-    env = dict(os.environ, QUADTK_THREADS=str(task["threads"]))
-    env.update(env_extra or {})
-    cmd = [sys.executable, "-m", "benchmarks.bench_mixture", "--worker", json.dumps(task)]
-    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
-        proc = subprocess.Popen(cmd, cwd=str(ROOT), env=env, stdout=out, stderr=err, text=True)
-        t0 = time.monotonic()
-        reason = None
-        while proc.poll() is None:
-            time.sleep(0.2)
-            if mem_limit_mb and _rss_mb(proc.pid) > mem_limit_mb:
-                reason = f"RSS passed {mem_limit_mb / 1024:.0f} GB"
-            elif timeout and time.monotonic() - t0 > timeout:
-                reason = f"ran past {timeout:.0f} s"
-            if reason:
-                proc.kill()
-                proc.wait()
-                return {"error": reason}
-        out.seek(0)
-        err.seek(0)
-        text = out.read().strip().splitlines()
-        if proc.returncode != 0 or not text:
-            tail = err.read().strip().splitlines()[-3:]
-            return {"error": f"exit {proc.returncode}: {' / '.join(tail)}"}
-        return json.loads(text[-1])
-
-
-def machine() -> dict:
-    model, cores = platform.processor() or "unknown", os.cpu_count()
-    try:
-        info = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-        for line in info.splitlines():
-            key, _, value = line.partition(":")
-            if key.strip() == "Model name":
-                model = value.strip()
-            elif key.strip() == "CPU(s)":
-                cores = int(value.strip())
-    except (OSError, subprocess.CalledProcessError, ValueError):
-        pass
-    try:
-        load = Path("/proc/loadavg").read_text().split()[:3]
-    except OSError:
-        load = ["?"]
-    from importlib.metadata import version
-
-    import torch
-
-    return {
-        "model": model,
-        "cores": cores,
-        "threads": _threads(),
-        "load": " ".join(load),
-        "torch": torch.__version__,
-        "taichi": version("taichi"),
-        "python": platform.python_version(),
-    }
+def run_worker(task: dict, **kwargs) -> dict:
+    return _run_worker("benchmarks.bench_mixture", task, **kwargs)
 
 
 def _fmt_s(x):

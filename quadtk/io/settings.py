@@ -1,0 +1,121 @@
+"""Settings as plain (nested) dataclasses, read from and written to JSON or TOML.
+
+:func:`config_from_dict` builds a dataclass from a nested dict, recursing into fields whose
+type is a dataclass (or :class:`~quadtk.core.grid.GridSpec`), turning lists into tuples where
+the field is a tuple, and refusing unknown keys with one line that names the key's path.
+:func:`config_to_dict` is the inverse (JSON/TOML-ready: tuples become lists, ``None`` values
+are left out so TOML can hold them). :func:`read_config_file` / :func:`write_config_file`
+do the file part (TOML through ``tomllib`` / ``tomli_w``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tomllib
+import typing
+from pathlib import Path
+from typing import Any, TypeVar
+
+from ..core.grid import GridSpec
+
+T = TypeVar("T")
+
+
+class ConfigError(ValueError):
+    """A settings file or dict that does not fit its dataclass; the message is one line."""
+
+
+def _unwrap_optional(tp):
+    """``X | None`` → ``X`` (other types unchanged)."""
+    args = typing.get_args(tp)
+    if args and type(None) in args:
+        rest = [a for a in args if a is not type(None)]
+        if len(rest) == 1:
+            return rest[0]
+    return tp
+
+
+def config_to_dict(obj) -> dict:
+    """A dataclass as a nested dict of JSON/TOML values (``None`` fields left out)."""
+    if isinstance(obj, GridSpec):
+        return obj.to_dict()
+    out = {}
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if v is None:
+            continue
+        if dataclasses.is_dataclass(v) or isinstance(v, GridSpec):
+            v = config_to_dict(v)
+        elif isinstance(v, tuple):
+            v = [list(x) if isinstance(x, tuple) else x for x in v]
+        out[f.name] = v
+    return out
+
+
+def config_from_dict(cls: type[T], data: Any, where: str = "") -> T:
+    """Build dataclass ``cls`` from ``data`` (a dict); nested dataclasses from nested dicts.
+
+    Missing keys keep their defaults. Raises :class:`ConfigError` naming the offending key
+    (``where`` prefixes its path, e.g. ``"model."``).
+    """
+    if cls is GridSpec:
+        try:
+            return GridSpec.from_dict(data)  # type: ignore[return-value]
+        except (ValueError, TypeError, AttributeError) as e:
+            raise ConfigError(f"{where.rstrip('.') or 'grid'}: {e}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where.rstrip('.') or cls.__name__} must be a table of settings, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"unknown setting {where}{unknown[0]} (known: {', '.join(sorted(names))})")
+    kwargs = {}
+    for key, value in data.items():
+        tp = _unwrap_optional(hints[key])
+        if value is not None and (dataclasses.is_dataclass(tp) or tp is GridSpec):
+            value = config_from_dict(tp, value, f"{where}{key}.")
+        elif isinstance(value, list) and typing.get_origin(tp) is tuple:
+            value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
+        kwargs[key] = value
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{where.rstrip('.') + ': ' if where else ''}{e}") from None
+
+
+def read_config_file(path, table: str | None = None) -> dict:
+    """The settings in a ``.json`` or ``.toml`` file (its ``table`` if it has one)."""
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as e:
+        raise ConfigError(f"{p}: cannot read config ({e.strerror or e})") from None
+    toml = p.suffix.lower() == ".toml"
+    try:
+        d = tomllib.loads(text) if toml else json.loads(text)
+    except (ValueError, tomllib.TOMLDecodeError) as e:
+        raise ConfigError(f"{p}: not valid {'TOML' if toml else 'JSON'} ({' '.join(str(e).split())})") from None
+    if not isinstance(d, dict):
+        raise ConfigError(f"{p}: config must be a table of settings")
+    if table is not None and isinstance(d.get(table), dict):
+        d = d[table]
+    return d
+
+
+def write_config_file(path, data: dict, table: str | None = None, overwrite: bool = True) -> Path:
+    """Write ``data`` as JSON or TOML (by suffix), atomically; under ``[table]`` if given."""
+    from .atomic import atomic_path
+
+    p = Path(path)
+    body = {table: data} if table else data
+    if p.suffix.lower() == ".toml":
+        import tomli_w
+
+        text = tomli_w.dumps(body)
+    else:
+        text = json.dumps(body, indent=2) + "\n"
+    with atomic_path(p, overwrite) as tmp:
+        tmp.write_text(text)
+    return p

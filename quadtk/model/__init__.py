@@ -1,0 +1,33 @@
+"""The QuadricFormer network: camera images → semantic superquadrics → occupancy.
+
+Modules (one per part): :mod:`.config` (settings and presets), :mod:`.backbone` (ResNet trunk,
+deformable convolution, FPN, weights files), :mod:`.anchors`, :mod:`.attention` (deformable
+cross-attention), :mod:`.sparse_conv`, :mod:`.blocks` (embedding, FFN, refine, the encoder
+block), :mod:`.prune_split`, :mod:`.head` (mixture-op decoder and loss), :mod:`.quadricformer`.
+
+The network imports the geometry core (:mod:`quadtk.core`, :mod:`quadtk.ops`), the losses and
+the primitives file reader; it never imports :mod:`quadtk.data`, :mod:`quadtk.fit` or the CLI.
+"""
+
+from .backbone import LoadReport, WeightsError, load_backbone_weights
+from .config import (
+    PRESETS,
+    AnchorConfig,
+    AttentionConfig,
+    BackboneConfig,
+    HeadConfig,
+    ModelConfig,
+    NeckConfig,
+    PruneSplitConfig,
+    SparseConvConfig,
+    from_overrides,
+    preset,
+)
+from .prune_split import prune_and_split, superquadric_volume
+from .quadricformer import ModelOutput, QuadricFormer
+
+__all__ = [
+    "PRESETS", "AnchorConfig", "AttentionConfig", "BackboneConfig", "HeadConfig", "LoadReport", "ModelConfig",
+    "ModelOutput", "NeckConfig", "PruneSplitConfig", "QuadricFormer", "SparseConvConfig", "WeightsError",
+    "from_overrides", "load_backbone_weights", "preset", "prune_and_split", "superquadric_volume",
+]

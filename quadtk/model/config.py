@@ -1,0 +1,343 @@
+"""Settings of the QuadricFormer network: small typed dataclasses and named presets.
+
+A :class:`ModelConfig` groups one dataclass per part (backbone, neck, anchors, attention,
+sparse convolution, pruning-and-splitting, head). Presets (:data:`PRESETS`, :func:`preset`):
+
+- ``tiny``: ResNet-18 trunk, 112x200 images, 600 primitives, 64 channels, 2 + 2 blocks — trains
+  on 2 CPU threads on the synthetic dataset (see BENCHMARKS.md, ``bench_model``).
+- ``nuscenes-1600``, ``nuscenes-6400``, ``nuscenes-12800``: the paper's settings — ResNet-101
+  with modulated deformable convolution in stages 3-4 (stem, first stage and BN frozen),
+  864x1600 images, FPN with 128 channels on C3-C5 plus one extra level, 4 blocks, then
+  pruning-and-splitting and 2 more blocks.
+
+Every config round-trips through :meth:`ModelConfig.to_dict` / :meth:`ModelConfig.from_dict`
+and JSON/TOML files (:meth:`ModelConfig.save`, :meth:`ModelConfig.from_file`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+from ..core.grid import GridSpec
+from ..core.superquadrics import ParamRanges
+from ..io.settings import config_from_dict, config_to_dict, read_config_file, write_config_file
+
+SHAPES = ("superquadric", "gaussian")
+LOSSES = ("head", "fit")
+RESNET_DEPTHS = (18, 34, 50, 101)
+SPARSE_IMPLS = ("auto", "torch", "spconv")
+PRUNE_CRITERIA = ("volume", "opacity_volume")
+ANCHOR_INITS = ("uniform", "file")
+
+
+def _check(ok: bool, message: str) -> None:
+    if not ok:
+        raise ValueError(message)
+
+
+@dataclass(frozen=True)
+class BackboneConfig:
+    """The image trunk: a torchvision ResNet.
+
+    Attributes:
+        depth: 18, 34, 50 or 101.
+        dcn_stages: stages (1-4) whose 3x3 convolutions are modulated deformable ones.
+        frozen_stages: 0 = train everything; 1 = freeze the stem and stage 1; k = stem and 1..k.
+        frozen_bn: batch norms with frozen statistics and affine parameters.
+        weights: a weights file to start from (torchvision ResNet state dict, or an
+            mmdet-style checkpoint with ``backbone.`` / ``img_backbone.`` prefixes); None: random.
+        min_match: loading fails when fewer than this share of the trunk's tensors are found.
+        lr_mult: learning-rate multiplier of the trunk (the training loop reads it).
+    """
+
+    depth: int = 101
+    dcn_stages: tuple[int, ...] = (3, 4)
+    frozen_stages: int = 1
+    frozen_bn: bool = True
+    weights: str | None = None
+    min_match: float = 0.8
+    lr_mult: float = 0.1
+
+    def __post_init__(self) -> None:
+        _check(self.depth in RESNET_DEPTHS, f"backbone.depth must be one of {RESNET_DEPTHS}, got {self.depth}")
+        _check(all(s in (1, 2, 3, 4) for s in self.dcn_stages), f"backbone.dcn_stages must be in 1..4, got {self.dcn_stages}")
+        _check(0 <= self.frozen_stages <= 4, f"backbone.frozen_stages must be in 0..4, got {self.frozen_stages}")
+        _check(0.0 <= self.min_match <= 1.0, f"backbone.min_match must be in [0, 1], got {self.min_match}")
+        _check(self.lr_mult >= 0, f"backbone.lr_mult must be >= 0, got {self.lr_mult}")
+
+
+@dataclass(frozen=True)
+class NeckConfig:
+    """Feature pyramid over C3-C5 (torchvision's FPN) plus ``extra_levels`` strided levels."""
+
+    channels: int = 128
+    extra_levels: int = 1
+
+    def __post_init__(self) -> None:
+        _check(self.channels >= 1, f"neck.channels must be >= 1, got {self.channels}")
+        _check(0 <= self.extra_levels <= 3, f"neck.extra_levels must be in 0..3, got {self.extra_levels}")
+
+    @property
+    def levels(self) -> int:
+        return 3 + self.extra_levels
+
+
+@dataclass(frozen=True)
+class AnchorConfig:
+    """The learnable initial superquadrics.
+
+    Attributes:
+        num: number of primitives P (``init="file"``: the file is resampled to P; 0 = the file's P).
+        init: ``uniform`` (positions uniform in the grid) or ``file`` (a primitives file).
+        file: the primitives file for ``init="file"`` (e.g. ``quadtk fit`` output).
+        scale: initial semi-axes in metres (uniform init).
+        eps: initial exponents eps1 = eps2 (uniform init).
+        opacity: initial opacity (uniform init).
+        seed: seeds the positions and semantics of the uniform init.
+    """
+
+    num: int = 1600
+    init: str = "uniform"
+    file: str | None = None
+    scale: float = 1.6
+    eps: float = 1.05
+    opacity: float = 0.5
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        _check(self.init in ANCHOR_INITS, f"anchors.init must be one of {ANCHOR_INITS}, got {self.init!r}")
+        _check(self.init != "file" or self.file, "anchors.init = 'file' needs anchors.file")
+        _check(self.num >= 1 or (self.init == "file" and self.num == 0), f"anchors.num must be >= 1, got {self.num}")
+        _check(self.scale > 0 and self.eps > 0, "anchors.scale and anchors.eps must be positive")
+        _check(0 < self.opacity < 1, f"anchors.opacity must be in (0, 1), got {self.opacity}")
+
+
+@dataclass(frozen=True)
+class AttentionConfig:
+    """Deformable cross-attention from primitives to the multi-view, multi-level features.
+
+    Attributes:
+        groups: channel groups with their own weights.
+        fixed_scale: the 6 fixed key points sit at ``±fixed_scale * s`` on the local axes
+            (plus the centre: 7 fixed points).
+        learned_points: key points placed by the network within ``±learned_range * s``.
+        learned_range: bound of the learned points, in units of the semi-axes.
+        camera_embed: add an embedding of each camera's projection matrix to the weights' input.
+        dropout: dropout on the output projection.
+    """
+
+    groups: int = 4
+    fixed_scale: float = 0.45
+    learned_points: int = 6
+    learned_range: float = 3.0
+    camera_embed: bool = True
+    dropout: float = 0.0
+
+    def __post_init__(self) -> None:
+        _check(self.groups >= 1 and self.learned_points >= 0, "attention.groups >= 1 and learned_points >= 0")
+        _check(self.fixed_scale >= 0 and self.learned_range >= 0, "attention scales must be >= 0")
+
+    @property
+    def num_points(self) -> int:
+        return 7 + self.learned_points
+
+
+@dataclass(frozen=True)
+class SparseConvConfig:
+    """Submanifold 3D convolution over the primitives' centres.
+
+    Attributes:
+        kernel: odd kernel size (cells).
+        cell: cell size in metres; primitives in one cell are pooled (mean) first.
+        impl: ``auto`` (spconv when installed, else the PyTorch one), ``torch`` or ``spconv``.
+    """
+
+    kernel: int = 5
+    cell: float = 1.0
+    impl: str = "torch"
+
+    def __post_init__(self) -> None:
+        _check(self.kernel >= 1 and self.kernel % 2 == 1, f"sparse_conv.kernel must be odd, got {self.kernel}")
+        _check(self.cell > 0, f"sparse_conv.cell must be positive, got {self.cell}")
+        _check(self.impl in SPARSE_IMPLS, f"sparse_conv.impl must be one of {SPARSE_IMPLS}, got {self.impl!r}")
+
+
+@dataclass(frozen=True)
+class PruneSplitConfig:
+    """Pruning-and-splitting between the first ``blocks`` blocks and the ``extra_blocks``.
+
+    Attributes:
+        k: primitives pruned and split per scene (0 = off; the extra blocks still run).
+        criterion: what "contributes least" means: ``volume`` (smallest superquadric volume)
+            or ``opacity_volume`` (smallest opacity x volume).
+        extra_blocks: blocks after the step.
+    """
+
+    k: int = 0
+    criterion: str = "opacity_volume"
+    extra_blocks: int = 2
+
+    def __post_init__(self) -> None:
+        _check(self.k >= 0 and self.extra_blocks >= 0, "prune_split.k and extra_blocks must be >= 0")
+        _check(self.criterion in PRUNE_CRITERIA, f"prune_split.criterion must be one of {PRUNE_CRITERIA}, got {self.criterion!r}")
+
+
+@dataclass(frozen=True)
+class HeadConfig:
+    """The decoder: the mixture op on a voxel grid, and the training loss.
+
+    Attributes:
+        grid: the occupancy grid (default SurroundOcc 200x200x16).
+        ranges: activation ranges of scales and exponents.
+        threshold: the mixture's contribution threshold tau.
+        backend: ``auto``, ``taichi`` or ``torch`` (:func:`quadtk.superquadric_mixture`).
+        position_bound: bound of the per-block position residual in metres (x, y, z).
+        loss: ``head`` (reference: 10 x weighted NLL + Lovász on occupied voxels) or ``fit``.
+        supervise_last: how many of the last blocks' outputs are supervised.
+    """
+
+    grid: GridSpec = field(default_factory=GridSpec.surroundocc)
+    ranges: ParamRanges = field(default_factory=lambda: ParamRanges(0.01, 3.2, 0.1, 2.0))
+    threshold: float = 0.01
+    backend: str = "auto"
+    position_bound: tuple[float, float, float] = (4.0, 4.0, 1.0)
+    loss: str = "head"
+    supervise_last: int = 2
+
+    def __post_init__(self) -> None:
+        _check(self.loss in LOSSES, f"head.loss must be one of {LOSSES}, got {self.loss!r}")
+        _check(self.backend in ("auto", "taichi", "torch"), f"head.backend must be auto, taichi or torch, got {self.backend!r}")
+        _check(len(self.position_bound) == 3 and min(self.position_bound) > 0, "head.position_bound must be 3 positive numbers")
+        _check(self.supervise_last >= 1, f"head.supervise_last must be >= 1, got {self.supervise_last}")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The whole network.
+
+    Attributes:
+        shape: ``superquadric``, or ``gaussian`` (eps1 = eps2 = 1: the GaussianFormer-style baseline).
+        image_size: (height, width) the cameras' images are resized / cropped to.
+        dim: width of the instance features; ffn_dim: hidden width of the FFNs.
+        blocks: encoder blocks before pruning-and-splitting (see :class:`PruneSplitConfig`).
+    """
+
+    shape: str = "superquadric"
+    image_size: tuple[int, int] = (864, 1600)
+    dim: int = 128
+    ffn_dim: int = 512
+    blocks: int = 4
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    neck: NeckConfig = field(default_factory=NeckConfig)
+    anchors: AnchorConfig = field(default_factory=AnchorConfig)
+    attention: AttentionConfig = field(default_factory=AttentionConfig)
+    sparse_conv: SparseConvConfig = field(default_factory=SparseConvConfig)
+    prune_split: PruneSplitConfig = field(default_factory=PruneSplitConfig)
+    head: HeadConfig = field(default_factory=HeadConfig)
+
+    def __post_init__(self) -> None:
+        _check(self.shape in SHAPES, f"shape must be one of {SHAPES}, got {self.shape!r}")
+        _check(len(self.image_size) == 2 and min(self.image_size) >= 32, f"image_size must be (H, W) >= 32, got {self.image_size}")
+        _check(self.dim >= 1 and self.ffn_dim >= 1 and self.blocks >= 1, "dim, ffn_dim and blocks must be >= 1")
+        _check(self.dim % self.attention.groups == 0, f"dim {self.dim} must be divisible by attention.groups {self.attention.groups}")
+        _check(self.head.supervise_last <= self.num_blocks,
+               f"head.supervise_last ({self.head.supervise_last}) exceeds the {self.num_blocks} blocks")
+
+    @property
+    def num_blocks(self) -> int:
+        return self.blocks + self.prune_split.extra_blocks
+
+    @property
+    def num_primitives(self) -> int:
+        return self.anchors.num
+
+    def replace(self, **changes) -> "ModelConfig":
+        return replace(self, **changes)
+
+    # -- serialisation ------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        return config_to_dict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        return config_from_dict(cls, d)
+
+    def save(self, path, overwrite: bool = True):
+        """Write as ``.json`` or ``.toml`` (a ``[model]`` table)."""
+        return write_config_file(path, self.to_dict(), table="model", overwrite=overwrite)
+
+    @classmethod
+    def from_file(cls, path) -> "ModelConfig":
+        """Read a ``.json`` / ``.toml`` file: a ``[model]`` table, or the settings at the top level.
+
+        A ``preset = "name"`` key starts from that preset; the other keys override it.
+        """
+        d = read_config_file(path, table="model")
+        try:
+            return from_overrides(d)
+        except ValueError as e:
+            raise type(e)(f"{path}: {e}") from None
+
+
+def _tiny() -> ModelConfig:
+    return ModelConfig(
+        shape="superquadric",
+        image_size=(112, 200),
+        dim=64,
+        ffn_dim=256,
+        blocks=2,
+        backbone=BackboneConfig(depth=18, dcn_stages=(), frozen_stages=0, frozen_bn=False, lr_mult=1.0),
+        neck=NeckConfig(channels=64, extra_levels=0),
+        anchors=AnchorConfig(num=600, scale=1.6),
+        attention=AttentionConfig(groups=4, learned_points=6),
+        sparse_conv=SparseConvConfig(kernel=5, cell=2.0),
+        prune_split=PruneSplitConfig(k=100, extra_blocks=2),
+        head=HeadConfig(supervise_last=2),
+    )
+
+
+def _nuscenes(p: int) -> ModelConfig:
+    scale_max = 2.5 if p >= 12800 else 3.2
+    return ModelConfig(
+        anchors=AnchorConfig(num=p),
+        prune_split=PruneSplitConfig(k=p // 2, extra_blocks=2),
+        head=HeadConfig(ranges=ParamRanges(0.01, scale_max, 0.1, 2.0)),
+    )
+
+
+PRESETS = {
+    "tiny": _tiny,
+    "nuscenes-1600": lambda: _nuscenes(1600),
+    "nuscenes-6400": lambda: _nuscenes(6400),
+    "nuscenes-12800": lambda: _nuscenes(12800),
+}
+
+
+def preset(name: str) -> ModelConfig:
+    """The named preset (see the module docstring)."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
+    return PRESETS[name]()
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def from_overrides(d: dict, base: ModelConfig | None = None) -> ModelConfig:
+    """``base`` (or ``d["preset"]``, or the defaults) with the nested settings of ``d`` on top."""
+    d = dict(d)
+    name = d.pop("preset", None)
+    if name is not None:
+        base = preset(name)
+    start = config_to_dict(base if base is not None else ModelConfig())
+    return config_from_dict(ModelConfig, _merge(start, d))
+
+
+__all__ = [
+    "AnchorConfig", "AttentionConfig", "BackboneConfig", "HeadConfig", "ModelConfig", "NeckConfig",
+    "PRESETS", "PruneSplitConfig", "SparseConvConfig", "from_overrides", "preset",
+]

@@ -1,0 +1,46 @@
+"""The decoder and the loss: superquadrics → occupancy through the mixture op, supervised per block.
+
+The head has no parameters of its own: it is :func:`quadtk.superquadric_mixture` on the
+configured grid (batched; Taichi on CPU or CUDA, or the PyTorch twin), the same op ``quadtk
+fit`` uses. The loss sums one term per supervised block output (the last ``supervise_last``):
+
+- ``head``: :func:`quadtk.losses.head_loss` — the reference's ``10 x`` class-weighted NLL
+  (noise ignored) plus Lovász-softmax on non-empty ground truth;
+- ``fit``: :func:`quadtk.losses.fit_loss` — NLL plus Lovász over every non-noise voxel, empty
+  included, so false positives cost as much as misses.
+
+Each scene of the batch is scored on its own and the terms are averaged over the batch.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+
+from ..core.superquadrics import Superquadrics
+from ..losses import fit_loss, head_loss
+from ..ops import MixtureOutput, superquadric_mixture
+from .config import HeadConfig
+
+_LOSSES = {"head": head_loss, "fit": fit_loss}
+
+
+class OccupancyHead(nn.Module):
+    """``forward(sq)`` → :class:`quadtk.ops.MixtureOutput` on ``cfg.grid``; :meth:`loss` scores it."""
+
+    def __init__(self, cfg: HeadConfig):
+        super().__init__()
+        self.cfg = cfg
+
+    def forward(self, sq: Superquadrics) -> MixtureOutput:
+        return superquadric_mixture(sq, self.cfg.grid, threshold=self.cfg.threshold, backend=self.cfg.backend)
+
+    def loss(self, out: MixtureOutput, labels: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Mean over the batch of the configured loss; labels ``(B, X, Y, Z)``, mask bool or None."""
+        fn = _LOSSES[self.cfg.loss]
+        terms = []
+        for b in range(labels.shape[0]):
+            one = MixtureOutput(occupancy=out.occupancy[b : b + 1], probs=out.probs[b : b + 1],
+                                log_free=out.log_free[b : b + 1], weight=out.weight[b : b + 1])
+            terms.append(fn(one, labels[b : b + 1], None if mask is None else mask[b : b + 1]))
+        return torch.stack(terms).mean()

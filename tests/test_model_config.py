@@ -1,0 +1,55 @@
+"""Model settings: presets, JSON/TOML round trips, overrides and clear errors."""
+
+import pytest
+
+from quadtk import GridSpec
+from quadtk.io.settings import ConfigError
+from quadtk.model import PRESETS, ModelConfig, from_overrides, preset
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+@pytest.mark.parametrize("suffix", [".json", ".toml"])
+def test_presets_round_trip_through_files(name, suffix, tmp_path):
+    cfg = preset(name)
+    path = cfg.save(tmp_path / f"model{suffix}")
+    assert ModelConfig.from_file(path) == cfg
+    assert ModelConfig.from_dict(cfg.to_dict()) == cfg
+
+
+def test_paper_presets():
+    for p in (1600, 6400, 12800):
+        cfg = preset(f"nuscenes-{p}")
+        assert cfg.anchors.num == p and cfg.image_size == (864, 1600) and cfg.backbone.depth == 101
+        assert cfg.backbone.dcn_stages == (3, 4) and cfg.neck.channels == 128 and cfg.neck.levels == 4
+        assert cfg.blocks == 4 and cfg.prune_split.extra_blocks == 2 and cfg.head.grid == GridSpec.surroundocc()
+    assert preset("nuscenes-12800").head.ranges.scale_max == 2.5
+
+
+def test_overrides_on_a_preset_and_a_file_with_a_preset_key(tmp_path):
+    cfg = from_overrides({"preset": "tiny", "shape": "gaussian", "anchors": {"num": 32}})
+    assert cfg.shape == "gaussian" and cfg.anchors.num == 32 and cfg.backbone.depth == 18
+    f = tmp_path / "m.toml"
+    f.write_text('[model]\npreset = "tiny"\ndim = 32\n[model.attention]\ngroups = 2\n')
+    got = ModelConfig.from_file(f)
+    assert got.dim == 32 and got.attention.groups == 2 and got.anchors.num == preset("tiny").anchors.num
+
+
+@pytest.mark.parametrize("data,match", [
+    ({"anchors": {"nmu": 3}}, "unknown setting anchors.nmu"),
+    ({"shape": "cube"}, "shape must be one of"),
+    ({"dim": 30, "attention": {"groups": 4}}, "divisible"),
+    ({"preset": "huge"}, "unknown preset"),
+    ({"head": {"grid": {"origin": [0, 0]}}}, "head.grid"),
+])
+def test_bad_settings_name_the_problem(data, match):
+    with pytest.raises(ValueError, match=match):
+        from_overrides(data)
+
+
+def test_bad_file_is_one_clear_line(tmp_path):
+    f = tmp_path / "m.json"
+    f.write_text("{not json")
+    with pytest.raises(ConfigError, match="not valid JSON"):
+        ModelConfig.from_file(f)
+    with pytest.raises(ConfigError, match="cannot read"):
+        ModelConfig.from_file(tmp_path / "missing.toml")

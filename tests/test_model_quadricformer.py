@@ -1,0 +1,130 @@
+"""The whole network on CPU: shapes, batch independence, gradients, state dicts, overfitting."""
+
+import math
+
+import pytest
+import torch
+
+from quadtk import GridSpec
+from quadtk.core import quat_to_matrix
+from quadtk.data.cameras import nuscenes_rig
+from quadtk.model import QuadricFormer, from_overrides
+
+GRID = GridSpec.surroundocc().crop((76, 76, 0), (48, 48, 16))  # 24 x 24 m around the car
+H, W = 48, 96
+
+
+def micro(shape="superquadric", **over):
+    """The tiny preset shrunk further so that a test step takes a fraction of a second."""
+    d = {"preset": "tiny", "shape": shape, "image_size": [H, W], "dim": 16, "ffn_dim": 32, "blocks": 1,
+         "neck": {"channels": 16}, "anchors": {"num": 40, "scale": 1.0}, "attention": {"groups": 2},
+         "prune_split": {"k": 6, "extra_blocks": 1}, "head": {"grid": GRID.to_dict()}}
+    d.update(over)
+    return from_overrides(d)
+
+
+def rig_inputs(B=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    l2i = torch.stack([torch.as_tensor(c.lidar2img, dtype=torch.float32) for c in nuscenes_rig(H, W)])
+    return torch.randn(B, 6, 3, H, W, generator=g), l2i.expand(B, 6, 4, 4).clone()
+
+
+def random_labels(B=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    labels = torch.full((B, *GRID.shape), 17, dtype=torch.long)
+    labels[:, :, :, :4] = 11  # a road
+    labels[:, 20:26, 10:14, 4:7] = 4  # a car
+    labels[:, ::7, ::5, 9] = torch.randint(1, 17, labels[:, ::7, ::5, 9].shape, generator=g)
+    return labels
+
+
+@pytest.mark.parametrize("shape", ["superquadric", "gaussian"])
+def test_shapes_end_to_end_with_batch_two(shape):
+    torch.manual_seed(0)
+    model = QuadricFormer(micro(shape)).eval()
+    images, l2i = rig_inputs(2)
+    out = model(images, l2i)
+    assert len(out.layers) == 2 and out.prune_split is not None
+    sq = out.final
+    assert sq.means.shape == (2, 40, 3) and sq.semantics.shape == (2, 40, 17)
+    sq.validate()
+    if shape == "gaussian":
+        assert (sq.eps1 == 1).all() and (sq.eps2 == 1).all()
+    sq2, occ = model.predict(images, l2i)
+    assert occ.probs.shape == (2, 18, *GRID.shape)
+    torch.testing.assert_close(occ.probs.sum(1), torch.ones(2, *GRID.shape))
+
+
+def test_batch_of_two_equals_each_sample_alone():
+    torch.manual_seed(1)
+    model = QuadricFormer(micro()).eval()
+    images, l2i = rig_inputs(2, seed=1)
+    l2i[1, :, :3, 3] += torch.tensor([5.0, 0.0, 0.0])  # the second scene's cameras differ too
+    both = model(images, l2i)
+    for b in range(2):
+        one = model(images[b : b + 1], l2i[b : b + 1])
+        for layer_both, layer_one in zip(both.layers, one.layers):
+            for k, v in layer_one.tensors().items():
+                torch.testing.assert_close(getattr(layer_both, k)[b : b + 1], v, rtol=1e-5, atol=1e-5)
+        assert torch.equal(both.prune_split[0][b : b + 1], one.prune_split[0])
+
+
+def test_gradients_reach_every_part_and_stay_finite_over_20_steps():
+    torch.manual_seed(2)
+    model = QuadricFormer(micro())
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    for step in range(20):
+        images, l2i = rig_inputs(2, seed=step)
+        loss = model.loss(model(images, l2i), random_labels(2, seed=step))["loss"]
+        opt.zero_grad()
+        loss.backward()
+        assert math.isfinite(loss.item())
+        for name, p in model.named_parameters():
+            if p.requires_grad:
+                assert p.grad is not None and torch.isfinite(p.grad).all(), name
+        if step == 0:
+            parts = {"backbone": model.backbone, "anchors": model.anchors, "neck": model.neck,
+                     **{f"block{i}": b for i, b in enumerate(model.blocks)}}
+            for part, module in parts.items():
+                assert sum(float(p.grad.abs().sum()) for p in module.parameters() if p.grad is not None) > 0, part
+            for i, b in enumerate(model.blocks):
+                for sub in ("attn", "sparse", "refine", "embed"):
+                    g = sum(float(p.grad.abs().sum()) for p in getattr(b, sub).parameters())
+                    assert g > 0, f"block{i}.{sub}"
+        opt.step()
+
+
+def test_state_dict_round_trip_without_native_handles():
+    torch.manual_seed(3)
+    a = QuadricFormer(micro()).eval()
+    b = QuadricFormer(micro(), pretrained=False).eval()
+    missing, unexpected = b.load_state_dict(a.state_dict())
+    assert not missing and not unexpected
+    images, l2i = rig_inputs(1)
+    torch.testing.assert_close(a(images, l2i).final.means, b(images, l2i).final.means)
+    assert not any("spconv" in k for k in a.state_dict())
+
+
+def test_anchors_from_a_primitives_file(tmp_path):
+    from quadtk import Superquadrics
+    from quadtk.io import save_primitives
+
+    sq = Superquadrics.create([[0.0, 0.0, -3.0], [4.0, 2.0, -2.0], [-5.0, 3.0, -1.0]], [[2.0, 1.0, 0.5], [0.5, 0.5, 1.0], [1.0, 1.0, 1.0]],
+                              semantics=[11, 4, 15], opacity=0.9)
+    path = save_primitives(tmp_path / "p.safetensors", sq, GRID)
+    same = QuadricFormer(micro(anchors={"init": "file", "file": str(path), "num": 0}))
+    assert same.num_primitives == 3
+    got, _ = same.anchors(1)
+    torch.testing.assert_close(got.means, sq.means, atol=1e-3, rtol=0)
+    torch.testing.assert_close(got.scales, sq.scales, atol=1e-3, rtol=0)
+    more = QuadricFormer(micro(anchors={"init": "file", "file": str(path), "num": 7}))
+    assert more.num_primitives == 7
+
+
+def test_wrong_inputs_are_clear_errors():
+    model = QuadricFormer(micro())
+    images, l2i = rig_inputs(1)
+    with pytest.raises(ValueError, match="cameras"):
+        model(images[:, :4], l2i[:, :4])
+    with pytest.raises(ValueError, match=r"lidar2img \(B, N, 4, 4\)"):
+        model(images, l2i[..., :3, :])
