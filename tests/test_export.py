@@ -14,6 +14,7 @@ import quadtk
 from quadtk.core import CLASS_NAMES, PALETTE, GridSpec, Superquadrics, quat_to_matrix, world_to_local
 from quadtk.export import mesh as M
 from quadtk.export import writers as W
+from quadtk.io import scenes as S
 
 o3d = pytest.importorskip("open3d")
 
@@ -239,30 +240,30 @@ def test_per_primitive_metadata_kept(tmp_path):
 def test_primitives_json_round_trip(tmp_path):
     sq = _scene(P=5, dtype=torch.float64)
     grid = GridSpec.surroundocc()
-    path = W.write_primitives_json(sq, tmp_path / "p.json", grid=grid, metadata={"source": "test"})
+    path = S.write_primitives_json(sq, tmp_path / "p.json", grid=grid, metadata={"source": "test"})
     doc = json.loads(path.read_text())
     p0 = doc["primitives"][0]
     assert set(p0) == {"index", "mean", "scale", "quat", "eps1", "eps2", "opacity", "class_id", "class_name", "probs"}
     assert p0["class_name"] == CLASS_NAMES[p0["class_id"]] and len(p0["probs"]) == 17
-    back, g2, meta = W.read_primitives_json(path)
+    back, g2, meta = S.read_primitives_json(path)
     assert g2 == grid and meta == {"source": "test"}
     for k, v in sq.tensors().items():
         torch.testing.assert_close(getattr(back, k), v)
     with pytest.raises(FileExistsError):
-        W.write_primitives_json(sq, path)
+        S.write_primitives_json(sq, path)
 
 
 def test_read_primitives_json_rejects_bad_files(tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")
     with pytest.raises(ValueError, match="not valid JSON"):
-        W.read_primitives_json(bad)
+        S.read_primitives_json(bad)
     bad.write_text(json.dumps({"format": "other"}))
     with pytest.raises(ValueError, match="not a quadtk"):
-        W.read_primitives_json(bad)
-    bad.write_text(json.dumps({"format": W.JSON_FORMAT, "primitives": [{"mean": [0, 0]}]}))
+        S.read_primitives_json(bad)
+    bad.write_text(json.dumps({"format": S.JSON_FORMAT, "primitives": [{"mean": [0, 0]}]}))
     with pytest.raises(ValueError, match="malformed"):
-        W.read_primitives_json(bad)
+        S.read_primitives_json(bad)
 
 
 def test_point_cloud_writer(tmp_path):
@@ -292,7 +293,7 @@ def test_cli_export_primitives_and_grid(tmp_path):
     from typer.testing import CliRunner
 
     runner = CliRunner()
-    src = W.write_primitives_json(_scene(P=3), tmp_path / "p.json")
+    src = S.write_primitives_json(_scene(P=3), tmp_path / "p.json")
     res = runner.invoke(_app(), ["export", str(src), "--format", "glb", "--out", str(tmp_path / "s.glb"), "--resolution", "16"])
     assert res.exit_code == 0, res.output
     back = o3d.io.read_triangle_mesh(str(tmp_path / "s.glb"))
@@ -302,7 +303,7 @@ def test_cli_export_primitives_and_grid(tmp_path):
     res = runner.invoke(_app(), ["export", str(src), "--out", str(tmp_path / "s.glb"), "--force", "--per-primitive"])
     assert res.exit_code == 0, res.output
     res = runner.invoke(_app(), ["export", str(src), "--out", str(tmp_path / "copy.json")])
-    assert res.exit_code == 0 and W.read_primitives_json(tmp_path / "copy.json")[0].num_primitives == 3
+    assert res.exit_code == 0 and S.read_primitives_json(tmp_path / "copy.json")[0].num_primitives == 3
     lab = np.full((8, 8, 4), 17, np.uint8)
     lab[2, 3, 1] = 4
     np.save(tmp_path / "g.npy", lab)
@@ -327,7 +328,7 @@ def test_cli_export_errors(tmp_path):
         (tmp_path / "bad.json").write_text("{oops")
         (tmp_path / "bad.npy").write_bytes(b"\x93NUMPY garbage")
         if not (tmp_path / "ok.json").exists():
-            W.write_primitives_json(_scene(P=2), tmp_path / "ok.json")
+            S.write_primitives_json(_scene(P=2), tmp_path / "ok.json")
         res = runner.invoke(_app(), ["export", *args])
         assert res.exit_code != 0, args
         assert res.output.startswith("error:") and needle in res.output, res.output

@@ -18,8 +18,7 @@ from typer.testing import CliRunner
 from quadtk.core import GridSpec
 from quadtk.export import mesh as M
 from quadtk.export import render as R
-from quadtk.export import writers as W
-from quadtk.io import OccupancyGrid, load_grid, load_primitives, save_grid
+from quadtk.io import OccupancyGrid, load_grid, load_primitives, read_primitives_json, save_grid
 
 o3d = pytest.importorskip("open3d")
 
@@ -97,7 +96,7 @@ def test_export_of_fit_output_all_formats(fitted, tmp_path):
     assert _counts(per) == (doc_nodes * (16 * 7 + 2), doc_nodes * 2 * 16 * 7)
     # JSON keeps every primitive and the grid; it reads back to the same parameters
     _quadtk("export", prims, "--out", tmp_path / "fit.json")
-    back, g2, _ = W.read_primitives_json(tmp_path / "fit.json")
+    back, g2, _ = read_primitives_json(tmp_path / "fit.json")
     assert g2 == grid
     for k, v in sq.tensors().items():
         np.testing.assert_allclose(getattr(back, k).numpy(), v.numpy(), rtol=1e-6, atol=1e-6)

@@ -14,7 +14,8 @@ from typer.testing import CliRunner
 
 from quadtk.core import PALETTE, GridSpec, Superquadrics
 from quadtk.export import render as R
-from quadtk.export import writers as W
+from quadtk.io import OccupancyGrid
+from quadtk.io import scenes as S
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +60,7 @@ def test_render_voxels_and_side_by_side_png(renderer, tmp_path):
     lab = np.full(grid.shape, 17, np.uint8)
     lab[:, :, 0] = 11
     lab[4:8, 4:8, 1:3] = 10
-    vox = R.VoxelScene(lab, grid)
+    vox = OccupancyGrid(lab, grid)
     img = R.render_item(vox, width=200, height=150)
     assert _has_colour(img, PALETTE[11]) and _has_colour(img, PALETTE[10])
     out = R.render_to_png(vox, tmp_path / "cmp.png", compare=_boxes(), width=400, height=150)
@@ -147,7 +148,7 @@ def test_bev_of_superquadrics_iso_and_mixture():
 
 def test_cli_render_good_and_bad_inputs(renderer, tmp_path):
     sq = _boxes()
-    src = W.write_primitives_json(sq, tmp_path / "prims.json", grid=GridSpec((-4.0, -4.0, -1.0), 0.5, (16, 16, 4)))
+    src = S.write_primitives_json(sq, tmp_path / "prims.json", grid=GridSpec((-4.0, -4.0, -1.0), 0.5, (16, 16, 4)))
     runner = CliRunner()
     out = tmp_path / "pic.png"
     res = runner.invoke(_app(), ["render", str(src), "--out", str(out), "--width", "160", "--height", "120"])
@@ -174,7 +175,7 @@ def test_cli_render_errors(tmp_path, monkeypatch):
     assert res.exit_code != 0 and "3-D" in res.output and len(res.output.strip().splitlines()) == 1
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    W.write_primitives_json(_boxes(), tmp_path / "p.json")
+    S.write_primitives_json(_boxes(), tmp_path / "p.json")
     res = runner.invoke(_app(), ["view", str(tmp_path / "p.json")])
     assert res.exit_code == 2 and "no display" in res.output and len(res.output.strip().splitlines()) == 1
 

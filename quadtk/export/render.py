@@ -14,7 +14,8 @@ CPU cores; Filament on Mesa has been seen to hang, rarely (once in CI, never in 
 so each attempt has a time limit scaled to the mesh (:func:`_attempt_timeout`), a hung worker is
 killed and the render is tried again, up to ``_ATTEMPTS`` times, and the error names the stage it
 hung in. The worker leaves with ``os._exit`` once the image is on disk, skipping Filament's
-teardown.
+teardown. Because this file also runs as that script, the rest of quadtk is imported inside the
+functions that use it.
 
 Colours: lighting is baked into the vertex colours (Lambert with a fixed sun plus ambient,
 clamped at 1) and drawn with the unlit shader and post-processing off, so faces facing the sun
@@ -38,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = [
-    "RenderError", "Camera", "VoxelScene", "default_camera", "shade", "render_meshes", "render_item",
+    "RenderError", "Camera", "default_camera", "shade", "render_meshes", "render_item",
     "compose_side_by_side", "bev_map", "bev_image", "save_png", "render_to_png", "renderer_available",
     "render_file", "display_available", "view_file",
 ]
@@ -60,14 +61,6 @@ class Camera:
     center: tuple[float, float, float]
     up: tuple[float, float, float] = (0.0, 0.0, 1.0)
     fov_deg: float = 50.0
-
-
-@dataclass
-class VoxelScene:
-    """A dense label volume ``labels`` ``(X, Y, Z)`` uint8 on ``grid`` (a ``GridSpec``)."""
-
-    labels: np.ndarray
-    grid: object
 
 
 _VIEW_DIRECTION = (-0.75, -0.45, 0.85)
@@ -313,15 +306,16 @@ def renderer_available() -> str | None:
 
 def _item_mesh(item, resolution: int, min_opacity: float):
     from ..core.superquadrics import Superquadrics
+    from ..io.grids import OccupancyGrid
     from .mesh import scene_mesh, voxel_mesh
 
     if isinstance(item, Superquadrics):
         # noise (class 0) is not drawn, as in voxel meshes and BEV maps: it is ignored by the
         # loss and the metric, so a fit's noise primitives are arbitrary (they showed up black)
         return scene_mesh(item, resolution=resolution, min_opacity=min_opacity, skip_noise=True)
-    if isinstance(item, VoxelScene):
+    if isinstance(item, OccupancyGrid):
         return voxel_mesh(item.labels, item.grid)
-    raise TypeError(f"cannot render a {type(item).__name__}; pass Superquadrics or VoxelScene")
+    raise TypeError(f"cannot render a {type(item).__name__}; pass Superquadrics or OccupancyGrid")
 
 
 def _item_bounds(item, mesh, grid):
@@ -337,7 +331,7 @@ def render_item(
     item, width: int = 1024, height: int = 768, camera: Camera | None = None, grid=None,
     resolution: int = 24, min_opacity: float = 0.05, isolate: bool = True,
 ) -> np.ndarray:
-    """Perspective RGB image ``(height, width, 3)`` uint8 of a ``Superquadrics`` or :class:`VoxelScene`.
+    """Perspective RGB image ``(height, width, 3)`` uint8 of a ``Superquadrics`` or an ``OccupancyGrid``.
 
     The default camera frames ``grid`` (or the item's own grid, or its mesh bounds).
     """
@@ -400,10 +394,10 @@ def bev_image(labels: np.ndarray, include_noise: bool = False, scale: int = 1) -
 
 
 def save_png(image: np.ndarray, path, overwrite: bool = False) -> Path:
-    """Write an RGB image ``(H, W, 3)`` uint8 as PNG, atomically (see ``writers.atomic_path``)."""
+    """Write an RGB image ``(H, W, 3)`` uint8 as PNG, atomically (:func:`quadtk.io.atomic.atomic_path`)."""
     from PIL import Image
 
-    from .writers import atomic_path
+    from ..io.atomic import atomic_path
 
     with atomic_path(path, overwrite) as tmp:
         Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8)).save(tmp, format="PNG")
@@ -413,9 +407,10 @@ def save_png(image: np.ndarray, path, overwrite: bool = False) -> Path:
 def _labels_of(item, grid, bev_method: str):
     """Label volume of an item for BEV maps."""
     from ..core.superquadrics import Superquadrics
+    from ..io.grids import OccupancyGrid
     from .mesh import primitives_to_labels
 
-    if isinstance(item, VoxelScene):
+    if isinstance(item, OccupancyGrid):
         return item.labels
     if not isinstance(item, Superquadrics):
         raise TypeError(f"cannot map a {type(item).__name__}")
@@ -448,19 +443,21 @@ def render_to_png(
     """Render ``item`` (and ``compare`` beside it, same camera) to the PNG ``out``.
 
     Args:
-        item, compare: ``Superquadrics`` or :class:`VoxelScene`.
+        item, compare: ``Superquadrics`` (shapes ``(B, P, ...)``, scene 0 drawn) or ``OccupancyGrid``.
         view: ``"perspective"`` (Open3D offscreen) or ``"bev"`` (top-most class per column,
             no renderer; superquadrics are voxelised on ``grid`` with the mixture op, or with
             ``bev_method="iso"`` by their own q >= 0.5 regions).
         grid: the grid framing the camera and voxelising superquadrics; defaults to a
-            ``VoxelScene``'s own grid.
+            ``OccupancyGrid``'s own grid.
 
     Raises:
         RenderError: the perspective renderer is unavailable; ``ValueError`` for bad options.
     """
+    from ..io.grids import OccupancyGrid
+
     items = [item] if compare is None else [item, compare]
     if grid is None:
-        grid = next((it.grid for it in items if isinstance(it, VoxelScene)), None)
+        grid = next((it.grid for it in items if isinstance(it, OccupancyGrid)), None)
     if view == "perspective":
         meshes = [_item_mesh(it, resolution, min_opacity) for it in items]
         lo = np.min([_item_bounds(it, m, grid)[0] for it, m in zip(items, meshes)], axis=0)
@@ -477,13 +474,12 @@ def render_to_png(
     return save_png(image, out, overwrite=overwrite)
 
 
-
 def render_file(src, out, compare=None, view: str = "perspective", titles=None, **kwargs) -> Path:
-    """Load ``src`` (and ``compare``) with ``writers.load_scene_file`` and :func:`render_to_png` them.
+    """Load ``src`` (and ``compare``) with :func:`quadtk.io.load_scene_file` and :func:`render_to_png` them.
 
     ``titles`` default to the two paths as given; other keyword arguments go to :func:`render_to_png`.
     """
-    from .writers import load_scene_file
+    from ..io.scenes import load_scene_file
 
     item, grid = load_scene_file(src)
     other = None
@@ -508,7 +504,7 @@ def view_file(src, resolution: int = 24, min_opacity: float = 0.05) -> None:
     Raises:
         RenderError: no display is available (one line).
     """
-    from .writers import load_scene_file
+    from ..io.scenes import load_scene_file
 
     item, _ = load_scene_file(src)
     why = display_available()

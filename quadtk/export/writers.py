@@ -1,4 +1,4 @@
-"""Atomic file writers: meshes (.ply/.obj/.glb/.gltf), point clouds (.ply) and primitives (.json).
+"""Atomic file writers: meshes (.ply/.obj/.glb/.gltf) and point clouds (.ply); ``quadtk export``.
 
 Every writer writes to a temporary file in the destination folder (same extension, so Open3D
 picks the right format) and moves it into place with ``os.replace``: a reader never sees a
@@ -17,24 +17,19 @@ from __future__ import annotations
 
 import base64
 import json
-import os
 import struct
 from pathlib import Path
 
 import numpy as np
 
-from ..core.classes import CLASS_NAMES
+from ..core.superquadrics import Superquadrics
 from ..io.atomic import atomic_path
-from .mesh import Mesh, PrimitiveMesh, superquadrics_to_arrays
+from ..io.scenes import load_scene_file, write_primitives_json
+from .mesh import Mesh, PrimitiveMesh, primitive_meshes, scene_mesh, voxel_mesh, voxel_points
 
 MESH_FORMATS = ("ply", "obj", "glb", "gltf")
-JSON_FORMAT = "quadtk.superquadrics"
-JSON_VERSION = 1
 
-__all__ = [
-    "MESH_FORMATS", "write_mesh", "write_primitive_meshes", "write_point_cloud",
-    "write_primitives_json", "read_primitives_json", "atomic_path", "InputError", "load_scene_file", "export_file",
-]
+__all__ = ["MESH_FORMATS", "write_mesh", "write_primitive_meshes", "write_point_cloud", "export_file"]
 
 
 # ---------------------------------------------------------------------------------------
@@ -256,146 +251,8 @@ def _write_gltf(parts: list[tuple[str, Mesh, dict | None]], tmp: Path, binary: b
 
 
 # ---------------------------------------------------------------------------------------
-# Primitives as JSON
+# The export entry point
 # ---------------------------------------------------------------------------------------
-
-
-def write_primitives_json(
-    sq, path, grid=None, batch_index: int = 0, metadata: dict | None = None, overwrite: bool = False
-) -> Path:
-    """Write scene ``batch_index`` of a ``Superquadrics`` as JSON for other tools.
-
-    Schema (``format = "quadtk.superquadrics"``, ``version = 1``): ``grid`` (GridSpec dict or
-    null), ``class_names`` (17), ``metadata`` and ``primitives``: a list of objects with
-    ``index``, ``mean`` (3), ``scale`` (3), ``quat`` (w, x, y, z), ``eps1``, ``eps2``,
-    ``opacity``, ``class_id``, ``class_name`` and ``probs`` (C class probabilities).
-    """
-    arr = superquadrics_to_arrays(sq, batch_index)
-    cls = arr["semantics"].argmax(axis=1)
-    prims = []
-    for p in range(len(arr["means"])):
-        c = int(cls[p])
-        prims.append({
-            "index": p,
-            "mean": arr["means"][p].tolist(),
-            "scale": arr["scales"][p].tolist(),
-            "quat": arr["quats"][p].tolist(),
-            "eps1": float(arr["eps1"][p]),
-            "eps2": float(arr["eps2"][p]),
-            "opacity": float(arr["opacity"][p]),
-            "class_id": c,
-            "class_name": CLASS_NAMES[c] if c < len(CLASS_NAMES) else str(c),
-            "probs": arr["semantics"][p].tolist(),
-        })
-    doc = {
-        "format": JSON_FORMAT,
-        "version": JSON_VERSION,
-        "grid": None if grid is None else grid.to_dict(),
-        "class_names": list(CLASS_NAMES[: arr["semantics"].shape[1]]),
-        "metadata": metadata or {},
-        "primitives": prims,
-    }
-    with atomic_path(path, overwrite) as tmp:
-        with open(tmp, "w", encoding="utf-8") as fh:
-            json.dump(doc, fh, indent=1)
-    return Path(path)
-
-
-def read_primitives_json(path):
-    """Read a file written by :func:`write_primitives_json`.
-
-    Returns:
-        ``(Superquadrics with B = 1, GridSpec or None, metadata dict)``.
-
-    Raises:
-        ValueError: the file is not valid JSON in this schema (the message says what is wrong).
-    """
-    import torch
-
-    from ..core.grid import GridSpec
-    from ..core.superquadrics import Superquadrics
-
-    try:
-        with open(path, encoding="utf-8") as fh:
-            doc = json.load(fh)
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path} is not valid JSON ({e.msg} at line {e.lineno})") from None
-    except UnicodeDecodeError:
-        raise ValueError(f"{path} is not a text JSON file") from None
-    if not isinstance(doc, dict) or doc.get("format") != JSON_FORMAT:
-        raise ValueError(f"{path} is not a quadtk superquadrics JSON file (format != {JSON_FORMAT!r})")
-    prims = doc.get("primitives")
-    if not isinstance(prims, list):
-        raise ValueError(f"{path}: 'primitives' must be a list")
-    try:
-        cols = {k: [p[k] for p in prims] for k in ("mean", "scale", "quat", "eps1", "eps2", "opacity", "probs")}
-        num_classes = len(prims[0]["probs"]) if prims else len(doc.get("class_names") or CLASS_NAMES[:17])
-        t = {k: torch.tensor(v, dtype=torch.float64) for k, v in cols.items()}
-    except (KeyError, TypeError, ValueError, IndexError) as e:
-        raise ValueError(f"{path}: malformed primitive entry ({type(e).__name__}: {e})") from None
-    P = len(prims)
-    sq = Superquadrics(
-        means=t["mean"].reshape(1, P, 3),
-        scales=t["scale"].reshape(1, P, 3),
-        quats=t["quat"].reshape(1, P, 4),
-        eps1=t["eps1"].reshape(1, P),
-        eps2=t["eps2"].reshape(1, P),
-        opacity=t["opacity"].reshape(1, P),
-        semantics=t["probs"].reshape(1, P, num_classes),
-    )
-    try:
-        sq.validate()
-    except ValueError as e:
-        raise ValueError(f"{path}: {e}") from None
-    grid = GridSpec.from_dict(doc["grid"]) if doc.get("grid") else None
-    return sq, grid, doc.get("metadata") or {}
-
-
-# ---------------------------------------------------------------------------------------
-# Input files and the export entry point
-# ---------------------------------------------------------------------------------------
-
-
-class InputError(ValueError):
-    """An input file is missing, unreadable or of an unknown kind (one-line message)."""
-
-
-def load_scene_file(path):
-    """Load a primitives file or a voxel-grid file, chosen by its suffix.
-
-    ``.json``: primitives written by :func:`write_primitives_json`; ``.safetensors``: a
-    primitives file (:func:`quadtk.io.load_primitives`); anything else: a grid
-    (:func:`quadtk.io.load_grid`: SurroundOcc ``.npy``, Occ3D ``labels.npz``, dense volumes).
-
-    Returns:
-        ``(item, grid)``: a ``Superquadrics`` or a ``render.VoxelScene``, and its ``GridSpec``
-        (``None`` if a primitives JSON file has none).
-
-    Raises:
-        InputError: with a one-line reason.
-    """
-    from ..io import GridFormatError, PrimitivesFormatError, load_grid, load_primitives
-    from .render import VoxelScene
-
-    p = Path(path)
-    if not p.exists():
-        raise InputError(f"{p} does not exist")
-    if not p.is_file():
-        raise InputError(f"{p} is not a file")
-    suffix = p.suffix.lower()
-    try:
-        if suffix == ".json":
-            sq, grid, _ = read_primitives_json(p)
-            return sq, grid
-        if suffix == ".safetensors":
-            sq, grid, _ = load_primitives(p)
-            return sq, grid
-        g = load_grid(p)
-    except (GridFormatError, PrimitivesFormatError, InputError) as e:
-        raise InputError(str(e)) from None
-    except ValueError as e:
-        raise InputError(f"{p}: {e}") from None
-    return VoxelScene(np.asarray(g.labels), g.grid), g.grid
 
 
 def export_file(
@@ -408,7 +265,7 @@ def export_file(
     points: bool = False,
     overwrite: bool = False,
 ) -> Path:
-    """Export a primitives or grid file (see :func:`load_scene_file`) to ``out``.
+    """Export a primitives or grid file (see :func:`quadtk.io.load_scene_file`) to ``out``.
 
     Args:
         fmt: ``ply``, ``obj``, ``glb``, ``gltf`` or ``json`` (default: from the suffix of ``out``).
@@ -416,11 +273,8 @@ def export_file(
         points: write a grid's voxel centres as a coloured point cloud (.ply) instead of cubes.
 
     Raises:
-        InputError, ValueError, FileExistsError: with one-line messages.
+        SceneFileError, ValueError, FileExistsError: with one-line messages.
     """
-    from ..core.superquadrics import Superquadrics
-    from .mesh import primitive_meshes, scene_mesh, voxel_mesh, voxel_points
-
     item, grid = load_scene_file(src)
     f = (fmt or Path(out).suffix.lstrip(".")).lower()
     if f == "json":

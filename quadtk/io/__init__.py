@@ -1,4 +1,5 @@
-"""File I/O: ground-truth occupancy grids (SurroundOcc, Occ3D-nuScenes, dense volumes) and primitives files."""
+"""File I/O: ground-truth occupancy grids (SurroundOcc, Occ3D-nuScenes, dense volumes), primitives files
+and scene files (either of them, or primitives as JSON)."""
 
 from .grids import (
     DEFAULT_OCCUPIED_CLASS,
@@ -10,8 +11,10 @@ from .grids import (
     save_grid,
 )
 from .primitives import PrimitivesFormatError, load_primitives, save_primitives
+from .scenes import SceneFileError, load_scene_file, read_primitives_json, write_primitives_json
 
 __all__ = [
     "DEFAULT_OCCUPIED_CLASS", "FORMATS", "GridFormatError", "MASK_SOURCES", "OccupancyGrid",
     "load_grid", "save_grid", "PrimitivesFormatError", "load_primitives", "save_primitives",
+    "SceneFileError", "load_scene_file", "read_primitives_json", "write_primitives_json",
 ]
