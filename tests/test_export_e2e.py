@@ -143,7 +143,7 @@ def test_export_and_render_of_surroundocc_default_scene(renderer, tmp_path):
     with Image.open(tmp_path / "gt.png") as im:
         assert im.size == (200, 150)
         arr = np.asarray(im.convert("RGB"))
-    # the default camera fills the frame with the 100 m x 100 m scene: drawn pixels reach
+    # the default viewpoint fills the frame with the 100 m x 100 m scene: drawn pixels reach
     # within a few pixels of both side edges
     drawn = (arr != 255).any(axis=-1)
     cols = np.nonzero(drawn.any(axis=0))[0]

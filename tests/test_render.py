@@ -181,13 +181,13 @@ def test_cli_render_errors(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("aspect", [4 / 3, 480 / 720, 2.5])
-def test_default_camera_fills_the_frame_with_the_box(aspect):
+def test_default_viewpoint_fills_the_frame_with_the_box(aspect):
     """The eight corners of a flat 100 m x 100 m x 8 m scene box project inside the frame, the
     projected box is centred and touches the frame (within the margin) on at least one axis."""
     grid = GridSpec.surroundocc()
     lo, hi = np.asarray(grid.origin), np.asarray(grid.upper)
-    cam = R.default_camera(lo, hi, fov_deg=50.0, aspect=aspect, margin=0.03)
-    eye, center = np.asarray(cam.eye), np.asarray(cam.center)
+    view = R.default_viewpoint(lo, hi, fov_deg=50.0, aspect=aspect, margin=0.03)
+    eye, center = np.asarray(view.eye), np.asarray(view.center)
     fwd = (center - eye) / np.linalg.norm(center - eye)
     right = np.cross(fwd, [0.0, 0.0, 1.0])
     right /= np.linalg.norm(right)

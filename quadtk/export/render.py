@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = [
-    "RenderError", "Camera", "default_camera", "shade", "render_meshes", "render_item",
+    "RenderError", "Viewpoint", "default_viewpoint", "shade", "render_meshes", "render_item",
     "compose_side_by_side", "bev_map", "bev_image", "save_png", "render_to_png", "renderer_available",
     "render_file", "display_available", "view_file",
 ]
@@ -54,8 +54,9 @@ class RenderError(RuntimeError):
 
 
 @dataclass(frozen=True)
-class Camera:
-    """A perspective camera: ``eye`` looks at ``center`` with ``up``; vertical field of view in degrees."""
+class Viewpoint:
+    """Where a perspective render looks from: ``eye`` looks at ``center`` with ``up`` (3 each, metres,
+    world frame); ``fov_deg`` is the vertical field of view in degrees."""
 
     eye: tuple[float, float, float]
     center: tuple[float, float, float]
@@ -75,14 +76,14 @@ def _project(points: np.ndarray, eye: np.ndarray, fwd: np.ndarray, right: np.nda
     return (rel @ right) / (z * tan_h), (rel @ up) / (z * tan_v), depth
 
 
-def default_camera(lower, upper, fov_deg: float = 50.0, aspect: float = 4.0 / 3.0, margin: float = 0.03) -> Camera:
+def default_viewpoint(lower, upper, fov_deg: float = 50.0, aspect: float = 4.0 / 3.0, margin: float = 0.03) -> Viewpoint:
     """A three-quarter view from behind-right and above that fills the frame with the box ``[lower, upper]``.
 
     For the LiDAR/ego frame (+x forward, +z up) the eye sits behind the scene (-x), to its
     right (-y) and about 45 degrees above it. The eye is placed along that direction at the
     smallest distance where the eight corners of the box project inside the frame (vertical
     field of view ``fov_deg``, width / height ``aspect``, ``margin`` of the half-size left on
-    each side), and the camera is shifted parallel to the image plane so that the projected box
+    each side), and the viewpoint is shifted parallel to the image plane so that the projected box
     is centred. (Framing the box's bounding sphere instead leaves a flat 100 m x 100 m driving
     scene in the middle third of the picture.)
     """
@@ -122,7 +123,7 @@ def default_camera(lower, upper, fov_deg: float = 50.0, aspect: float = 4.0 / 3.
         if max(abs(cx), abs(cy)) < 1e-3:
             break
         target = target + right * (cx * tan_h * dist) + up * (cy * tan_v * dist)
-    return Camera(tuple(target + direction * dist), tuple(target), (0.0, 0.0, 1.0), fov_deg)
+    return Viewpoint(tuple(target + direction * dist), tuple(target), (0.0, 0.0, 1.0), fov_deg)
 
 
 def shade(normals: np.ndarray, colors: np.ndarray, ambient: float = 0.5, diffuse: float = 0.6) -> np.ndarray:
@@ -144,7 +145,7 @@ def render_meshes(
     meshes: list,
     width: int = 1024,
     height: int = 768,
-    camera: Camera | None = None,
+    viewpoint: Viewpoint | None = None,
     background=(1.0, 1.0, 1.0),
     isolate: bool = True,
 ) -> np.ndarray:
@@ -152,7 +153,7 @@ def render_meshes(
 
     Args:
         meshes: meshes with vertex colours (world coordinates).
-        camera: defaults to :func:`default_camera` of the meshes' bounds.
+        viewpoint: defaults to :func:`default_viewpoint` of the meshes' bounds.
         isolate: render in a fresh subprocess (default; see module doc).
 
     Raises:
@@ -163,18 +164,18 @@ def render_meshes(
     if width < 16 or height < 16:
         raise ValueError(f"image size must be at least 16x16, got {width}x{height}")
     mesh = Mesh.concatenate([m for m in meshes if m.num_triangles])
-    if camera is None:
+    if viewpoint is None:
         if mesh.num_vertices:
-            camera = default_camera(mesh.vertices.min(axis=0), mesh.vertices.max(axis=0), aspect=width / height)
+            viewpoint = default_viewpoint(mesh.vertices.min(axis=0), mesh.vertices.max(axis=0), aspect=width / height)
         else:
-            camera = default_camera((-1, -1, -1), (1, 1, 1), aspect=width / height)
+            viewpoint = default_viewpoint((-1, -1, -1), (1, 1, 1), aspect=width / height)
     if mesh.num_triangles:
         v, t, c = _mesh_for_render(mesh)
     else:
         v, t, c = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.float32)
     job = {
-        "width": int(width), "height": int(height), "eye": list(camera.eye), "center": list(camera.center),
-        "up": list(camera.up), "fov": float(camera.fov_deg), "background": [float(x) for x in background],
+        "width": int(width), "height": int(height), "eye": list(viewpoint.eye), "center": list(viewpoint.center),
+        "up": list(viewpoint.up), "fov": float(viewpoint.fov_deg), "background": [float(x) for x in background],
     }
     with tempfile.TemporaryDirectory(prefix="quadtk-render-") as tmp:
         np.savez(Path(tmp) / "mesh.npz", vertices=v, triangles=t, colors=c)
@@ -328,17 +329,17 @@ def _item_bounds(item, mesh, grid):
 
 
 def render_item(
-    item, width: int = 1024, height: int = 768, camera: Camera | None = None, grid=None,
+    item, width: int = 1024, height: int = 768, viewpoint: Viewpoint | None = None, grid=None,
     resolution: int = 24, min_opacity: float = 0.05, isolate: bool = True,
 ) -> np.ndarray:
     """Perspective RGB image ``(height, width, 3)`` uint8 of a ``Superquadrics`` or an ``OccupancyGrid``.
 
-    The default camera frames ``grid`` (or the item's own grid, or its mesh bounds).
+    The default viewpoint frames ``grid`` (or the item's own grid, or its mesh bounds).
     """
     mesh = _item_mesh(item, resolution, min_opacity)
-    if camera is None:
-        camera = default_camera(*_item_bounds(item, mesh, grid), aspect=width / height)
-    return render_meshes([mesh], width, height, camera, isolate=isolate)
+    if viewpoint is None:
+        viewpoint = default_viewpoint(*_item_bounds(item, mesh, grid), aspect=width / height)
+    return render_meshes([mesh], width, height, viewpoint, isolate=isolate)
 
 
 def compose_side_by_side(images: list[np.ndarray], titles: list[str] | None = None, gap: int = 8) -> np.ndarray:
@@ -440,14 +441,14 @@ def render_to_png(
     bev_method: str = "mixture",
     overwrite: bool = False,
 ) -> Path:
-    """Render ``item`` (and ``compare`` beside it, same camera) to the PNG ``out``.
+    """Render ``item`` (and ``compare`` beside it, same viewpoint) to the PNG ``out``.
 
     Args:
         item, compare: ``Superquadrics`` (shapes ``(B, P, ...)``, scene 0 drawn) or ``OccupancyGrid``.
         view: ``"perspective"`` (Open3D offscreen) or ``"bev"`` (top-most class per column,
             no renderer; superquadrics are voxelised on ``grid`` with the mixture op, or with
             ``bev_method="iso"`` by their own q >= 0.5 regions).
-        grid: the grid framing the camera and voxelising superquadrics; defaults to a
+        grid: the grid framing the viewpoint and voxelising superquadrics; defaults to a
             ``OccupancyGrid``'s own grid.
 
     Raises:
@@ -463,8 +464,8 @@ def render_to_png(
         lo = np.min([_item_bounds(it, m, grid)[0] for it, m in zip(items, meshes)], axis=0)
         hi = np.max([_item_bounds(it, m, grid)[1] for it, m in zip(items, meshes)], axis=0)
         w = width if compare is None else max(16, width // 2)
-        cam = default_camera(lo, hi, aspect=w / height)
-        images = [render_meshes([m], w, height, cam) for m in meshes]
+        viewpoint = default_viewpoint(lo, hi, aspect=w / height)
+        images = [render_meshes([m], w, height, viewpoint) for m in meshes]
     elif view == "bev":
         scale = max(1, min(4, 800 // max(1, (grid.shape[0] if grid is not None else 200))))
         images = [bev_image(_labels_of(it, grid, bev_method), scale=scale) for it in items]
