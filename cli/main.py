@@ -14,12 +14,12 @@ app = typer.Typer(
 
 
 def _register() -> None:
-    from . import export, fit, render
+    from . import export, fit, render, synth
 
     fit.register(app)
     export.register(app)
     render.register(app)
-    __import__("cli.synth", fromlist=["register"]).register(app)
+    synth.register(app)
 
 
 _register()

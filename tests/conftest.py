@@ -1,6 +1,10 @@
-"""Shared test settings: two threads, Taichi on the CPU with IEEE math, helpers for both backends."""
+"""Shared test settings: two threads, Taichi on the CPU with IEEE math, helpers for both backends;
+the ``quadtk`` command of this checkout as ``quadtk_cli``."""
 
+import importlib.util
 import os
+import sys
+from pathlib import Path
 
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 os.environ.setdefault("QUADTK_THREADS", "2")
@@ -10,6 +14,20 @@ import pytest  # noqa: E402
 import torch  # noqa: E402
 
 torch.set_num_threads(int(os.environ["QUADTK_THREADS"]))
+
+
+def _import_cli_of_this_checkout() -> None:
+    """Import ``cli/`` as ``quadtk_cli``, the name it installs under (pyproject.toml), so that the
+    tests run this checkout's commands whatever quadtk install the interpreter has."""
+    folder = Path(__file__).resolve().parents[1] / "cli"
+    spec = importlib.util.spec_from_file_location("quadtk_cli", folder / "__init__.py",
+                                                  submodule_search_locations=[str(folder)])
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["quadtk_cli"] = module
+    spec.loader.exec_module(module)
+
+
+_import_cli_of_this_checkout()
 
 BACKENDS = ["torch", "taichi"]
 

@@ -281,7 +281,7 @@ def test_point_cloud_writer(tmp_path):
 def _app():
     import typer
 
-    from cli import export as cli_export
+    from quadtk_cli import export as cli_export
 
     app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
     app.callback()(lambda: None)  # keep sub-command names as in the real `quadtk` app

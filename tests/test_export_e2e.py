@@ -1,6 +1,6 @@
 """End to end: `quadtk fit` outputs and ground-truth grid files through `quadtk export` and `quadtk render`.
 
-Everything goes through the real `quadtk` command (``cli.main.app``) with CliRunner; meshes are
+Everything goes through the real `quadtk` command (``quadtk_cli.main.app``) with CliRunner; meshes are
 read back with Open3D and compared with the meshes the library builds from the same files.
 """
 
@@ -33,7 +33,7 @@ def renderer():
 
 
 def _quadtk(*args: str):
-    from cli.main import app
+    from quadtk_cli.main import app
 
     res = CliRunner().invoke(app, [str(a) for a in args])
     assert res.exit_code == 0, f"quadtk {' '.join(map(str, args))}: {res.output}"

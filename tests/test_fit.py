@@ -166,7 +166,7 @@ def test_config_files(tmp_path):
 
 
 def _app():
-    from cli.main import app
+    from quadtk_cli.main import app
 
     return app
 
@@ -290,7 +290,7 @@ def test_cli_fit_help_states_the_config_defaults():
     import re
     import typing
 
-    from cli.fit import fit_command
+    from quadtk_cli.fit import fit_command
 
     cfg = FitConfig()
     hints = typing.get_type_hints(fit_command, include_extras=True)

@@ -39,7 +39,7 @@ def _has_colour(img: np.ndarray, rgb, tol: int = 3, min_pixels: int = 50) -> boo
 
 
 def _app() -> typer.Typer:
-    from cli import render as cli_render
+    from quadtk_cli import render as cli_render
 
     app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
     app.callback()(lambda: None)  # keep sub-command names as in the real `quadtk` app

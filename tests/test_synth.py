@@ -300,7 +300,7 @@ def test_config_validation():
 def test_cli_synth(tmp_path):
     from typer.testing import CliRunner
 
-    from cli.main import app
+    from quadtk_cli.main import app
 
     runner = CliRunner()
     res = runner.invoke(app, ["synth", "--out", str(tmp_path), "--scenes", "1", "--resolution", "32x56"])
