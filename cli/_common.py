@@ -1,4 +1,5 @@
-"""Shared bits of the command modules: the console and the one-line error exit."""
+"""Shared bits of the command modules: the console, the one-line error exit, and the report of an
+error that a command let out."""
 
 from __future__ import annotations
 
@@ -9,9 +10,27 @@ from rich.console import Console
 
 console = Console(highlight=False)
 
+#: Errors a user can cause (a bad option, a missing, unreadable or malformed input file, an output
+#: that exists or a folder that does not): the library raises them with a one-line message, and
+#: that message is the whole report.
+USER_ERRORS = (ValueError, OSError)
 
-def fail(message: str, code: int = 1) -> NoReturn:
+
+def fail(message, code: int = 1) -> NoReturn:
     """Print ``error: <message>`` (first line only) on stderr and exit with ``code``."""
     line = str(message).strip().splitlines()[0] if str(message).strip() else "failed"
     typer.echo(f"error: {line}", err=True)
     raise typer.Exit(code)
+
+
+def fail_on(error: Exception) -> NoReturn:
+    """Report an exception that a command let out in one line on stderr, and exit 1.
+
+    A user error (:data:`USER_ERRORS`) is reported by its message; anything else is unexpected:
+    its type is named and the line says how to get the traceback.
+    """
+    if isinstance(error, USER_ERRORS):
+        fail(error)
+    text = str(error).strip()
+    what = f"{type(error).__name__}: {text.splitlines()[0]}" if text else type(error).__name__
+    fail(f"{what} (`quadtk --debug <command> ...` shows the traceback)")

@@ -30,11 +30,7 @@ def export(
     """Export superquadric meshes (q = 0.5 surfaces, coloured by class) or voxel cube meshes."""
     from quadtk.export.writers import export_file
 
-    try:
-        path = export_file(src, out, fmt.value if fmt else None, per_primitive, resolution, min_opacity, points, force)
-    except (ValueError, FileExistsError, FileNotFoundError, OSError) as e:
-        typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(1) from None
+    path = export_file(src, out, fmt.value if fmt else None, per_primitive, resolution, min_opacity, points, force)
     typer.echo(f"wrote {path}")
 
 

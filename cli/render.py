@@ -8,6 +8,8 @@ from typing import Annotated
 
 import typer
 
+from ._common import fail
+
 
 class View(str, Enum):
     perspective = "perspective"
@@ -32,11 +34,7 @@ def render(
         path = render_file(src, out, compare=compare, view=view.value, width=width, height=height,
                            resolution=resolution, bev_method=bev_method, overwrite=force)
     except RenderError as e:
-        typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(2) from None
-    except (ValueError, FileExistsError, FileNotFoundError, OSError) as e:
-        typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(1) from None
+        fail(e, code=2)
     typer.echo(f"wrote {path}")
 
 
@@ -50,11 +48,7 @@ def view(
     try:
         view_file(src, resolution=resolution)
     except RenderError as e:
-        typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(2) from None
-    except (ValueError, FileNotFoundError, OSError) as e:
-        typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(1) from None
+        fail(e, code=2)
 
 
 def register(app: typer.Typer) -> None:

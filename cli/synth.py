@@ -8,6 +8,8 @@ from typing import Annotated
 
 import typer
 
+from ._common import fail
+
 
 class ImageFormat(str, Enum):
     jpg = "jpg"
@@ -36,8 +38,7 @@ def synth(
         config = SynthConfig(scenes=scenes, seed=seed, split=split, resolution=parse_resolution(resolution),
                              image_format=image_format.value)
     except ValueError as e:
-        typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(2) from None
+        fail(e, code=2)
 
     columns = (TextColumn(f"synth {split}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn())
     try:
@@ -46,11 +47,7 @@ def synth(
             report = generate_dataset(out, config, force=force,
                                       progress=lambda done, total: bar.update(task, completed=done, total=total))
     except SynthError as e:
-        typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(1) from None
-    except (ValueError, OSError) as e:
-        typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(1) from None
+        fail(e)
     if report.already_complete:
         typer.echo(f"{report.infos_path} is already complete ({report.frames} frames); nothing to do (--force regenerates)")
     else:

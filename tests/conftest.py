@@ -1,5 +1,5 @@
-"""Shared test settings: two threads, Taichi on the CPU with IEEE math, helpers for both backends;
-the ``quadtk`` command of this checkout as ``quadtk_cli``."""
+"""Shared test settings: two threads, Taichi on the CPU with IEEE math, helpers for both backends,
+the offscreen renderer's availability; the ``quadtk`` command of this checkout as ``quadtk_cli``."""
 
 import importlib.util
 import os
@@ -30,6 +30,16 @@ def _import_cli_of_this_checkout() -> None:
 _import_cli_of_this_checkout()
 
 BACKENDS = ["torch", "taichi"]
+
+
+@pytest.fixture(scope="session")
+def renderer():
+    """Skips a test when Open3D's offscreen renderer cannot run here (the reason is in the skip)."""
+    from quadtk.export.render import renderer_available
+
+    why = renderer_available()
+    if why is not None:
+        pytest.skip(f"offscreen renderer unavailable: {why}")
 
 
 @pytest.fixture(params=BACKENDS)

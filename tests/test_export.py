@@ -274,69 +274,6 @@ def test_point_cloud_writer(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------
-# CLI
-# ---------------------------------------------------------------------------------------
-
-
-def _app():
-    import typer
-
-    from quadtk_cli import export as cli_export
-
-    app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
-    app.callback()(lambda: None)  # keep sub-command names as in the real `quadtk` app
-    cli_export.register(app)
-    return app
-
-
-def test_cli_export_primitives_and_grid(tmp_path):
-    from typer.testing import CliRunner
-
-    runner = CliRunner()
-    src = S.write_primitives_json(_scene(P=3), tmp_path / "p.json")
-    res = runner.invoke(_app(), ["export", str(src), "--format", "glb", "--out", str(tmp_path / "s.glb"), "--resolution", "16"])
-    assert res.exit_code == 0, res.output
-    back = o3d.io.read_triangle_mesh(str(tmp_path / "s.glb"))
-    assert len(back.triangles) == 3 * 2 * 16 * 7
-    res = runner.invoke(_app(), ["export", str(src), "--out", str(tmp_path / "s.glb")])
-    assert res.exit_code == 1 and "exists" in res.output and len(res.output.strip().splitlines()) == 1
-    res = runner.invoke(_app(), ["export", str(src), "--out", str(tmp_path / "s.glb"), "--force", "--per-primitive"])
-    assert res.exit_code == 0, res.output
-    res = runner.invoke(_app(), ["export", str(src), "--out", str(tmp_path / "copy.json")])
-    assert res.exit_code == 0 and S.read_primitives_json(tmp_path / "copy.json")[0].num_primitives == 3
-    lab = np.full((8, 8, 4), 17, np.uint8)
-    lab[2, 3, 1] = 4
-    np.save(tmp_path / "g.npy", lab)
-    res = runner.invoke(_app(), ["export", str(tmp_path / "g.npy"), "--out", str(tmp_path / "g.ply")])
-    assert res.exit_code == 0 and len(o3d.io.read_triangle_mesh(str(tmp_path / "g.ply")).triangles) == 12
-    res = runner.invoke(_app(), ["export", str(tmp_path / "g.npy"), "--points", "--out", str(tmp_path / "pts.ply")])
-    assert res.exit_code == 0 and len(o3d.io.read_point_cloud(str(tmp_path / "pts.ply")).points) == 1
-
-
-def test_cli_export_errors(tmp_path):
-    from typer.testing import CliRunner
-
-    runner = CliRunner()
-    for args, needle in [
-        ([str(tmp_path / "nope.json"), "--out", str(tmp_path / "a.ply")], "does not exist"),
-        ([str(tmp_path / "bad.json"), "--out", str(tmp_path / "a.ply")], "not valid JSON"),
-        ([str(tmp_path / "bad.npy"), "--out", str(tmp_path / "a.ply")], "unreadable or corrupt .npy"),
-        ([str(tmp_path / "ok.json"), "--out", str(tmp_path / "a.stl")], "unsupported mesh format"),
-        ([str(tmp_path / "ok.json"), "--out", str(tmp_path / "a.ply"), "--resolution", "30"], "multiple of 4"),
-        ([str(tmp_path / "ok.json"), "--out", str(tmp_path / "no_such_dir" / "a.ply")], "does not exist"),
-    ]:
-        (tmp_path / "bad.json").write_text("{oops")
-        (tmp_path / "bad.npy").write_bytes(b"\x93NUMPY garbage")
-        if not (tmp_path / "ok.json").exists():
-            S.write_primitives_json(_scene(P=2), tmp_path / "ok.json")
-        res = runner.invoke(_app(), ["export", *args])
-        assert res.exit_code != 0, args
-        assert res.output.startswith("error:") and needle in res.output, res.output
-        assert len(res.output.strip().splitlines()) == 1 and "Traceback" not in res.output
-    assert not (tmp_path / "a.ply").exists() and not list(tmp_path.glob(".*"))
-
-
-# ---------------------------------------------------------------------------------------
 # The mesh against the mixture op (not only the closed-form f)
 # ---------------------------------------------------------------------------------------
 

@@ -17,19 +17,11 @@ from typer.testing import CliRunner
 
 from quadtk.core import GridSpec
 from quadtk.export import mesh as M
-from quadtk.export import render as R
 from quadtk.io import OccupancyGrid, load_grid, load_primitives, read_primitives_json, save_grid
 
 o3d = pytest.importorskip("open3d")
 
 MESH_SUFFIXES = ("ply", "obj", "glb")
-
-
-@pytest.fixture(scope="module")
-def renderer():
-    why = R.renderer_available()
-    if why is not None:
-        pytest.skip(f"offscreen renderer unavailable: {why}")
 
 
 def _quadtk(*args: str):

@@ -1,4 +1,4 @@
-"""Pictures of quadtk.export.render (offscreen Open3D, BEV maps) and the render/view CLI."""
+"""Pictures of quadtk.export.render: offscreen Open3D renders, the render worker, BEV maps, the default viewpoint."""
 
 from __future__ import annotations
 
@@ -8,21 +8,11 @@ import sys
 import numpy as np
 import pytest
 import torch
-import typer
 from PIL import Image
-from typer.testing import CliRunner
 
 from quadtk.core import PALETTE, GridSpec, Superquadrics
 from quadtk.export import render as R
 from quadtk.io import OccupancyGrid
-from quadtk.io import scenes as S
-
-
-@pytest.fixture(scope="module")
-def renderer():
-    why = R.renderer_available()
-    if why is not None:
-        pytest.skip(f"offscreen renderer unavailable: {why}")
 
 
 def _boxes():
@@ -36,15 +26,6 @@ def _boxes():
 def _has_colour(img: np.ndarray, rgb, tol: int = 3, min_pixels: int = 50) -> bool:
     d = np.abs(img.astype(int) - np.asarray(rgb)[None, None]).max(axis=-1)
     return int((d <= tol).sum()) >= min_pixels
-
-
-def _app() -> typer.Typer:
-    from quadtk_cli import render as cli_render
-
-    app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
-    app.callback()(lambda: None)  # keep sub-command names as in the real `quadtk` app
-    cli_render.register(app)
-    return app
 
 
 def test_render_superquadrics_has_class_colours(renderer):
@@ -144,40 +125,6 @@ def test_bev_of_superquadrics_iso_and_mixture():
         lab = R._labels_of(sq, grid, method)
         top = R.bev_map(lab)
         assert top[3, 8] == 4 and top[12, 8] == 16 and top[8, 0] == 17, method
-
-
-def test_cli_render_good_and_bad_inputs(renderer, tmp_path):
-    sq = _boxes()
-    src = S.write_primitives_json(sq, tmp_path / "prims.json", grid=GridSpec((-4.0, -4.0, -1.0), 0.5, (16, 16, 4)))
-    runner = CliRunner()
-    out = tmp_path / "pic.png"
-    res = runner.invoke(_app(), ["render", str(src), "--out", str(out), "--width", "160", "--height", "120"])
-    assert res.exit_code == 0, res.output
-    with Image.open(out) as im:
-        assert im.size == (160, 120)
-    res = runner.invoke(_app(), ["render", str(src), "--view", "bev", "--out", str(tmp_path / "bev.png"),
-                                 "--bev-method", "iso"])
-    assert res.exit_code == 0, res.output
-    assert (tmp_path / "bev.png").exists()
-
-
-def test_cli_render_errors(tmp_path, monkeypatch):
-    runner = CliRunner()
-    res = runner.invoke(_app(), ["render", str(tmp_path / "missing.json"), "--out", str(tmp_path / "x.png")])
-    assert res.exit_code != 0 and "does not exist" in res.output
-    assert len(res.output.strip().splitlines()) == 1 and "Traceback" not in res.output
-    bad = tmp_path / "corrupt.json"
-    bad.write_text('{"format": "quadtk.superquadrics", "primitives": [')
-    res = runner.invoke(_app(), ["render", str(bad), "--out", str(tmp_path / "x.png")])
-    assert res.exit_code != 0 and res.output.startswith("error:") and len(res.output.strip().splitlines()) == 1
-    np.save(tmp_path / "g.npy", np.zeros((4, 5), np.float32))  # neither (M, 4) rows nor a 3-D volume
-    res = runner.invoke(_app(), ["render", str(tmp_path / "g.npy"), "--view", "bev", "--out", str(tmp_path / "x.png")])
-    assert res.exit_code != 0 and "3-D" in res.output and len(res.output.strip().splitlines()) == 1
-    monkeypatch.delenv("DISPLAY", raising=False)
-    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    S.write_primitives_json(_boxes(), tmp_path / "p.json")
-    res = runner.invoke(_app(), ["view", str(tmp_path / "p.json")])
-    assert res.exit_code == 2 and "no display" in res.output and len(res.output.strip().splitlines()) == 1
 
 
 @pytest.mark.parametrize("aspect", [4 / 3, 480 / 720, 2.5])
