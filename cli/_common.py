@@ -10,6 +10,9 @@ from rich.console import Console
 
 console = Console(highlight=False)
 
+#: Help of a command's input: what :func:`quadtk.io.load_scene_file` reads.
+SCENE_FILE_HELP = "Primitives file (.json, or quadtk.io.primitives) or voxel grid (.npy / quadtk.io.grids)."
+
 #: Errors a user can cause (a bad option, a missing, unreadable or malformed input file, an output
 #: that exists or a folder that does not): the library raises them with a one-line message, and
 #: that message is the whole report.

@@ -8,6 +8,8 @@ from typing import Annotated
 
 import typer
 
+from ._common import SCENE_FILE_HELP
+
 
 class ExportFormat(str, Enum):
     ply = "ply"
@@ -18,7 +20,7 @@ class ExportFormat(str, Enum):
 
 
 def export(
-    src: Annotated[Path, typer.Argument(help="Primitives file (.json, or quadtk.io.primitives) or voxel grid (.npy / quadtk.io.grids).")],
+    src: Annotated[Path, typer.Argument(help=SCENE_FILE_HELP)],
     out: Annotated[Path, typer.Option("--out", "-o", help="Output file.")],
     fmt: Annotated[ExportFormat | None, typer.Option("--format", "-f", help="Output format (default: from the suffix of --out).")] = None,
     per_primitive: Annotated[bool, typer.Option("--per-primitive", help="One mesh per primitive, index and class kept (PLY vertex attributes, OBJ objects, glTF nodes).")] = False,

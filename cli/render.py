@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from ._common import fail
+from ._common import SCENE_FILE_HELP, fail
 
 
 class View(str, Enum):
@@ -17,7 +17,7 @@ class View(str, Enum):
 
 
 def render(
-    src: Annotated[Path, typer.Argument(help="Primitives file (.json, or quadtk.io.primitives) or voxel grid (.npy / quadtk.io.grids).")],
+    src: Annotated[Path, typer.Argument(help=SCENE_FILE_HELP)],
     out: Annotated[Path, typer.Option("--out", "-o", help="Output PNG.")],
     compare: Annotated[Path | None, typer.Option(help="A second scene drawn beside the first with the same camera (e.g. GT vs fit).")] = None,
     view: Annotated[View, typer.Option(help="perspective (Open3D offscreen) or bev (top-most class per column).")] = View.perspective,

@@ -413,6 +413,16 @@ def _select(sq, batch_index: int, min_opacity: float, skip_noise: bool):
     return arr, cls, idx
 
 
+def _selected_meshes(sq, batch_index: int, min_opacity: float, skip_noise: bool, resolution: int, level: float):
+    """Classes ``(P,)``, kept indices ``(K,)``, their world vertices ``(K, V, 3)`` and the template triangles."""
+    arr, cls, idx = _select(sq, batch_index, min_opacity, skip_noise)
+    verts, tris = _mesh_arrays(
+        arr["means"][idx], arr["scales"][idx], arr["quats"][idx], arr["eps1"][idx], arr["eps2"][idx],
+        resolution, level,
+    )
+    return cls, idx, verts, tris
+
+
 def scene_mesh(
     sq,
     resolution: int = DEFAULT_RESOLUTION,
@@ -435,11 +445,7 @@ def scene_mesh(
     Returns:
         A :class:`Mesh` with ``K * (n (n/2 - 1) + 2)`` vertices for ``K`` kept primitives.
     """
-    arr, cls, idx = _select(sq, batch_index, min_opacity, skip_noise)
-    verts, tris = _mesh_arrays(
-        arr["means"][idx], arr["scales"][idx], arr["quats"][idx], arr["eps1"][idx], arr["eps2"][idx],
-        resolution, level,
-    )
+    cls, idx, verts, tris = _selected_meshes(sq, batch_index, min_opacity, skip_noise, resolution, level)
     k, nv = verts.shape[:2]
     all_tris = (tris[None, :, :] + (np.arange(k) * nv)[:, None, None]).reshape(-1, 3)
     colors = np.repeat(palette_colors(cls[idx]), nv, axis=0)
@@ -461,11 +467,7 @@ def primitive_meshes(
     level: float = 0.5,
 ) -> list[PrimitiveMesh]:
     """One :class:`PrimitiveMesh` per kept primitive (same selection as :func:`scene_mesh`)."""
-    arr, cls, idx = _select(sq, batch_index, min_opacity, skip_noise)
-    verts, tris = _mesh_arrays(
-        arr["means"][idx], arr["scales"][idx], arr["quats"][idx], arr["eps1"][idx], arr["eps2"][idx],
-        resolution, level,
-    )
+    cls, idx, verts, tris = _selected_meshes(sq, batch_index, min_opacity, skip_noise, resolution, level)
     out = []
     for row, p in enumerate(idx):
         c = int(cls[p])
