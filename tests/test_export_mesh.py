@@ -1,10 +1,8 @@
-"""Meshing and writers of quadtk.export: topology, volume, iso-level, voxel meshes, file round trips."""
+"""Meshes of quadtk.export.mesh: topology, volume, iso-level, voxel meshes, and the mesh against the mixture op."""
 
 from __future__ import annotations
 
-import json
 import math
-import time
 
 import numpy as np
 import pytest
@@ -13,8 +11,6 @@ import torch
 import quadtk
 from quadtk.core import CLASS_NAMES, PALETTE, GridSpec, Superquadrics, quat_to_matrix, world_to_local
 from quadtk.export import mesh as M
-from quadtk.export import writers as W
-from quadtk.io import scenes as S
 
 o3d = pytest.importorskip("open3d")
 
@@ -152,7 +148,7 @@ def test_scene_mesh_colours_filter_and_ids():
     assert M.scene_mesh(sq, min_opacity=2.0).num_vertices == 0
 
 
-def test_voxel_mesh_faces_and_speed():
+def test_voxel_mesh_faces():
     grid = GridSpec((0.0, 0.0, 0.0), (0.5, 0.5, 0.5), (4, 4, 4))
     lab = np.full(grid.shape, 17, np.uint8)
     lab[1, 1, 1] = 4
@@ -167,17 +163,17 @@ def test_voxel_mesh_faces_and_speed():
     assert M.voxel_mesh(lab, grid, include_noise=True).num_triangles == 2 * 16
     pts, cols = M.voxel_points(lab, grid)
     assert len(pts) == 2 and np.allclose(sorted(pts[:, 0]), [0.75, 1.25])
-    # 200 x 200 x 16 scene: ground plane plus 10 % random voxels
+    # 200 x 200 x 16 scene: ground plane plus 10 % random voxels (its time: benchmarks/bench_export.py)
     big = GridSpec.surroundocc()
     rng = np.random.default_rng(0)
     lab = np.full(big.shape, 17, np.uint8)
     lab[:, :, :2] = 11
     mask = rng.random(big.shape) < 0.1
     lab[mask] = rng.integers(1, 17, int(mask.sum()))
-    t0 = time.perf_counter()
     vm = M.voxel_mesh(lab, big)
-    assert time.perf_counter() - t0 < 3.0
     assert vm.num_triangles > 0 and vm.vertices.min(axis=0)[2] >= -5.0 - 1e-9
+    assert np.all(vm.vertices.min(axis=0) >= np.asarray(big.origin) - 1e-9)
+    assert np.all(vm.vertices.max(axis=0) <= np.asarray(big.upper) + 1e-9)
 
 
 def test_primitives_to_labels_single_primitive():
@@ -188,89 +184,6 @@ def test_primitives_to_labels_single_primitive():
     a = M.iso_semi_axes(np.array([1.0, 0.5, 0.5]), 1.0)
     inside = ((centres / a) ** 2).sum(-1) <= 1
     assert np.array_equal(lab == 4, inside) and set(np.unique(lab)) == {4, 17}
-
-
-# ---------------------------------------------------------------------------------------
-# Writers
-# ---------------------------------------------------------------------------------------
-
-
-@pytest.mark.parametrize("fmt", W.MESH_FORMATS)
-def test_mesh_files_round_trip(tmp_path, fmt):
-    sq = _scene(P=6)
-    mesh = M.scene_mesh(sq, min_opacity=0)
-    out = W.write_mesh(mesh, tmp_path / f"scene.{fmt}")
-    back = o3d.io.read_triangle_mesh(str(out))
-    assert (len(back.vertices), len(back.triangles)) == (mesh.num_vertices, mesh.num_triangles)
-    assert back.has_vertex_colors()
-    prims = M.primitive_meshes(sq, min_opacity=0)
-    out2 = W.write_primitive_meshes(prims, tmp_path / f"prims.{fmt}")
-    back2 = o3d.io.read_triangle_mesh(str(out2))
-    assert (len(back2.vertices), len(back2.triangles)) == (mesh.num_vertices, mesh.num_triangles)
-    assert sorted(p.name for p in tmp_path.iterdir()) == [f"prims.{fmt}", f"scene.{fmt}"]  # no temp files left
-    with pytest.raises(FileExistsError):
-        W.write_mesh(mesh, out)
-    W.write_mesh(M.scene_mesh(sq.select(slice(0, 2)), min_opacity=0), out, overwrite=True)
-    assert len(o3d.io.read_triangle_mesh(str(out)).triangles) == 2 * mesh.num_triangles // 6
-
-
-def test_per_primitive_metadata_kept(tmp_path):
-    sq = _scene(P=4)
-    prims = M.primitive_meshes(sq, min_opacity=0)
-    W.write_primitive_meshes(prims, tmp_path / "p.ply")
-    raw = (tmp_path / "p.ply").read_bytes()
-    header, body = raw.split(b"end_header\n", 1)
-    assert b"property int primitive" in header and b"property int class_id" in header
-    nv = prims[0].mesh.num_vertices
-    types = {b"float": "<f4", b"uchar": "u1", b"int": "<i4"}
-    props = [ln.split() for ln in header.split(b"element face")[0].splitlines() if ln.startswith(b"property")]
-    dt = np.dtype([(p[2].decode(), types[p[1]]) for p in props])
-    vert = np.frombuffer(body[: dt.itemsize * 4 * nv], dtype=dt)
-    assert np.array_equal(vert["primitive"], np.repeat(np.arange(4), nv))
-    assert np.array_equal(vert["class_id"], np.repeat([p.class_id for p in prims], nv))
-    W.write_primitive_meshes(prims, tmp_path / "p.obj")
-    names = [ln.split()[1] for ln in (tmp_path / "p.obj").read_text().splitlines() if ln.startswith("o ")]
-    assert names == [p.name for p in prims]
-    W.write_primitive_meshes(prims, tmp_path / "p.gltf")
-    doc = json.loads((tmp_path / "p.gltf").read_text())
-    assert [n["name"] for n in doc["nodes"]] == [p.name for p in prims]
-    assert doc["nodes"][2]["extras"] == {"index": 2, "class_id": prims[2].class_id, "class_name": prims[2].class_name}
-
-
-def test_primitives_json_round_trip(tmp_path):
-    sq = _scene(P=5, dtype=torch.float64)
-    grid = GridSpec.surroundocc()
-    path = S.write_primitives_json(sq, tmp_path / "p.json", grid=grid, metadata={"source": "test"})
-    doc = json.loads(path.read_text())
-    p0 = doc["primitives"][0]
-    assert set(p0) == {"index", "mean", "scale", "quat", "eps1", "eps2", "opacity", "class_id", "class_name", "probs"}
-    assert p0["class_name"] == CLASS_NAMES[p0["class_id"]] and len(p0["probs"]) == 17
-    back, g2, meta = S.read_primitives_json(path)
-    assert g2 == grid and meta == {"source": "test"}
-    for k, v in sq.tensors().items():
-        torch.testing.assert_close(getattr(back, k), v)
-    with pytest.raises(FileExistsError):
-        S.write_primitives_json(sq, path)
-
-
-def test_read_primitives_json_rejects_bad_files(tmp_path):
-    bad = tmp_path / "bad.json"
-    bad.write_text("{not json")
-    with pytest.raises(ValueError, match="not valid JSON"):
-        S.read_primitives_json(bad)
-    bad.write_text(json.dumps({"format": "other"}))
-    with pytest.raises(ValueError, match="not a quadtk"):
-        S.read_primitives_json(bad)
-    bad.write_text(json.dumps({"format": S.JSON_FORMAT, "primitives": [{"mean": [0, 0]}]}))
-    with pytest.raises(ValueError, match="malformed"):
-        S.read_primitives_json(bad)
-
-
-def test_point_cloud_writer(tmp_path):
-    pts = np.random.default_rng(0).random((50, 3))
-    W.write_point_cloud(pts, np.ones((50, 3)) * 0.5, tmp_path / "pc.ply")
-    back = o3d.io.read_point_cloud(str(tmp_path / "pc.ply"))
-    assert len(back.points) == 50 and back.has_colors()
 
 
 # ---------------------------------------------------------------------------------------
