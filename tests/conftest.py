@@ -1,7 +1,12 @@
 """Shared test settings: two threads, Taichi on the CPU with IEEE math, helpers for both backends,
-and one small synthetic dataset for the readers' tests."""
+"""Shared test settings: two threads, Taichi on the CPU with IEEE math, helpers for both backends,
+the offscreen renderer's availability, one small synthetic dataset for the readers' tests, and the
+``quadtk`` command of this checkout as ``quadtk_cli``."""
 
+import importlib.util
 import os
+import sys
+from pathlib import Path
 
 os.environ.setdefault("QUADTK_THREADS", "2")
 os.environ.setdefault("QUADTK_FAST_MATH", "0")
@@ -13,9 +18,33 @@ from quadtk.data.synth import SynthConfig, generate_dataset  # noqa: E402
 
 torch.set_num_threads(int(os.environ["QUADTK_THREADS"]))
 
+
+def _import_cli_of_this_checkout() -> None:
+    """Import ``cli/`` as ``quadtk_cli``, the name it installs under (pyproject.toml), so that the
+    tests run this checkout's commands whatever quadtk install the interpreter has."""
+    folder = Path(__file__).resolve().parents[1] / "cli"
+    spec = importlib.util.spec_from_file_location("quadtk_cli", folder / "__init__.py",
+                                                  submodule_search_locations=[str(folder)])
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["quadtk_cli"] = module
+    spec.loader.exec_module(module)
+
+
+_import_cli_of_this_checkout()
+
 BACKENDS = ["torch", "taichi"]
 #: The synthetic dataset of ``synth_root``: two frames of tiny images.
 SYNTH = SynthConfig(scenes=2, resolution=(48, 84))
+
+
+@pytest.fixture(scope="session")
+def renderer():
+    """Skips a test when Open3D's offscreen renderer cannot run here (the reason is in the skip)."""
+    from quadtk.export.render import renderer_available
+
+    why = renderer_available()
+    if why is not None:
+        pytest.skip(f"offscreen renderer unavailable: {why}")
 
 
 @pytest.fixture(params=BACKENDS)

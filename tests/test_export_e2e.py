@@ -1,6 +1,6 @@
 """End to end: `quadtk fit` outputs and ground-truth grid files through `quadtk export` and `quadtk render`.
 
-Everything goes through the real `quadtk` command (``cli.main.app``) with CliRunner; meshes are
+Everything goes through the real `quadtk` command (``quadtk_cli.main.app``) with CliRunner; meshes are
 read back with Open3D and compared with the meshes the library builds from the same files.
 """
 
@@ -17,24 +17,15 @@ from typer.testing import CliRunner
 
 from quadtk.core import GridSpec
 from quadtk.export import mesh as M
-from quadtk.export import render as R
-from quadtk.export import writers as W
-from quadtk.io import OccupancyGrid, load_grid, load_primitives, save_grid
+from quadtk.io import OccupancyGrid, load_grid, load_primitives, read_primitives_json, save_grid
 
 o3d = pytest.importorskip("open3d")
 
 MESH_SUFFIXES = ("ply", "obj", "glb")
 
 
-@pytest.fixture(scope="module")
-def renderer():
-    why = R.renderer_available()
-    if why is not None:
-        pytest.skip(f"offscreen renderer unavailable: {why}")
-
-
 def _quadtk(*args: str):
-    from cli.main import app
+    from quadtk_cli.main import app
 
     res = CliRunner().invoke(app, [str(a) for a in args])
     assert res.exit_code == 0, f"quadtk {' '.join(map(str, args))}: {res.output}"
@@ -97,7 +88,7 @@ def test_export_of_fit_output_all_formats(fitted, tmp_path):
     assert _counts(per) == (doc_nodes * (16 * 7 + 2), doc_nodes * 2 * 16 * 7)
     # JSON keeps every primitive and the grid; it reads back to the same parameters
     _quadtk("export", prims, "--out", tmp_path / "fit.json")
-    back, g2, _ = W.read_primitives_json(tmp_path / "fit.json")
+    back, g2, _ = read_primitives_json(tmp_path / "fit.json")
     assert g2 == grid
     for k, v in sq.tensors().items():
         np.testing.assert_allclose(getattr(back, k).numpy(), v.numpy(), rtol=1e-6, atol=1e-6)
@@ -144,7 +135,7 @@ def test_export_and_render_of_surroundocc_default_scene(renderer, tmp_path):
     with Image.open(tmp_path / "gt.png") as im:
         assert im.size == (200, 150)
         arr = np.asarray(im.convert("RGB"))
-    # the default camera fills the frame with the 100 m x 100 m scene: drawn pixels reach
+    # the default viewpoint fills the frame with the 100 m x 100 m scene: drawn pixels reach
     # within a few pixels of both side edges
     drawn = (arr != 255).any(axis=-1)
     cols = np.nonzero(drawn.any(axis=0))[0]

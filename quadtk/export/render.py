@@ -14,7 +14,8 @@ CPU cores; Filament on Mesa has been seen to hang, rarely (once in CI, never in 
 so each attempt has a time limit scaled to the mesh (:func:`_attempt_timeout`), a hung worker is
 killed and the render is tried again, up to ``_ATTEMPTS`` times, and the error names the stage it
 hung in. The worker leaves with ``os._exit`` once the image is on disk, skipping Filament's
-teardown.
+teardown. Because this file also runs as that script, the rest of quadtk is imported inside the
+functions that use it.
 
 Colours: lighting is baked into the vertex colours (Lambert with a fixed sun plus ambient,
 clamped at 1) and drawn with the unlit shader and post-processing off, so faces facing the sun
@@ -38,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = [
-    "RenderError", "Camera", "VoxelScene", "default_camera", "shade", "render_meshes", "render_item",
+    "RenderError", "Viewpoint", "default_viewpoint", "shade", "render_meshes", "render_item",
     "compose_side_by_side", "bev_map", "bev_image", "save_png", "render_to_png", "renderer_available",
     "render_file", "display_available", "view_file",
 ]
@@ -53,21 +54,14 @@ class RenderError(RuntimeError):
 
 
 @dataclass(frozen=True)
-class Camera:
-    """A perspective camera: ``eye`` looks at ``center`` with ``up``; vertical field of view in degrees."""
+class Viewpoint:
+    """Where a perspective render looks from: ``eye`` looks at ``center`` with ``up`` (3 each, metres,
+    world frame); ``fov_deg`` is the vertical field of view in degrees."""
 
     eye: tuple[float, float, float]
     center: tuple[float, float, float]
     up: tuple[float, float, float] = (0.0, 0.0, 1.0)
     fov_deg: float = 50.0
-
-
-@dataclass
-class VoxelScene:
-    """A dense label volume ``labels`` ``(X, Y, Z)`` uint8 on ``grid`` (a ``GridSpec``)."""
-
-    labels: np.ndarray
-    grid: object
 
 
 _VIEW_DIRECTION = (-0.75, -0.45, 0.85)
@@ -82,14 +76,14 @@ def _project(points: np.ndarray, eye: np.ndarray, fwd: np.ndarray, right: np.nda
     return (rel @ right) / (z * tan_h), (rel @ up) / (z * tan_v), depth
 
 
-def default_camera(lower, upper, fov_deg: float = 50.0, aspect: float = 4.0 / 3.0, margin: float = 0.03) -> Camera:
+def default_viewpoint(lower, upper, fov_deg: float = 50.0, aspect: float = 4.0 / 3.0, margin: float = 0.03) -> Viewpoint:
     """A three-quarter view from behind-right and above that fills the frame with the box ``[lower, upper]``.
 
     For the LiDAR/ego frame (+x forward, +z up) the eye sits behind the scene (-x), to its
     right (-y) and about 45 degrees above it. The eye is placed along that direction at the
     smallest distance where the eight corners of the box project inside the frame (vertical
     field of view ``fov_deg``, width / height ``aspect``, ``margin`` of the half-size left on
-    each side), and the camera is shifted parallel to the image plane so that the projected box
+    each side), and the viewpoint is shifted parallel to the image plane so that the projected box
     is centred. (Framing the box's bounding sphere instead leaves a flat 100 m x 100 m driving
     scene in the middle third of the picture.)
     """
@@ -129,7 +123,7 @@ def default_camera(lower, upper, fov_deg: float = 50.0, aspect: float = 4.0 / 3.
         if max(abs(cx), abs(cy)) < 1e-3:
             break
         target = target + right * (cx * tan_h * dist) + up * (cy * tan_v * dist)
-    return Camera(tuple(target + direction * dist), tuple(target), (0.0, 0.0, 1.0), fov_deg)
+    return Viewpoint(tuple(target + direction * dist), tuple(target), (0.0, 0.0, 1.0), fov_deg)
 
 
 def shade(normals: np.ndarray, colors: np.ndarray, ambient: float = 0.5, diffuse: float = 0.6) -> np.ndarray:
@@ -151,7 +145,7 @@ def render_meshes(
     meshes: list,
     width: int = 1024,
     height: int = 768,
-    camera: Camera | None = None,
+    viewpoint: Viewpoint | None = None,
     background=(1.0, 1.0, 1.0),
     isolate: bool = True,
 ) -> np.ndarray:
@@ -159,7 +153,7 @@ def render_meshes(
 
     Args:
         meshes: meshes with vertex colours (world coordinates).
-        camera: defaults to :func:`default_camera` of the meshes' bounds.
+        viewpoint: defaults to :func:`default_viewpoint` of the meshes' bounds.
         isolate: render in a fresh subprocess (default; see module doc).
 
     Raises:
@@ -170,18 +164,18 @@ def render_meshes(
     if width < 16 or height < 16:
         raise ValueError(f"image size must be at least 16x16, got {width}x{height}")
     mesh = Mesh.concatenate([m for m in meshes if m.num_triangles])
-    if camera is None:
+    if viewpoint is None:
         if mesh.num_vertices:
-            camera = default_camera(mesh.vertices.min(axis=0), mesh.vertices.max(axis=0), aspect=width / height)
+            viewpoint = default_viewpoint(mesh.vertices.min(axis=0), mesh.vertices.max(axis=0), aspect=width / height)
         else:
-            camera = default_camera((-1, -1, -1), (1, 1, 1), aspect=width / height)
+            viewpoint = default_viewpoint((-1, -1, -1), (1, 1, 1), aspect=width / height)
     if mesh.num_triangles:
         v, t, c = _mesh_for_render(mesh)
     else:
         v, t, c = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.float32)
     job = {
-        "width": int(width), "height": int(height), "eye": list(camera.eye), "center": list(camera.center),
-        "up": list(camera.up), "fov": float(camera.fov_deg), "background": [float(x) for x in background],
+        "width": int(width), "height": int(height), "eye": list(viewpoint.eye), "center": list(viewpoint.center),
+        "up": list(viewpoint.up), "fov": float(viewpoint.fov_deg), "background": [float(x) for x in background],
     }
     with tempfile.TemporaryDirectory(prefix="quadtk-render-") as tmp:
         np.savez(Path(tmp) / "mesh.npz", vertices=v, triangles=t, colors=c)
@@ -313,15 +307,16 @@ def renderer_available() -> str | None:
 
 def _item_mesh(item, resolution: int, min_opacity: float):
     from ..core.superquadrics import Superquadrics
+    from ..io.grids import OccupancyGrid
     from .mesh import scene_mesh, voxel_mesh
 
     if isinstance(item, Superquadrics):
         # noise (class 0) is not drawn, as in voxel meshes and BEV maps: it is ignored by the
         # loss and the metric, so a fit's noise primitives are arbitrary (they showed up black)
         return scene_mesh(item, resolution=resolution, min_opacity=min_opacity, skip_noise=True)
-    if isinstance(item, VoxelScene):
+    if isinstance(item, OccupancyGrid):
         return voxel_mesh(item.labels, item.grid)
-    raise TypeError(f"cannot render a {type(item).__name__}; pass Superquadrics or VoxelScene")
+    raise TypeError(f"cannot render a {type(item).__name__}; pass Superquadrics or OccupancyGrid")
 
 
 def _item_bounds(item, mesh, grid):
@@ -334,17 +329,17 @@ def _item_bounds(item, mesh, grid):
 
 
 def render_item(
-    item, width: int = 1024, height: int = 768, camera: Camera | None = None, grid=None,
+    item, width: int = 1024, height: int = 768, viewpoint: Viewpoint | None = None, grid=None,
     resolution: int = 24, min_opacity: float = 0.05, isolate: bool = True,
 ) -> np.ndarray:
-    """Perspective RGB image ``(height, width, 3)`` uint8 of a ``Superquadrics`` or :class:`VoxelScene`.
+    """Perspective RGB image ``(height, width, 3)`` uint8 of a ``Superquadrics`` or an ``OccupancyGrid``.
 
-    The default camera frames ``grid`` (or the item's own grid, or its mesh bounds).
+    The default viewpoint frames ``grid`` (or the item's own grid, or its mesh bounds).
     """
     mesh = _item_mesh(item, resolution, min_opacity)
-    if camera is None:
-        camera = default_camera(*_item_bounds(item, mesh, grid), aspect=width / height)
-    return render_meshes([mesh], width, height, camera, isolate=isolate)
+    if viewpoint is None:
+        viewpoint = default_viewpoint(*_item_bounds(item, mesh, grid), aspect=width / height)
+    return render_meshes([mesh], width, height, viewpoint, isolate=isolate)
 
 
 def compose_side_by_side(images: list[np.ndarray], titles: list[str] | None = None, gap: int = 8) -> np.ndarray:
@@ -400,10 +395,10 @@ def bev_image(labels: np.ndarray, include_noise: bool = False, scale: int = 1) -
 
 
 def save_png(image: np.ndarray, path, overwrite: bool = False) -> Path:
-    """Write an RGB image ``(H, W, 3)`` uint8 as PNG, atomically (see ``writers.atomic_path``)."""
+    """Write an RGB image ``(H, W, 3)`` uint8 as PNG, atomically (:func:`quadtk.io.atomic.atomic_path`)."""
     from PIL import Image
 
-    from .writers import atomic_path
+    from ..io.atomic import atomic_path
 
     with atomic_path(path, overwrite) as tmp:
         Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8)).save(tmp, format="PNG")
@@ -413,9 +408,10 @@ def save_png(image: np.ndarray, path, overwrite: bool = False) -> Path:
 def _labels_of(item, grid, bev_method: str):
     """Label volume of an item for BEV maps."""
     from ..core.superquadrics import Superquadrics
+    from ..io.grids import OccupancyGrid
     from .mesh import primitives_to_labels
 
-    if isinstance(item, VoxelScene):
+    if isinstance(item, OccupancyGrid):
         return item.labels
     if not isinstance(item, Superquadrics):
         raise TypeError(f"cannot map a {type(item).__name__}")
@@ -445,29 +441,31 @@ def render_to_png(
     bev_method: str = "mixture",
     overwrite: bool = False,
 ) -> Path:
-    """Render ``item`` (and ``compare`` beside it, same camera) to the PNG ``out``.
+    """Render ``item`` (and ``compare`` beside it, same viewpoint) to the PNG ``out``.
 
     Args:
-        item, compare: ``Superquadrics`` or :class:`VoxelScene`.
+        item, compare: ``Superquadrics`` (shapes ``(B, P, ...)``, scene 0 drawn) or ``OccupancyGrid``.
         view: ``"perspective"`` (Open3D offscreen) or ``"bev"`` (top-most class per column,
             no renderer; superquadrics are voxelised on ``grid`` with the mixture op, or with
             ``bev_method="iso"`` by their own q >= 0.5 regions).
-        grid: the grid framing the camera and voxelising superquadrics; defaults to a
-            ``VoxelScene``'s own grid.
+        grid: the grid framing the viewpoint and voxelising superquadrics; defaults to a
+            ``OccupancyGrid``'s own grid.
 
     Raises:
         RenderError: the perspective renderer is unavailable; ``ValueError`` for bad options.
     """
+    from ..io.grids import OccupancyGrid
+
     items = [item] if compare is None else [item, compare]
     if grid is None:
-        grid = next((it.grid for it in items if isinstance(it, VoxelScene)), None)
+        grid = next((it.grid for it in items if isinstance(it, OccupancyGrid)), None)
     if view == "perspective":
         meshes = [_item_mesh(it, resolution, min_opacity) for it in items]
         lo = np.min([_item_bounds(it, m, grid)[0] for it, m in zip(items, meshes)], axis=0)
         hi = np.max([_item_bounds(it, m, grid)[1] for it, m in zip(items, meshes)], axis=0)
         w = width if compare is None else max(16, width // 2)
-        cam = default_camera(lo, hi, aspect=w / height)
-        images = [render_meshes([m], w, height, cam) for m in meshes]
+        viewpoint = default_viewpoint(lo, hi, aspect=w / height)
+        images = [render_meshes([m], w, height, viewpoint) for m in meshes]
     elif view == "bev":
         scale = max(1, min(4, 800 // max(1, (grid.shape[0] if grid is not None else 200))))
         images = [bev_image(_labels_of(it, grid, bev_method), scale=scale) for it in items]
@@ -477,13 +475,12 @@ def render_to_png(
     return save_png(image, out, overwrite=overwrite)
 
 
-
 def render_file(src, out, compare=None, view: str = "perspective", titles=None, **kwargs) -> Path:
-    """Load ``src`` (and ``compare``) with ``writers.load_scene_file`` and :func:`render_to_png` them.
+    """Load ``src`` (and ``compare``) with :func:`quadtk.io.load_scene_file` and :func:`render_to_png` them.
 
     ``titles`` default to the two paths as given; other keyword arguments go to :func:`render_to_png`.
     """
-    from .writers import load_scene_file
+    from ..io.scenes import load_scene_file
 
     item, grid = load_scene_file(src)
     other = None
@@ -508,7 +505,7 @@ def view_file(src, resolution: int = 24, min_opacity: float = 0.05) -> None:
     Raises:
         RenderError: no display is available (one line).
     """
-    from .writers import load_scene_file
+    from ..io.scenes import load_scene_file
 
     item, _ = load_scene_file(src)
     why = display_available()
