@@ -1,5 +1,4 @@
 """Shared test settings: two threads, Taichi on the CPU with IEEE math, helpers for both backends,
-"""Shared test settings: two threads, Taichi on the CPU with IEEE math, helpers for both backends,
 the offscreen renderer's availability, one small synthetic dataset for the readers' tests, and the
 ``quadtk`` command of this checkout as ``quadtk_cli``."""
 
