@@ -64,9 +64,12 @@ def _options(
 
 
 def _register() -> None:
-    from . import export, fit, render, synth
+    from . import eval as eval_, export, fit, predict, render, synth, train
 
     fit.register(app)
+    train.register(app)
+    eval_.register(app)
+    predict.register(app)
     export.register(app)
     render.register(app)
     synth.register(app)

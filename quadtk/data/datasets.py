@@ -252,6 +252,10 @@ class OccupancyDataset(Dataset):
             raise DatasetError(f"{path}: cannot read image ({one_line(e)})") from None
         return torch.from_numpy(arr.copy()).permute(2, 0, 1).float().div_(255.0)
 
+    def ground_truth(self, index: int):
+        """The ground truth of frame ``index`` as an :class:`quadtk.io.OccupancyGrid` (no images read)."""
+        return self._read_occ(index)
+
     def _read_occ(self, index: int):
         path = self.occ_path(index)
         if not path.is_file():

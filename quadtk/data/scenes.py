@@ -565,7 +565,8 @@ class _Builder:
         main = Road((px, py), theta, n, cfg.lane_width, median, sw)
         self.roads.append(main)
         if rng.random() < cfg.crossing_road_probability:
-            s_c = self.side() * self.uniform(14.0, 0.38 * self.X * self.vx)
+            far = 0.38 * self.X * self.vx  # on grids narrower than ~37 m the crossing sits at this distance
+            s_c = self.side() * self.uniform(min(14.0, far), far)
             theta2 = theta + math.pi / 2 + self.uniform(-0.2, 0.2)
             n2 = int(rng.integers(1, 3))
             cx, cy = main.at(s_c, 0.0)

@@ -52,6 +52,7 @@ import json
 import math
 import pickle
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -376,7 +377,9 @@ def generate_dataset(
                 _write_bytes(root / paths[name], data)
             occ = OccupancyGrid(frame.scene.labels, config.grid, format="surroundocc")
             (root / paths["occ"]).parent.mkdir(parents=True, exist_ok=True)
-            save_grid(root / paths["occ"], occ, format="surroundocc", overwrite=True)  # last: marks the frame done
+            with warnings.catch_warnings():  # "SurroundOcc files do not store the grid": the infos' metadata does
+                warnings.simplefilter("ignore", UserWarning)
+                save_grid(root / paths["occ"], occ, format="surroundocc", overwrite=True)  # last: marks the frame done
             rendered += 1
         frames.append((frame.info["scene_name"], frame.info))
         if progress:

@@ -1,0 +1,101 @@
+"""``quadtk eval``: IoU, mIoU and per-class IoU of a trained network, with its latency and memory."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from ._common import console, fail
+
+HELP = (
+    "Evaluate a checkpoint: SurroundOcc IoU (occupied vs empty) and mIoU over classes 1-16, a per-class "
+    "table, inference latency (median over frames, batch 1, warm) and peak memory. The Occ3D camera mask "
+    "restricts the metric when the data has one. Writes the figures as JSON."
+)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("eval", help=HELP)(eval_command)
+
+
+def eval_command(
+    checkpoint: Annotated[Path, typer.Argument(help="A checkpoint of quadtk train (e.g. RUN/checkpoints/best.pt).")],
+    data: Annotated[Optional[Path], typer.Option(help="Info pickle to evaluate on (default: the run's data, --split).")] = None,
+    split: Annotated[str, typer.Option(help="val (default) or train: which of the run's splits, without --data.")] = "val",
+    frames: Annotated[int, typer.Option(help="Evaluate the first N frames only (0 = all).")] = 0,
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="JSON file (default: RUN/eval/<split>-step<N>.json).")] = None,
+    device: Annotated[str, typer.Option(help="auto (default), cpu or cuda.")] = "auto",
+    threads: Annotated[Optional[int], typer.Option(help="CPU threads (default QUADTK_THREADS or all cores).")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar or table.")] = False,
+) -> None:
+    from quadtk.io.atomic import atomic_path
+    from quadtk.train import evaluate, model_predictor, select_device
+    from quadtk.train.data import open_dataset, resolve_splits
+    from quadtk.train.predict import load_model
+
+    from .train import _threads
+
+    if split not in ("val", "train"):
+        fail(f"--split must be val or train, got {split!r}", code=2)
+    if frames < 0:
+        fail("--frames must be >= 0", code=2)
+    dev = select_device(device)
+    _threads(threads)
+    model, cfg, ckpt = load_model(checkpoint, dev)
+    infos = data if data is not None else resolve_splits(cfg.data, cfg.model.head.grid, log=console.print)[split == "val"]
+    dataset = open_dataset(Path(infos), cfg.data, cfg.model.image_size)
+    with _bar(quiet) as bar:
+        task = bar.add_task("eval", total=len(dataset) if not frames else min(frames, len(dataset))) if bar else None
+        res = evaluate(model_predictor(model, dev), dataset, frames=frames, device=dev,
+                       progress=(lambda d, t: bar.update(task, completed=d)) if bar else None)
+    report = {"checkpoint": str(checkpoint), "step": ckpt["step"], "data": str(infos), "device": dev, **res.to_dict()}
+    target = out or _default_out(Path(checkpoint), "val" if data is None and split == "val" else Path(infos).stem, ckpt["step"])
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(target, overwrite=True) as tmp:
+        tmp.write_text(json.dumps(report, indent=2) + "\n")
+    if not quiet:
+        _table(report)
+    console.print(f"IoU {res.metrics.iou:.4f}  mIoU {res.metrics.miou:.4f}  latency {res.latency_s:.3f} s/frame  "
+                  f"peak memory {res.peak_memory_mb:.0f} MB  ({res.frames} frames) -> {target}")
+
+
+def _default_out(ckpt: Path, split: str, step: int) -> Path:
+    run = ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt.parent
+    return run / "eval" / f"{split}-step{step}.json"
+
+
+class _bar:
+    """A rich progress bar, or None when quiet (used as a context manager)."""
+
+    def __init__(self, quiet: bool):
+        self.quiet = quiet
+
+    def __enter__(self):
+        if self.quiet:
+            return None
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+        self.p = Progress(TextColumn("eval"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), console=console)
+        return self.p.__enter__()
+
+    def __exit__(self, *exc):
+        if not self.quiet:
+            self.p.__exit__(*exc)
+        return False
+
+
+def _table(report: dict) -> None:
+    from rich.table import Table
+
+    t = Table(title=f"{report['data']} — step {report['step']}, {report['frames']} frames")
+    t.add_column("class")
+    t.add_column("IoU", justify="right")
+    for name, v in report["per_class_iou"].items():
+        t.add_row(name, "—" if v is None else f"{v:.4f}")
+    t.add_section()
+    t.add_row("[b]IoU (occupied)[/b]", f"[b]{report['iou']:.4f}[/b]")
+    t.add_row("[b]mIoU (classes 1-16)[/b]", f"[b]{report['miou']:.4f}[/b]")
+    console.print(t)

@@ -1,0 +1,140 @@
+"""``quadtk train``: train the QuadricFormer network (resumable; one CPU or many GPUs with torchrun)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from ._common import console, fail
+
+HELP = (
+    "Train the QuadricFormer network on camera frames with occupancy ground truth.\n\n"
+    "Without --data it generates (once) and uses the synthetic dataset (200 train, 50 val frames in "
+    "data/synth). Running it again on the same --out continues from the last checkpoint. For several "
+    "GPUs or nodes start it with torchrun (one process per GPU): "
+    "torchrun --nproc-per-node 8 -m quadtk_cli train --preset nuscenes-1600 --data infos_train.pkl ..."
+)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("train", help=HELP)(train_command)
+
+
+def build_config(preset, config, data, val_data, steps, batch_size, accumulate, lr, workers, seed, device, shape,
+                 primitives, loss, val_every, ckpt_every, weights):
+    """A TrainConfig from a file and/or a preset, with the options given on top."""
+    from quadtk.train import TrainConfig
+
+    d = TrainConfig.from_file(config).to_dict() if config else {}
+    model = d.setdefault("model", {})
+    if preset:
+        model = {"preset": preset} if not config else {**model, "preset": preset}
+    elif not config:
+        model = {"preset": "tiny"}
+    if shape:
+        model["shape"] = shape
+    if primitives:
+        model.setdefault("anchors", {})["num"] = primitives
+    if loss:
+        model.setdefault("head", {})["loss"] = loss
+    if weights:
+        model.setdefault("backbone", {})["weights"] = str(weights)
+    d["model"] = model
+    data_over = {"train": str(data) if data else None, "val": str(val_data) if val_data else None, "workers": workers}
+    d["data"] = {**d.get("data", {}), **{k: v for k, v in data_over.items() if v is not None}}
+    top = dict(steps=steps, batch_size=batch_size, seed=seed, device=device, val_every=val_every, ckpt_every=ckpt_every)
+    d.update({k: v for k, v in top.items() if v is not None})
+    optim = {"accumulate": accumulate, "lr": lr}
+    d["optim"] = {**d.get("optim", {}), **{k: v for k, v in optim.items() if v is not None}}
+    return TrainConfig.from_dict(d)
+
+
+def train_command(
+    preset: Annotated[Optional[str], typer.Option(help="Model preset: tiny (default), nuscenes-1600, nuscenes-6400, nuscenes-12800.")] = None,
+    config: Annotated[Optional[Path], typer.Option(help="TOML/JSON file with a [train] table (options given here win).")] = None,
+    data: Annotated[Optional[Path], typer.Option(help="Training info pickle (or a folder with synth_infos_train.pkl); default: synthetic data.")] = None,
+    val_data: Annotated[Optional[Path], typer.Option("--val-data", help="Validation info pickle (default: the train one with 'train' -> 'val').")] = None,
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Run folder (default out/train/<preset>); an existing run continues.")] = None,
+    steps: Annotated[Optional[int], typer.Option(help="Optimizer steps in all (default 4000).")] = None,
+    batch_size: Annotated[Optional[int], typer.Option("--batch-size", "-b", help="Frames per process per micro-batch (default 1).")] = None,
+    accumulate: Annotated[Optional[int], typer.Option(help="Micro-batches per optimizer step (default 1).")] = None,
+    lr: Annotated[Optional[float], typer.Option(help="Peak learning rate (default 4e-4).")] = None,
+    workers: Annotated[Optional[int], typer.Option(help="DataLoader worker processes (default 0).")] = None,
+    seed: Annotated[Optional[int], typer.Option(help="Seed of initialisation, data order and augmentation (default 0).")] = None,
+    device: Annotated[Optional[str], typer.Option(help="auto (default), cpu or cuda.")] = None,
+    shape: Annotated[Optional[str], typer.Option(help="superquadric or gaussian (overrides the preset).")] = None,
+    primitives: Annotated[Optional[int], typer.Option("--primitives", "-p", help="Number of primitives (overrides the preset).")] = None,
+    loss: Annotated[Optional[str], typer.Option(help="head (reference) or fit (overrides the preset).")] = None,
+    weights: Annotated[Optional[Path], typer.Option(help="Pretrained trunk: torchvision ResNet or mmdet-style checkpoint.")] = None,
+    val_every: Annotated[Optional[int], typer.Option("--val-every", help="Steps between validations (default 500).")] = None,
+    ckpt_every: Annotated[Optional[int], typer.Option("--ckpt-every", help="Steps between checkpoints (default 100).")] = None,
+    resume: Annotated[Optional[Path], typer.Option(help="Continue from this checkpoint (default: the run folder's newest).")] = None,
+    threads: Annotated[Optional[int], typer.Option(help="CPU threads per process (default QUADTK_THREADS or all cores).")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    from quadtk.train import RunError, train
+    from quadtk.train.checkpoint import CheckpointError
+
+    try:
+        cfg = build_config(preset, config, data, val_data, steps, batch_size, accumulate, lr, workers, seed, device,
+                           shape, primitives, loss, val_every, ckpt_every, weights)
+    except ValueError as e:
+        fail(e, code=2)
+    _threads(threads)
+    run_dir = out or Path("out") / "train" / (preset or "tiny")
+    if not quiet:
+        console.print(f"run {run_dir}; settings:")
+        console.print_json(json.dumps(cfg.to_dict()))
+    try:
+        with _Progress(cfg.steps, quiet) as bar:
+            result = train(cfg, run_dir, resume=resume, on_step=bar.update, log=console.print)
+    except (RunError, CheckpointError, FileNotFoundError, FloatingPointError) as e:
+        fail(e)
+    except KeyboardInterrupt:
+        fail(f"interrupted; continue with: quadtk train --out {run_dir}", code=130)
+    best = result.best
+    if result.final is not None:
+        console.print(f"step {result.step}: val IoU {result.final['iou']:.4f}, mIoU {result.final['miou']:.4f}"
+                      + (f"; best mIoU {best['miou']:.4f} at step {best['step']}" if best else ""))
+    console.print(f"checkpoints in {run_dir / 'checkpoints'}; TensorBoard: tensorboard --logdir {run_dir / 'tb'}")
+
+
+def _threads(threads: int | None) -> None:
+    from quadtk.ops import runtime
+
+    if threads is not None:
+        if threads < 1:
+            fail("--threads must be at least 1", code=2)
+        runtime.configure(threads=threads)
+        runtime.set_torch_threads(threads)
+
+
+class _Progress:
+    """A rich progress bar: step, loss, learning rate, frames per second, time left."""
+
+    def __init__(self, total: int, quiet: bool):
+        self.total, self.quiet = total, quiet
+
+    def __enter__(self):
+        if not self.quiet:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+            self.bar = Progress(TextColumn("train"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+                                TimeElapsedColumn(), TimeRemainingColumn(), console=console)
+            self.bar.__enter__()
+            self.task = self.bar.add_task("train", total=self.total, info="")
+        return self
+
+    def update(self, rec: dict) -> None:
+        if self.quiet:
+            return
+        info = f"loss {rec['loss']:.4f}  lr {rec['lr']:.2e}  {rec['frames_per_s']:.2f} frames/s"
+        self.bar.update(self.task, completed=rec["step"], info=info)
+
+    def __exit__(self, *exc):
+        if not self.quiet:
+            self.bar.__exit__(*exc)
+        return False

@@ -1,0 +1,137 @@
+"""Training checkpoints: everything a run needs to continue exactly where it stopped.
+
+A checkpoint (``*.pt``, read with ``torch.load(weights_only=True)``: no code is unpickled) is
+one dict::
+
+    format "quadtk.checkpoint", version 1, quadtk_version
+    step            optimizer steps done
+    epoch, position where the data order stands (frames of ``epoch`` consumed)
+    config          the TrainConfig as a dict
+    model           the network's state dict
+    optimizer, scheduler
+    rng             torch (CPU and every CUDA device), numpy and Python generator states
+    best            {"miou": ..., "step": ...} of the best validation so far
+    world_size      processes that wrote it
+
+It is written atomically (:func:`quadtk.io.atomic.atomic_path`: a temporary sibling flushed to
+disk, then renamed), so a process killed at any moment — SIGKILL during the write included —
+leaves the previous checkpoint intact; half-written temporaries start with ``.`` and are never
+read. :func:`load_checkpoint` refuses, with one line naming the file, a file that is missing,
+truncated or corrupt, one that is not a quadtk checkpoint, and (via :func:`check_config`) one
+whose settings do not match the run's.
+"""
+
+from __future__ import annotations
+
+import random
+import re
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..io.atomic import atomic_path
+from .config import TrainConfig, config_differences
+
+FORMAT = "quadtk.checkpoint"
+VERSION = 1
+_NUMBERED = re.compile(r"step-(\d+)\.pt")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used; the message is one line naming the file."""
+
+
+def rng_state() -> dict:
+    """The states of every random generator a run draws from (tensors and plain values only)."""
+    np_state = np.random.get_state()
+    state = {
+        "torch": torch.get_rng_state(),
+        "numpy": {"keys": torch.from_numpy(np_state[1].astype(np.int64)), "pos": int(np_state[2]),
+                  "has_gauss": int(np_state[3]), "gauss": float(np_state[4])},
+        "python": [list(v) if isinstance(v, tuple) else v for v in random.getstate()],
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    n = state["numpy"]
+    np.random.set_state(("MT19937", n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
+    py = state["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def save_checkpoint(path, state: dict) -> Path:
+    """Write ``state`` (see the module docstring; format fields are added) atomically to ``path``."""
+    from .. import __version__
+
+    full = {"format": FORMAT, "version": VERSION, "quadtk_version": __version__, **state}
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path, overwrite=True) as tmp:
+        torch.save(full, tmp)
+    return path
+
+
+def load_checkpoint(path, map_location="cpu") -> dict:
+    """Read and check a checkpoint; raises :class:`CheckpointError` (one line) when unusable."""
+    p = Path(path)
+    if not p.is_file():
+        raise CheckpointError(f"{p}: checkpoint not found")
+    try:
+        data = torch.load(p, map_location=map_location, weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any failure to read is a bad file
+        msg = " ".join(str(e).split())[:160] or type(e).__name__
+        raise CheckpointError(f"{p}: not a readable checkpoint (truncated or corrupt? {type(e).__name__}: {msg})") from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        fmt = data.get("format") if isinstance(data, dict) else type(data).__name__
+        raise CheckpointError(f"{p}: not a quadtk checkpoint (format {fmt!r})")
+    if data.get("version") != VERSION:
+        raise CheckpointError(f"{p}: checkpoint version {data.get('version')!r} is not supported (expected {VERSION})")
+    for key in ("step", "config", "model", "optimizer", "scheduler", "rng", "epoch", "position"):
+        if key not in data:
+            raise CheckpointError(f"{p}: checkpoint has no {key!r} entry")
+    try:
+        data["train_config"] = TrainConfig.from_dict(data["config"])
+    except ValueError as e:
+        raise CheckpointError(f"{p}: its settings cannot be read ({e})") from None
+    return data
+
+
+def check_config(path, stored: TrainConfig, wanted: TrainConfig) -> None:
+    """Refuse to continue a run whose settings differ from the checkpoint's (one line)."""
+    diff = config_differences(stored, wanted)
+    if diff:
+        more = f" (+{len(diff) - 1} more)" if len(diff) > 1 else ""
+        raise CheckpointError(f"{path}: settings differ from the checkpoint's: {diff[0]}{more}; "
+                              "use another --out folder to start a new run")
+
+
+def numbered_checkpoints(folder: Path) -> list[tuple[int, Path]]:
+    """``(step, path)`` of ``step-NNNNNN.pt`` files in ``folder``, oldest first."""
+    out = []
+    for p in Path(folder).glob("step-*.pt"):
+        m = _NUMBERED.fullmatch(p.name)
+        if m:
+            out.append((int(m.group(1)), p))
+    return sorted(out)
+
+
+def latest(folder: Path) -> Path | None:
+    """``last.pt`` in ``folder``, else its newest ``step-NNNNNN.pt``, else None (not loaded)."""
+    folder = Path(folder)
+    if (folder / "last.pt").exists():
+        return folder / "last.pt"
+    numbered = numbered_checkpoints(folder)
+    return numbered[-1][1] if numbered else None
+
+
+def prune_numbered(folder: Path, keep: int) -> None:
+    """Remove all but the ``keep`` newest ``step-NNNNNN.pt`` files."""
+    for _, p in numbered_checkpoints(folder)[: max(0, len(numbered_checkpoints(folder)) - keep)]:
+        p.unlink(missing_ok=True)

@@ -1,0 +1,182 @@
+"""Settings of a training run: the model, the data, the optimisation and the loop's rhythm.
+
+A :class:`TrainConfig` nests a :class:`~quadtk.model.ModelConfig` (``model``), a
+:class:`DataConfig` and an :class:`OptimConfig`. Files: a ``[train]`` table in TOML (or the
+same keys in JSON); ``model`` may name a ``preset`` and override parts of it::
+
+    [train]
+    steps = 4000
+    batch_size = 1
+    [train.model]
+    preset = "tiny"
+    shape = "gaussian"
+    [train.optim]
+    lr = 4e-4
+
+The run folder keeps the settings it was started with (``config.json``); a resumed run must
+have the same settings except those in :data:`RESUMABLE_CHANGES`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+from ..io.settings import ConfigError, config_from_dict, config_to_dict, read_config_file, write_config_file
+from ..model.config import ModelConfig, from_overrides, preset
+
+#: Settings that may differ between a run and its resumption (they do not change what a step computes).
+RESUMABLE_CHANGES = ("steps", "val_every", "ckpt_every", "log_every", "keep_checkpoints", "data.workers",
+                     "data.val_frames", "device")
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def _check(ok: bool, message: str) -> None:
+    if not ok:
+        raise ValueError(message)
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Where the frames come from.
+
+    Attributes:
+        train: info pickle of the training frames (nuScenes / SurroundOcc / Occ3D layout, or what
+            ``quadtk synth`` writes), or a folder holding ``synth_infos_train.pkl``; None: the
+            synthetic dataset under ``synth_root``, generated on first use.
+        val: info pickle of the validation frames (None: ``synth_infos_val.pkl`` beside ``train``).
+        data_root: folder the image paths are relative to (default: the pickle's folder).
+        occ_root: folder of the ground-truth files (default: ``data_root``).
+        occ_format: ``auto``, ``surroundocc`` or ``occ3d``.
+        synth_root, synth_train, synth_val: the generated synthetic dataset (train / val frames;
+            val uses seed 1, train seed 0).
+        augment: random resize / crop / flip / colour jitter of the training images.
+        workers: DataLoader worker processes.
+        val_frames: validate on the first N frames only (0 = all).
+    """
+
+    train: str | None = None
+    val: str | None = None
+    data_root: str | None = None
+    occ_root: str | None = None
+    occ_format: str = "auto"
+    synth_root: str = "data/synth"
+    synth_train: int = 200
+    synth_val: int = 50
+    augment: bool = True
+    workers: int = 0
+    val_frames: int = 0
+
+    def __post_init__(self) -> None:
+        _check(self.occ_format in ("auto", "surroundocc", "occ3d"), f"data.occ_format must be auto, surroundocc or occ3d, got {self.occ_format!r}")
+        _check(self.synth_train >= 1 and self.synth_val >= 1, "data.synth_train and data.synth_val must be >= 1")
+        _check(self.workers >= 0 and self.val_frames >= 0, "data.workers and data.val_frames must be >= 0")
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """AdamW with a linear warm-up and a cosine decay to ``min_lr``; the trunk's learning rate is
+    multiplied by ``model.backbone.lr_mult``.
+
+    Attributes:
+        lr, min_lr: peak and final learning rate; weight_decay: AdamW's.
+        warmup: steps of linear warm-up from ``lr / 100``.
+        grad_clip: clip the global gradient norm (0 = off).
+        accumulate: micro-batches per optimizer step (gradient accumulation).
+    """
+
+    lr: float = 4e-4
+    min_lr: float = 4e-5
+    weight_decay: float = 0.01
+    warmup: int = 500
+    grad_clip: float = 35.0
+    accumulate: int = 1
+
+    def __post_init__(self) -> None:
+        _check(self.lr > 0 and 0 <= self.min_lr <= self.lr, f"need 0 <= optim.min_lr <= optim.lr, lr > 0; got {self.min_lr}, {self.lr}")
+        _check(self.warmup >= 0 and self.grad_clip >= 0 and self.weight_decay >= 0, "optim.warmup, grad_clip and weight_decay must be >= 0")
+        _check(self.accumulate >= 1, f"optim.accumulate must be >= 1, got {self.accumulate}")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """A training run.
+
+    Attributes:
+        model: the network (default: the ``tiny`` preset).
+        data, optim: see :class:`DataConfig`, :class:`OptimConfig`.
+        steps: optimizer steps in all.
+        batch_size: frames per process per micro-batch (the global batch is
+            ``batch_size x accumulate x processes``).
+        seed: seeds the model's initialisation, the order of the frames and the augmentation.
+        device: ``auto`` (CUDA when available), ``cpu`` or ``cuda``.
+        val_every: steps between validations (0 = only at the end); the best by mIoU is kept.
+        ckpt_every: steps between checkpoints (and one at the end).
+        log_every: steps between log lines (``metrics.jsonl``, TensorBoard).
+        keep_checkpoints: numbered checkpoints kept besides ``last.pt`` and ``best.pt``.
+    """
+
+    model: ModelConfig = field(default_factory=lambda: preset("tiny"))
+    data: DataConfig = field(default_factory=DataConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    steps: int = 4000
+    batch_size: int = 1
+    seed: int = 0
+    device: str = "auto"
+    val_every: int = 500
+    ckpt_every: int = 100
+    log_every: int = 10
+    keep_checkpoints: int = 2
+
+    def __post_init__(self) -> None:
+        _check(self.steps >= 1, f"steps must be >= 1, got {self.steps}")
+        _check(self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}")
+        _check(self.device in DEVICES, f"device must be one of {DEVICES}, got {self.device!r}")
+        _check(min(self.val_every, self.ckpt_every, self.log_every, self.keep_checkpoints) >= 0,
+               "val_every, ckpt_every, log_every and keep_checkpoints must be >= 0")
+
+    def replace(self, **changes) -> "TrainConfig":
+        return replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        return config_to_dict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        """Nested settings; ``model`` may hold ``preset = "name"`` plus overrides."""
+        d = dict(d)
+        model = d.pop("model", None)
+        cfg = config_from_dict(cls, d)
+        if model is not None:
+            try:
+                cfg = replace(cfg, model=from_overrides(model))
+            except ValueError as e:
+                raise ConfigError(f"model: {e}") from None
+        return cfg
+
+    @classmethod
+    def from_file(cls, path) -> "TrainConfig":
+        d = read_config_file(path, table="train")
+        try:
+            return cls.from_dict(d)
+        except ValueError as e:
+            raise ConfigError(f"{path}: {e}") from None
+
+    def save(self, path, overwrite: bool = True):
+        return write_config_file(path, self.to_dict(), overwrite=overwrite)
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def config_differences(a: TrainConfig, b: TrainConfig, ignore=RESUMABLE_CHANGES) -> list[str]:
+    """Dotted names of the settings that differ between ``a`` and ``b`` (``ignore`` left out)."""
+    fa, fb = _flatten(a.to_dict()), _flatten(b.to_dict())
+    keys = sorted(set(fa) | set(fb))
+    return [k for k in keys if fa.get(k) != fb.get(k) and k not in ignore]

@@ -1,0 +1,122 @@
+"""Evaluation: SurroundOcc IoU / mIoU over a dataset, inference latency and memory, and the
+voxel-prior baseline.
+
+:func:`evaluate` runs a predictor frame by frame (batch 1), adds up one 18x18 confusion matrix
+over the whole set (:mod:`quadtk.metrics`; the Occ3D camera mask restricts it when the data
+has one) and times each prediction; under torchrun each rank takes every ``world``-th frame
+and the matrices are summed over the ranks. The latency is the median over the frames after
+the first (warm), the model's forward and the mixture head, without data loading.
+
+:class:`VoxelPrior` is the baseline that sees no image: every voxel gets the label it has most
+often in the training ground truth.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import torch
+
+from ..core.classes import NUM_CLASSES
+from ..metrics import OccupancyMetrics, confusion_matrix
+from .distributed import Dist, all_reduce_sum
+
+
+@dataclass
+class EvalResult:
+    """Metrics of a dataset, and the predictor's speed on it."""
+
+    metrics: OccupancyMetrics
+    frames: int
+    latency_s: float | None = None
+    peak_memory_mb: float | None = None
+    latencies: list[float] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return {**self.metrics.to_dict(), "frames": self.frames, "latency_s": self.latency_s,
+                "peak_memory_mb": self.peak_memory_mb}
+
+
+def peak_memory_mb(device: str) -> float:
+    """Peak memory of this process: CUDA allocations on a GPU, else the resident-set high-water mark."""
+    if device == "cuda" and torch.cuda.is_available():
+        return torch.cuda.max_memory_allocated() / 2 ** 20
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def model_predictor(model, device: str) -> Callable[[dict], torch.Tensor]:
+    """``batch -> (B, X, Y, Z)`` labels of a :class:`~quadtk.model.QuadricFormer` (eval mode)."""
+    model.eval()
+
+    def predict(batch: dict) -> torch.Tensor:
+        _, occ = model.predict(batch["images"].to(device), batch["lidar2img"].to(device))
+        return occ.labels()
+
+    return predict
+
+
+def evaluate(predict: Callable[[dict], torch.Tensor], dataset, *, dist: Dist = Dist(), frames: int = 0,
+             device: str = "cpu", progress: Callable[[int, int], None] | None = None) -> EvalResult:
+    """Score ``predict`` on ``dataset`` (module docstring); ``frames > 0`` takes the first N only."""
+    from ..data import collate_occupancy
+
+    n = len(dataset) if frames <= 0 else min(frames, len(dataset))
+    mine = list(range(dist.rank, n, dist.world_size))
+    cm = torch.zeros(NUM_CLASSES, NUM_CLASSES, dtype=torch.int64)
+    times = []
+    for k, i in enumerate(mine):
+        batch = collate_occupancy([dataset[i]])
+        if batch["labels"] is None:
+            raise ValueError(f"frame {i} of the evaluation data has no ground truth")
+        if device == "cuda":
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            pred = predict(batch)
+        if device == "cuda":
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - t0)
+        cm += confusion_matrix(pred.cpu(), batch["labels"], batch["mask"])
+        if progress:
+            progress(k + 1, len(mine))
+    cm = all_reduce_sum(cm.to("cuda") if dist.enabled and device == "cuda" else cm, dist).cpu()
+    warm = times[1:] if len(times) > 1 else times
+    return EvalResult(OccupancyMetrics(cm), n, statistics.median(warm) if warm else None, peak_memory_mb(device), times)
+
+
+class VoxelPrior:
+    """The most frequent training label of every voxel (ties: the lower class index).
+
+    Build with :meth:`fit` over datasets whose frames share one grid; call on a batch like a
+    predictor.
+    """
+
+    def __init__(self, labels: torch.Tensor):
+        self.labels = labels
+
+    @classmethod
+    def fit(cls, dataset, progress: Callable[[int, int], None] | None = None) -> "VoxelPrior":
+        counts = None
+        for i in range(len(dataset)):
+            lab = np.asarray(dataset.ground_truth(i).labels, dtype=np.int64)  # no images are decoded
+            if counts is None:
+                counts = np.zeros((NUM_CLASSES,) + lab.shape, dtype=np.int64)
+            if lab.shape != counts.shape[1:]:
+                raise ValueError(f"frame {i} has a grid of shape {lab.shape}, others {counts.shape[1:]}")
+            n = lab.size
+            counts += np.bincount(lab.ravel() * n + np.arange(n), minlength=NUM_CLASSES * n).reshape(counts.shape)
+            if progress:
+                progress(i + 1, len(dataset))
+        if counts is None:
+            raise ValueError("no training frames to build the prior from")
+        return cls(torch.from_numpy(counts.argmax(0)))
+
+    def __call__(self, batch: dict) -> torch.Tensor:
+        B = batch["labels"].shape[0]
+        return self.labels.expand(B, *self.labels.shape)

@@ -1,0 +1,200 @@
+"""quadtk train / eval / predict on a micro network and a tiny synthetic dataset (CPU)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from quadtk import GridSpec
+from quadtk.train import DataConfig, OptimConfig, TrainConfig, train
+from quadtk.train.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from tests.test_model_quadricformer import micro
+
+GRID = GridSpec((-12.0, -12.0, -5.0), 0.5, (48, 48, 16))
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session")
+def small_data(tmp_path_factory):
+    """4 training and 2 validation frames on a 24 x 24 m grid, 48x84 images."""
+    from quadtk.data import SynthConfig, generate_dataset
+
+    root = tmp_path_factory.mktemp("train_data")
+    generate_dataset(root, SynthConfig(scenes=4, seed=0, split="train", resolution=(48, 84), grid=GRID))
+    generate_dataset(root, SynthConfig(scenes=2, seed=1, split="val", resolution=(48, 84), grid=GRID))
+    return root
+
+
+def micro_run(root, **over) -> TrainConfig:
+    d = dict(model=micro(head={"grid": GRID.to_dict()}), data=DataConfig(train=str(root)), optim=OptimConfig(warmup=2),
+             steps=4, batch_size=2, val_every=2, ckpt_every=2, log_every=1, device="cpu")
+    d.update(over)
+    return TrainConfig(**d)
+
+
+def _records(run):
+    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_a_few_steps_write_logs_checkpoints_and_summary(small_data, tmp_path):
+    res = train(micro_run(small_data), tmp_path / "run", log=lambda m: None)
+    assert res.step == 4 and len(res.losses) == 4 and all(map(lambda v: v == v, res.losses))
+    run = tmp_path / "run"
+    recs = _records(run)
+    assert [r["step"] for r in recs if "loss" in r] == [1, 2, 3, 4]
+    assert [r["step"] for r in recs if "val" in r] == [2, 4]
+    for name in ("last.pt", "best.pt", "step-000004.pt", "step-000002.pt"):
+        assert (run / "checkpoints" / name).is_file()
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["step"] == 4 and summary["ranks_in_sync"] and 0 <= summary["final"]["iou"] <= 1
+    assert TrainConfig.from_file(run / "config.json") == micro_run(small_data)
+    assert any(p.name.startswith("events") for p in (run / "tb").iterdir())
+
+
+def test_resumed_run_repeats_the_uninterrupted_losses(small_data, tmp_path):
+    cfg = micro_run(small_data, steps=5, ckpt_every=0, val_every=0, data=DataConfig(train=str(small_data), augment=True))
+    whole = train(cfg, tmp_path / "whole", log=lambda m: None)
+    first = train(cfg, tmp_path / "split", stop_after=2, log=lambda m: None)
+    torch.manual_seed(123)  # a different global RNG state: the checkpoint must restore it
+    rest = train(cfg, tmp_path / "split", log=lambda m: None)
+    assert first.losses + rest.losses == whole.losses
+    a = load_checkpoint(tmp_path / "whole" / "checkpoints" / "last.pt")["model"]
+    b = load_checkpoint(tmp_path / "split" / "checkpoints" / "last.pt")["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert [r["step"] for r in _records(tmp_path / "split") if "loss" in r] == [1, 2, 3, 4, 5]
+
+
+def test_sigkill_during_a_checkpoint_write_keeps_the_previous_one(tmp_path):
+    path = tmp_path / "last.pt"
+    save_checkpoint(path, {"step": 1, "epoch": 0, "position": 1, "config": TrainConfig().to_dict(), "model": {},
+                           "optimizer": {}, "scheduler": {}, "rng": {}})
+    code = (
+        "import torch, sys\n"
+        "from quadtk.train.checkpoint import save_checkpoint\n"
+        "from quadtk.train import TrainConfig\n"
+        "big = {f'w{i}': torch.randn(4_000_000) for i in range(40)}\n"
+        f"save_checkpoint({str(path)!r}, {{'step': 2, 'epoch': 0, 'position': 2, 'config': TrainConfig().to_dict(),"
+        " 'model': big, 'optimizer': {}, 'scheduler': {}, 'rng': {}})\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=str(ROOT))
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not any(p.name.startswith(".last.") for p in tmp_path.iterdir()):
+        time.sleep(0.01)
+    time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert load_checkpoint(path)["step"] == 1  # the old checkpoint, whole
+
+
+def test_two_process_torchrun_on_cpu_keeps_ranks_in_sync(small_data, tmp_path):
+    cfg = micro_run(small_data, steps=2, batch_size=1, val_every=0, ckpt_every=0)
+    cfg.save(tmp_path / "train.json")
+    env = dict(os.environ, QUADTK_THREADS="1", OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29517",
+           "-m", "quadtk_cli", "train", "--config", str(tmp_path / "train.json"), "--out", str(tmp_path / "run"), "--quiet"]
+    res = subprocess.run(cmd, cwd=str(ROOT), env=env, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["world_size"] == 2 and summary["ranks_in_sync"] is True and summary["step"] == 2
+    ckpt = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
+    assert ckpt["world_size"] == 2
+
+
+def test_rank_setup_gives_each_rank_its_own_gpu(monkeypatch):
+    from quadtk.train import distributed
+
+    monkeypatch.setattr(torch.cuda, "is_initialized", lambda: False)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 4)
+    env = {"WORLD_SIZE": "4", "LOCAL_RANK": "2", "RANK": "6"}
+    assert distributed.select_device("cuda", env) == "cuda"
+    assert env["CUDA_VISIBLE_DEVICES"] == "2"
+    env = {"WORLD_SIZE": "2", "LOCAL_RANK": "1", "CUDA_VISIBLE_DEVICES": "5,7"}
+    distributed.select_device("cuda", env)
+    assert env["CUDA_VISIBLE_DEVICES"] == "7"
+    monkeypatch.setattr(torch.cuda, "is_initialized", lambda: True)
+    with pytest.raises(RuntimeError, match="before the rank set-up"):
+        distributed.select_device("cuda", {"WORLD_SIZE": "2", "LOCAL_RANK": "0"})
+    assert distributed.select_device("cpu", {"WORLD_SIZE": "2", "LOCAL_RANK": "1"}) == "cpu"
+
+
+def test_eval_metrics_equal_the_confusion_matrix_by_hand(small_data):
+    from quadtk.train import evaluate
+    from quadtk.train.data import open_dataset
+
+    ds = open_dataset(small_data / "synth_infos_val.pkl", DataConfig(), (48, 96))
+    gts = [torch.from_numpy(ds.ground_truth(i).labels.astype("int64")) for i in range(len(ds))]
+    guess = torch.full(GRID.shape, 17, dtype=torch.long)
+    guess[:, :, :4] = 11  # everything below 2 m above the bottom is road
+    res = evaluate(lambda batch: guess[None], ds)
+    tp = fp = fn = 0
+    for gt in gts:
+        occ_gt, occ_pred = (gt != 17) & (gt != 0), guess != 17
+        keep = gt != 0
+        tp += int((occ_gt & occ_pred & keep).sum())
+        fp += int((~occ_gt & occ_pred & keep).sum())
+        fn += int((occ_gt & ~occ_pred & keep).sum())
+    assert res.metrics.iou == pytest.approx(tp / (tp + fp + fn))
+    t11 = sum(int(((g == 11) & (guess == 11)).sum()) for g in gts)
+    u11 = sum(int((((g == 11) | (guess == 11)) & (g != 0)).sum()) for g in gts)
+    assert res.metrics.per_class["driveable_surface"] == pytest.approx(t11 / u11)
+    present = [v for v in res.metrics.per_class.values() if v is not None]
+    assert res.metrics.miou == pytest.approx(sum(present) / len(present))
+
+
+def _cli(*args):
+    from quadtk_cli.main import app
+
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+def _one_error_line(res):
+    lines = [line for line in res.output.strip().splitlines() if line.strip()]
+    return res.exit_code != 0 and lines and lines[-1].startswith("error:") and "Traceback" not in res.output
+
+
+def test_cli_train_eval_predict_and_bad_inputs(small_data, tmp_path):
+    cfg = micro_run(small_data, steps=2, val_every=0, ckpt_every=0)
+    cfg.save(tmp_path / "train.toml")
+    run = tmp_path / "run"
+    res = _cli("train", "--config", tmp_path / "train.toml", "--out", run, "--quiet")
+    assert res.exit_code == 0, res.output
+    ckpt = run / "checkpoints" / "last.pt"
+    res = _cli("eval", ckpt, "--quiet")
+    assert res.exit_code == 0, res.output
+    report = json.loads((run / "eval" / "val-step2.json").read_text())
+    assert report["frames"] == 2 and report["latency_s"] > 0 and "per_class_iou" in report
+    res = _cli("predict", ckpt, small_data / "synth_infos_val.pkl", "--frame", "0", "--out", tmp_path / "pred")
+    assert res.exit_code == 0, res.output
+    (folder,) = (tmp_path / "pred").iterdir()
+    from quadtk.io import load_grid, load_primitives
+
+    sq, grid, meta = load_primitives(folder / "primitives.safetensors")
+    assert grid == GRID and meta["shape"] == "superquadric" and sq.num_primitives == 40
+    assert load_grid(folder / "prediction.npy", grid=GRID).labels.shape == GRID.shape
+    assert _cli("export", folder / "primitives.safetensors", "--out", tmp_path / "p.ply").exit_code == 0
+
+    # bad inputs: one line, non-zero exit, nothing written
+    before = sorted(p.name for p in (run / "checkpoints").iterdir())
+    bad = tmp_path / "corrupt.pt"
+    bad.write_bytes(ckpt.read_bytes()[:1000])
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"state_dict": {"w": torch.zeros(1)}}, foreign)
+    for args, match in [
+        (("eval", bad), "truncated or corrupt"),
+        (("eval", foreign), "not a quadtk checkpoint"),
+        (("eval", tmp_path / "none.pt"), "checkpoint not found"),
+        (("train", "--config", tmp_path / "train.toml", "--out", run, "--resume", bad, "--quiet"), "truncated or corrupt"),
+        (("train", "--config", tmp_path / "train.toml", "--out", run, "--lr", "1e-3", "--quiet"), "settings differ"),
+        (("train", "--data", tmp_path / "missing.pkl", "--out", tmp_path / "run2", "--quiet"), "not found"),
+    ]:
+        res = _cli(*args)
+        assert _one_error_line(res) and match in res.output, (args, res.output)
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == before
+    assert not (tmp_path / "run2" / "checkpoints").exists()
