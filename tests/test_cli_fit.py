@@ -1,0 +1,127 @@
+"""The ``quadtk fit`` command (cli/fit.py): outputs, errors, dataset mode, real formats, --help."""
+
+import json
+
+import numpy as np
+from typer.testing import CliRunner
+
+from quadtk.fit import FitConfig, fit
+from quadtk.io import load_grid, load_primitives
+
+from .known_scene import GRID, grid_file, known_scene
+
+
+def _app():
+    from cli.main import app
+
+    return app
+
+
+def test_cli_fit_writes_outputs_and_refuses_to_overwrite(tmp_path):
+    _, labels = known_scene()
+    src = grid_file(tmp_path / "scene.npz", labels)
+    out = tmp_path / "out"
+    args = ["fit", str(src), "--out", str(out), "-p", "8", "--iters", "20", "--scale-max", "4", "--quiet"]
+    runner = CliRunner()
+    res = runner.invoke(_app(), args + ["--save-prediction"])
+    assert res.exit_code == 0, res.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["primitives"] == 8 and metrics["iterations"] == 20 and 0 < metrics["iou"] <= 1
+    assert set(metrics["per_class_iou"]) >= {"car", "manmade"}
+    sq, grid, info = load_primitives(out / "primitives.safetensors")
+    assert grid == GRID and sq.num_primitives == 8 and info["extra"]["metrics"]["iterations"] == 20
+    assert load_grid(out / "prediction.npz").labels.shape == GRID.shape
+    before = (out / "metrics.json").read_bytes()
+    res = runner.invoke(_app(), args)
+    assert res.exit_code == 1 and "exists" in res.output and len(res.output.strip().splitlines()) == 1
+    assert (out / "metrics.json").read_bytes() == before
+    assert runner.invoke(_app(), args + ["--force"]).exit_code == 0
+
+
+def test_cli_fit_bad_input(tmp_path):
+    runner = CliRunner()
+    (tmp_path / "junk.npy").write_bytes(b"not numpy at all")
+    for args, code in [
+        (["fit", str(tmp_path / "missing.npy")], 1),
+        (["fit", str(tmp_path / "junk.npy")], 1),
+        (["fit", "--shape", "blob"], 2),
+        (["fit", "--config", str(tmp_path / "nope.toml")], 2),
+    ]:
+        res = runner.invoke(_app(), args + ["--out", str(tmp_path / "o"), "--quiet"])
+        assert res.exit_code == code, (args, res.output)
+        assert res.output.startswith("error:") and len(res.output.strip().splitlines()) == 1, res.output
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_dataset_mode_resumes_shards_and_reports_failures(tmp_path):
+    _, labels = known_scene()
+    data = tmp_path / "grids"
+    data.mkdir()
+    for name in ("a", "b"):
+        grid_file(data / f"{name}.npz", labels)
+    (data / "c.npy").write_bytes(b"corrupt")
+    out = tmp_path / "fits"
+    runner = CliRunner()
+    base = ["fit", str(data), "--out", str(out), "-p", "6", "--iters", "5", "--scale-max", "4"]
+    res = runner.invoke(_app(), base)
+    assert res.exit_code == 1, res.output  # one frame failed
+    assert "2 fitted" in res.output and "1 failed" in res.output
+    assert (out / "a" / "metrics.json").exists() and (out / "b" / "metrics.json").exists()
+    assert "c:" in (out / "failures.log").read_text()
+    res = runner.invoke(_app(), base + ["--shard", "0/2"])
+    assert "already done" in res.output and "0 fitted" in res.output
+    res = runner.invoke(_app(), base + ["--shard", "3/2"])
+    assert res.exit_code == 2 and "shard" in res.output
+
+
+def test_cli_fits_surroundocc_and_occ3d_files(tmp_path):
+    """The real formats end to end: SurroundOcc rows and Occ3D labels.npz with its camera mask."""
+    from quadtk.data import dense_to_sparse
+
+    _, labels = known_scene()
+    runner = CliRunner()
+    # SurroundOcc: (M, 4) rows on the SurroundOcc grid; put the known scene near the ego
+    full = np.full((200, 200, 16), 17, np.uint8)
+    full[84:116, 84:116, 2:14] = labels.numpy()
+    np.save(tmp_path / "frame.npy", dense_to_sparse(full))
+    out = tmp_path / "so"
+    res = runner.invoke(_app(), ["fit", str(tmp_path / "frame.npy"), "--out", str(out), "-p", "8", "--iters", "3",
+                                 "--quiet", "--save-prediction"])
+    assert res.exit_code == 0, res.output
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["format"] == "surroundocc" and m["grid"]["shape"] == [200, 200, 16]
+    assert (out / "prediction.npy").exists()
+    # Occ3D: semantics + masks; voxels outside the camera mask do not count
+    sem = np.full((200, 200, 16), 17, np.uint8)
+    sem[84:116, 84:116, 2:14] = labels.numpy()
+    cam = np.ones_like(sem)
+    cam[:, :100] = 0
+    occ3d = tmp_path / "gts" / "scene-0001" / "tok" / "labels.npz"
+    occ3d.parent.mkdir(parents=True)
+    np.savez_compressed(occ3d, semantics=sem, mask_lidar=np.ones_like(sem), mask_camera=cam)
+    out = tmp_path / "o3"
+    res = runner.invoke(_app(), ["fit", str(occ3d), "--out", str(out), "-p", "8", "--iters", "3", "--quiet"])
+    assert res.exit_code == 0, res.output
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["format"] == "occ3d" and m["grid"]["voxel_size"] == [0.4, 0.4, 0.4]
+    # the camera mask is honoured by the metric: only voxels inside it are counted
+    g = load_grid(occ3d)
+    assert g.mask is not None and g.mask.mean() == 0.5
+    res = fit(g.labels, g.grid, FitConfig(primitives=8, iters=2, eval_every=1), valid=g.mask)
+    assert int(res.metrics.confusion.sum()) == int((g.mask & (g.labels != 0)).sum())
+
+
+def test_cli_fit_help_states_the_config_defaults():
+    import re
+    import typing
+
+    from cli.fit import fit_command
+
+    cfg = FitConfig()
+    hints = typing.get_type_hints(fit_command, include_extras=True)
+    helps = {name: a.__metadata__[0].help for name, a in hints.items()
+             if hasattr(a, "__metadata__") and getattr(a.__metadata__[0], "help", None)}
+    for name in ("primitives", "iters", "seed", "scale_min", "scale_max"):
+        m = re.search(r"default ([0-9.]+)", helps[name])
+        assert m and float(m.group(1)) == float(getattr(cfg, name)), (name, helps[name])
+    assert f"{cfg.shape} (default)" in helps["shape"]

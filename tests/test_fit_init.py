@@ -1,0 +1,118 @@
+"""The initialisation (quadtk.fit.init): budgets, objects, thin parts and their planes."""
+
+import pytest
+import torch
+
+from quadtk import GridSpec
+from quadtk.fit import initialize
+from quadtk.fit.init import allocate
+
+from .known_scene import GRID, known_scene
+
+
+def test_allocation():
+    counts = torch.tensor([0, 500, 3, 0, 10000, 1])
+    a = allocate(counts, 40)
+    assert int(a.sum()) == 40 and (a[counts > 0] >= 1).all() and (a[counts == 0] == 0).all()
+    assert a[4] > a[1] > a[2]
+    assert int(allocate(counts, 2).sum()) == 2
+    assert (allocate(torch.tensor([0, 2, 1]), 10) <= torch.tensor([0, 2, 1])).all()
+    # minimums (objects per class) are honoured when they fit in half the budget ...
+    counts = torch.tensor([10000, 13, 76])
+    a = allocate(counts, 100, minimum=torch.tensor([1, 13, 16]))
+    assert int(a.sum()) == 100 and a[1] == 13 and a[2] >= 16
+    assert allocate(counts, 100)[1] < 13  # (the count rule alone gives the 13 cones fewer)
+    # ... and otherwise served round-robin, largest class first, within half of it
+    a = allocate(counts, 20, minimum=torch.tensor([1, 13, 16]))
+    assert int(a.sum()) == 20 and (a >= 1).all() and a[1] + a[2] <= 10 + 2
+
+
+def test_initialisation_gives_every_object_a_primitive():
+    grid = GridSpec((0.0, 0.0, 0.0), 0.5, (24, 24, 4))
+    labels = torch.full(grid.shape, 17, dtype=torch.uint8)
+    labels[:, :, 0] = 11  # road
+    cones = [(2, 3), (5, 18), (9, 9), (14, 2), (20, 20), (17, 11), (3, 12)]
+    for x, y in cones:
+        labels[x, y, 1] = 8  # one-voxel traffic cones
+    init = initialize(labels, grid, 16, seed=0)  # half of it covers the 1 + 7 objects
+    cls = init.semantics[0].argmax(-1)
+    assert int((cls == 8).sum()) == len(cones)
+    # one primitive on each cone
+    centres = init.means[0, cls == 8]
+    cone_xyz = grid.centers()[tuple(torch.tensor(cones).T)][:, 1]
+    assert torch.cdist(cone_xyz, centres).min(1).values.max() < 0.01
+
+
+def test_initialisation_covers_every_class():
+    _, labels = known_scene()
+    init = initialize(labels, GRID, 12, seed=0)
+    assert init.num_primitives == 12
+    assert set(init.semantics[0].argmax(-1).tolist()) == {4, 10, 15, 16}
+    init.validate()
+
+
+def test_thin_parts_of_an_object_get_their_own_primitive():
+    from quadtk.fit.init import THIN_PART_VOXELS, voxel_objects
+
+    grid = GridSpec((0.0, 0.0, 0.0), 0.5, (32, 24, 12))
+    labels = torch.full(grid.shape, 17, dtype=torch.uint8)
+    labels[2:14, 2:14, 1:9] = 15  # a block, 12 x 12 x 8
+    labels[14:30, 7:9, 4:6] = 15  # a 2 x 2 bar sticking out of it, 16 long (64 voxels)
+    labels[20:23, 20:23, 0:2] = 15  # a separate small piece
+    objects, is_thin = voxel_objects(labels == 15)
+    assert int(objects.max()) + 1 == 3 and is_thin.tolist().count(True) == 1
+    idx = torch.nonzero(labels == 15)
+    bar = (idx[:, 0] >= 14) & (idx[:, 1] < 10)
+    assert objects[bar].unique().numel() == 1 and not (objects[~bar] == objects[bar][0]).any()
+    assert is_thin[objects[bar][0]]
+    assert int(bar.sum()) >= THIN_PART_VOXELS
+    # the bar gets a primitive of its own even though k-means over the block would not spend one
+    # (with 4 primitives, k-means over the whole block + bar gives the bar none)
+    init = initialize(labels, grid, 4, seed=0)
+    x, y = init.means[0, :, 0], init.means[0, :, 1]
+    on_bar = (x > 7.0) & (x < 15.0) & (y > 3.5) & (y < 4.5)  # centred on the bar (x 7..15 m, y 3.5..4.5 m)
+    thin = init.scales[0].sort(-1).values[:, :2].max(-1).values < 1.0  # and as thin as it (1 m)
+    assert (on_bar & thin).any()
+
+
+def test_hollow_shell_is_a_thin_object_covered_by_slabs():
+    """A building as LiDAR ground truth has it (one-voxel facades and a roof, empty inside) is
+    thin through and through: it is a thin object, and its primitives start as slabs on its
+    faces, not as one blob over the empty inside. A solid block of the same size is not thin."""
+    from quadtk.fit.init import split_pieces, voxel_objects
+
+    grid = GridSpec((0.0, 0.0, 0.0), 0.5, (24, 20, 10))
+    labels = torch.full(grid.shape, 17, dtype=torch.uint8)
+    labels[2:20, 2:16, 0:8] = 15
+    solid = labels == 15
+    labels[3:19, 3:15, 0:7] = 17  # hollow: facades and a roof, one voxel thick
+    objects, is_thin = voxel_objects(labels == 15)
+    assert int(objects.max()) + 1 == 1 and is_thin.tolist() == [True]
+    assert voxel_objects(solid)[1].tolist() == [False]
+    pts = torch.nonzero(labels == 15).double() * 0.5
+    faces = split_pieces(pts, 0.5, torch.Generator().manual_seed(0))
+    # roof 18 x 14, two facades 18 x 7, two 12 x 7 (corners go to the face found first)
+    assert sorted(torch.bincount(faces).tolist(), reverse=True) == [252, 126, 126, 84, 84]
+    for P in (3, 5, 9):  # fewer than its faces (the largest get one each), one per face, more
+        init = initialize(labels, grid, P, seed=0)
+        assert init.num_primitives == P and (init.opacity[0] > 0.5).all()  # all placed, none spare
+        thickness = init.scales[0].min(-1).values  # semi-axis across the slab, metres
+        assert (thickness < 0.5).all(), (P, thickness)  # every primitive is a slab (under 2 voxels)
+    assert (initialize(labels, grid, 3, seed=0).means[0, :, 2] > 3.0).any()  # the roof, at z = 3.75 m
+
+
+def test_thin_parts_are_cut_into_straight_pieces():
+    from quadtk.fit.init import box_fill, pieces
+
+    def centres(mask):
+        return torch.nonzero(mask).double() * 0.5
+
+    u = torch.zeros(16, 4, 24, dtype=torch.bool)
+    u[0:12, 0:2, 0:2] = u[0:12, 0:2, 22:24] = u[10:12, 0:2, 0:24] = True  # a U of three 2x2 bars
+    plate = torch.zeros(16, 4, 24, dtype=torch.bool)
+    plate[0:12, 0:2, 0:20] = True
+    assert box_fill(centres(plate), 0.5) == pytest.approx(1.0)
+    assert box_fill(centres(u), 0.5) < 0.4
+    gen = torch.Generator().manual_seed(0)
+    assert pieces(centres(plate), 0.5, gen) == 1
+    assert 3 <= pieces(centres(u), 0.5, gen) <= 5  # three bars (k-means cuts at the corners)
