@@ -3,8 +3,11 @@
 import json
 
 import numpy as np
+import pytest
+import torch
 from typer.testing import CliRunner
 
+from quadtk import superquadric_mixture
 from quadtk.fit import FitConfig, fit
 from quadtk.io import load_grid, load_primitives
 
@@ -125,3 +128,35 @@ def test_cli_fit_help_states_the_config_defaults():
         m = re.search(r"default ([0-9.]+)", helps[name])
         assert m and float(m.group(1)) == float(getattr(cfg, name)), (name, helps[name])
     assert f"{cfg.shape} (default)" in helps["shape"]
+
+
+@pytest.mark.parametrize("shape", ["superquadric", "gaussian"])
+def test_cli_fit_end_to_end_for_each_shape(tmp_path, shape):
+    """A file and a dataset folder, for both shapes: the outputs are written and read back, and
+    the saved primitives give the saved prediction again."""
+    _, labels = known_scene()
+    src = grid_file(tmp_path / "scene.npz", labels)
+    data = tmp_path / "grids"
+    data.mkdir()
+    for name in ("a", "b"):
+        grid_file(data / f"{name}.npz", labels)
+    runner = CliRunner()
+    small = ["-p", "6", "--iters", "4", "--scale-max", "4", "--shape", shape, "--quiet"]
+    res = runner.invoke(_app(), ["fit", str(src), "--out", str(tmp_path / "one"), "--save-prediction"] + small)
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(_app(), ["fit", str(data), "--out", str(tmp_path / "many")] + small)
+    assert res.exit_code == 0 and "2 fitted" in res.output and "0 failed" in res.output, res.output
+    for out in (tmp_path / "one", tmp_path / "many" / "a", tmp_path / "many" / "b"):
+        metrics = json.loads((out / "metrics.json").read_text())
+        assert metrics["shape"] == shape and metrics["config"]["shape"] == shape
+        assert metrics["primitives"] == 6 and metrics["iterations"] == 4 and metrics["pairs"] > 0
+        assert metrics["config"]["iters"] == 4 and metrics["config"]["scale_max"] == 4.0
+        sq, grid, info = load_primitives(out / "primitives.safetensors")
+        assert grid == GRID and sq.num_primitives == 6 and info["shape"] == shape
+        assert info["extra"]["metrics"]["pairs"] == metrics["pairs"]
+        if shape == "gaussian":
+            assert torch.all(sq.eps1 == 1) and torch.all(sq.eps2 == 1)
+    pred = load_grid(tmp_path / "one" / "prediction.npz").labels
+    sq, _, info = load_primitives(tmp_path / "one" / "primitives.safetensors")
+    again = superquadric_mixture(sq, GRID, threshold=info["extra"]["config"]["threshold"]).labels()[0]
+    assert np.array_equal(again.numpy(), pred)

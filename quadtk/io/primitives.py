@@ -45,7 +45,12 @@ def save_primitives(
     extra: dict | None = None,
     overwrite: bool = False,
 ) -> Path:
-    """Write ``sq`` (detached, float32, CPU) and its metadata atomically to ``path``."""
+    """Write ``sq`` (detached, float32, CPU) and its metadata atomically to ``path``.
+
+    Each tensor is written from a fresh contiguous copy, so any valid ``sq`` can be saved
+    whatever its tensors share: views of one buffer, expanded tensors, or one tensor used for
+    two attributes (a Gaussian's ``eps1`` and ``eps2``).
+    """
     from safetensors.torch import save_file
 
     from .. import __version__
@@ -56,7 +61,9 @@ def save_primitives(
     classes = tuple(classes or CLASS_NAMES[: sq.num_classes])
     if len(classes) != sq.num_classes:
         raise ValueError(f"{len(classes)} class names for {sq.num_classes} semantic channels")
-    tensors = {k: v.detach().to("cpu", torch.float32).contiguous() for k, v in sq.tensors().items()}
+    # safetensors refuses tensors that share memory; a copy of each owns its storage
+    tensors = {k: v.detach().to("cpu", torch.float32).clone(memory_format=torch.contiguous_format)
+               for k, v in sq.tensors().items()}
     meta = {
         "format": FORMAT,
         "version": str(VERSION),
