@@ -116,3 +116,29 @@ def test_thin_parts_are_cut_into_straight_pieces():
     gen = torch.Generator().manual_seed(0)
     assert pieces(centres(plate), 0.5, gen) == 1
     assert 3 <= pieces(centres(u), 0.5, gen) <= 5  # three bars (k-means cuts at the corners)
+
+
+def test_ransac_planes_run_on_one_open3d_thread(monkeypatch):
+    """Open3D's RANSAC (segment_plane) scores candidate planes in parallel and keeps whichever
+    best one finishes first, so on several threads the same points and seed can give different
+    planes from run to run; the initialisation calls it on one thread and restores the count."""
+    import open3d as o3d
+
+    from quadtk.fit.init import _planes
+
+    seen = []
+
+    class Recording(o3d.geometry.PointCloud):
+        def segment_plane(self, *args, **kwargs):
+            seen.append(o3d.utility.get_max_threads())
+            return super().segment_plane(*args, **kwargs)
+
+    before = o3d.utility.get_max_threads()
+    monkeypatch.setattr(o3d.geometry, "PointCloud", Recording)
+    shell = torch.zeros(12, 10, 6, dtype=torch.bool)
+    shell[1:11, 1:9, 0:5] = True
+    shell[2:10, 2:8, 0:4] = False  # facades and a roof, one voxel thick
+    planes = _planes(torch.nonzero(shell).double() * 0.5, 0.5, seed=3)
+    assert seen and set(seen) == {1}
+    assert o3d.utility.get_max_threads() == before
+    assert int(planes.max()) + 1 == 5  # the roof and four facades

@@ -29,6 +29,7 @@ cluster's extent.
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 
 import torch
 
@@ -213,7 +214,12 @@ def _planes(points: torch.Tensor, voxel: float, seed: int) -> torch.Tensor:
     points, at most ``MAX_THIN_PIECES`` planes. A plane parallel to an earlier one whose points
     lie within a voxel of it (on average) is another layer of the same plate and joins it.
     Points left over join the plane of their nearest labelled point. A hollow box (facades and a
-    roof) gives its faces."""
+    roof) gives its faces.
+
+    ``seed`` seeds Open3D's generator, and ``segment_plane`` runs on one thread
+    (:func:`_one_thread`): it scores its candidate planes in parallel, keeps whichever best one
+    finishes first and stops once enough are scored, so on several threads the same points and
+    seed give different planes from run to run."""
     import numpy as np
     import open3d as o3d
 
@@ -230,7 +236,8 @@ def _planes(points: torch.Tensor, voxel: float, seed: int) -> torch.Tensor:
         if rest.size < least or len(found) >= MAX_THIN_PIECES:
             break
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz[rest]))
-        plane, inliers = pc.segment_plane(distance_threshold=0.5 * voxel, ransac_n=3, num_iterations=200)
+        with _one_thread(o3d):
+            plane, inliers = pc.segment_plane(distance_threshold=0.5 * voxel, ransac_n=3, num_iterations=200)
         if len(inliers) < least:
             break
         normal = np.asarray(plane[:3], dtype=np.float64)
@@ -252,6 +259,17 @@ def _planes(points: torch.Tensor, voxel: float, seed: int) -> torch.Tensor:
         near = torch.cdist(points[left].double(), points[done].double()).argmin(1)
         labels[left] = labels[done[near]]
     return labels
+
+
+@contextmanager
+def _one_thread(o3d):
+    """Open3D on one thread inside the block; its thread count is restored after."""
+    before = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)
+    try:
+        yield
+    finally:
+        o3d.utility.set_max_threads(before)
 
 
 def split_pieces(points: torch.Tensor, voxel: float, gen: torch.Generator) -> torch.Tensor:
