@@ -599,7 +599,7 @@ def main(argv=None) -> dict:
     from rich.console import Console
     from rich.table import Table
 
-    from quadtk.fit.run import set_threads
+    from quadtk.ops.runtime import set_threads
 
     console = Console(width=200)
     threads = set_threads(int(os.environ["QUADTK_THREADS"]))

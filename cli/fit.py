@@ -37,13 +37,14 @@ def fit_command(
     voxel_size: Annotated[Optional[float], typer.Option(help="Voxel size for dense volumes without one.")] = None,
     save_prediction: Annotated[bool, typer.Option("--save-prediction", help="Also write the predicted grid.")] = False,
     shard: Annotated[Optional[str], typer.Option(help="Dataset mode: this process's share i/n (default torchrun's RANK/WORLD_SIZE).")] = None,
-    threads: Annotated[Optional[int], typer.Option(help="CPU threads (default QUADTK_THREADS or all cores).")] = None,
+    threads: Annotated[Optional[int], typer.Option(help="CPU threads (default QUADTK_THREADS or all cores; 0 = all cores).")] = None,
     force: Annotated[bool, typer.Option("--force", help="Replace existing outputs.")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar or table.")] = False,
 ) -> None:
     from quadtk.fit import FitConfig
-    from quadtk.fit.run import FitInput, builtin_scene, fit_one, set_threads
+    from quadtk.fit.run import FitInput, builtin_scene, fit_one
     from quadtk.io import GridFormatError, load_grid
+    from quadtk.ops.runtime import set_threads
 
     try:
         cfg = FitConfig.from_file(config) if config else FitConfig()
@@ -60,9 +61,9 @@ def fit_command(
                 raise ValueError(f"--origin must be three numbers x,y,z, got {origin!r}") from None
         if voxel_size is not None:
             grid_kw["voxel_size"] = voxel_size
+        n_threads = set_threads(threads)
     except ValueError as e:
         fail(str(e), code=2)
-    n_threads = set_threads(threads)
 
     if grid is not None and (grid.is_dir() or grid.suffix == ".pkl"):
         _dataset(grid, out, cfg, shard, force, save_prediction, quiet)
@@ -88,7 +89,8 @@ def fit_command(
 
 
 def _dataset(source, out, cfg, shard, force, save_prediction, quiet):
-    from quadtk.fit.run import fit_dataset, parse_shard
+    from quadtk.fit.run import fit_dataset
+    from quadtk.parallel import parse_shard
 
     try:
         sh = parse_shard(shard)

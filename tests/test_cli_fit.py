@@ -49,6 +49,7 @@ def test_cli_fit_bad_input(tmp_path):
         (["fit", str(tmp_path / "junk.npy")], 1),
         (["fit", "--shape", "blob"], 2),
         (["fit", "--config", str(tmp_path / "nope.toml")], 2),
+        (["fit", "--threads", "-2"], 2),
     ]:
         res = runner.invoke(_app(), args + ["--out", str(tmp_path / "o"), "--quiet"])
         assert res.exit_code == code, (args, res.output)

@@ -23,7 +23,6 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 import numpy as np
-import torch
 
 from ..core.grid import GridSpec
 from ..io import OccupancyGrid, load_grid, save_grid, save_primitives
@@ -104,21 +103,6 @@ def fit_one(item: FitInput, out_dir, cfg: FitConfig, *, overwrite: bool = False,
 # ---------------------------------------------------------------------------------------
 # Datasets
 # ---------------------------------------------------------------------------------------
-
-
-def parse_shard(text: str | None) -> tuple[int, int]:
-    """``"i/n"`` → ``(i, n)``; default from torchrun's ``RANK`` / ``WORLD_SIZE`` or ``(0, 1)``."""
-    if text is None:
-        rank = int(os.environ.get("RANK", "0"))
-        world = int(os.environ.get("WORLD_SIZE", "1"))
-        return rank, world
-    try:
-        i, n = (int(v) for v in text.split("/"))
-    except ValueError:
-        raise ValueError(f"--shard must look like i/n (e.g. 0/4), got {text!r}") from None
-    if not (n >= 1 and 0 <= i < n):
-        raise ValueError(f"--shard i/n needs 0 <= i < n, got {text!r}")
-    return i, n
 
 
 def dataset_frames(source: Path) -> list[tuple[str, Path]]:
@@ -203,13 +187,3 @@ def fit_dataset(source, out_dir, cfg: FitConfig, *, shard: tuple[int, int] = (0,
             on_frame(name, "done", summary)
     return report
 
-
-def set_threads(threads: int | None) -> int:
-    """Use ``threads`` (default ``QUADTK_THREADS`` or all cores) in torch and Taichi."""
-    from ..ops import runtime
-
-    n = threads or runtime.default_threads()
-    torch.set_num_threads(n)
-    if runtime.initialized_arch() is None:
-        runtime.configure(threads=n)
-    return n

@@ -1,10 +1,10 @@
 """The geometry core: the differentiable superquadric-mixture op and its backends."""
 
 from .mixture import BACKENDS, MixtureOutput, assemble, superquadric_mixture
-from .runtime import configure, set_torch_threads
+from .runtime import configure, set_threads
 from .support import DEFAULT_THRESHOLD, SupportPlan, plan_support
 
 __all__ = [
     "BACKENDS", "MixtureOutput", "assemble", "superquadric_mixture", "configure",
-    "set_torch_threads", "DEFAULT_THRESHOLD", "SupportPlan", "plan_support",
+    "set_threads", "DEFAULT_THRESHOLD", "SupportPlan", "plan_support",
 ]

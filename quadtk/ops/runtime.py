@@ -2,7 +2,8 @@
 
 Settings come from :func:`configure` or the environment:
 
-- ``QUADTK_THREADS``: CPU threads for Taichi (and torch, when quadtk sets them); default all.
+- ``QUADTK_THREADS``: CPU threads for Taichi (and torch, through :func:`set_threads`); ``0`` or
+  unset: all cores.
 - ``QUADTK_FAST_MATH``: ``1`` to let Taichi use fast-math (default ``0``: IEEE semantics).
 - ``QUADTK_CACHE``: folder of Taichi's offline kernel cache; default ``~/.cache/quadtk/taichi``.
 
@@ -31,14 +32,26 @@ _settings = _Settings()
 _arch: str | None = None  # "cpu" or "cuda" once initialised
 
 
+def all_cores() -> int:
+    """The CPU cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except AttributeError:  # pragma: no cover - not on Linux
+        return os.cpu_count() or 1
+
+
 def default_threads() -> int:
+    """``QUADTK_THREADS`` (0 = all cores), or all cores when it is not set."""
     env = os.environ.get("QUADTK_THREADS")
     if env:
         try:
-            return max(1, int(env))
+            n = int(env)
         except ValueError:
-            raise ValueError(f"QUADTK_THREADS must be an integer, got {env!r}") from None
-    return os.cpu_count() or 1
+            n = -1
+        if n < 0:
+            raise ValueError(f"QUADTK_THREADS must be a whole number >= 0 (0 = all cores), got {env!r}")
+        return n or all_cores()
+    return all_cores()
 
 
 def configure(threads: int | None = None, fast_math: bool | None = None, cache_dir: str | None = None) -> None:
@@ -53,12 +66,24 @@ def configure(threads: int | None = None, fast_math: bool | None = None, cache_d
         _settings.cache_dir = str(cache_dir)
 
 
-def set_torch_threads(threads: int | None = None) -> int:
-    """Give torch the same thread count as Taichi; returns it."""
+def set_threads(threads: int | None = None) -> int:
+    """Use ``threads`` CPU threads in torch and Taichi; returns the number.
+
+    ``None`` = :func:`default_threads` (``QUADTK_THREADS`` or all cores), ``0`` = all cores.
+    Taichi takes the number when it starts (the first kernel call); once it runs, only torch's
+    count changes.
+    """
     import torch
 
-    n = threads or _settings.threads or default_threads()
+    if threads is None:
+        n = default_threads()
+    elif threads < 0:
+        raise ValueError(f"threads must be >= 0 (0 = all cores), got {threads}")
+    else:
+        n = threads or all_cores()
     torch.set_num_threads(n)
+    if _arch is None:
+        configure(threads=n)
     return n
 
 
