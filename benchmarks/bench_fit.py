@@ -196,8 +196,9 @@ def _thickness(mask: np.ndarray) -> int:
 # ---------------------------------------------------------------------------------------------
 # fitting
 # ---------------------------------------------------------------------------------------------
-def run_fit(labels, grid, shape: str, loss: str, P: int, iters: int, **extra) -> dict:
-    cfg = FitConfig(primitives=P, shape=shape, iters=iters, loss=loss, **extra)
+def run_fit(labels, grid, shape: str, loss: str, P: int, iters: int, scale_max: float | None = None) -> dict:
+    ranges = {} if scale_max is None else {"scale_max": scale_max}
+    cfg = FitConfig(primitives=P, shape=shape, optim={"iters": iters}, loss={"kind": loss}, ranges=ranges)
     c0 = time.process_time()
     res = fit(labels, grid, cfg)
     cpu = time.process_time() - c0
@@ -592,7 +593,7 @@ def main(argv=None) -> dict:
     if args.object_iters is None:
         args.object_iters = args.iters
     if args.full_iters is None:
-        args.full_iters = FitConfig().iters
+        args.full_iters = FitConfig().optim.iters
     if args.loss_p not in [int(p) for p in str(args.p).split(",")]:
         ap.error("--loss-p must be one of --p")
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -47,12 +48,14 @@ def fit_command(
     from quadtk.ops.runtime import set_threads
 
     try:
-        cfg = FitConfig.from_file(config) if config else FitConfig()
-        overrides = dict(primitives=primitives, shape=shape, iters=iters, loss=loss, device=device, seed=seed,
-                         scale_min=scale_min, scale_max=scale_max)
-        d = cfg.to_dict()
-        d.update({k: v for k, v in overrides.items() if v is not None})
-        cfg = FitConfig.from_dict(d)
+        with warnings.catch_warnings(record=True) as moved:
+            warnings.simplefilter("always", FutureWarning)
+            cfg = FitConfig.from_file(config) if config else FitConfig()
+        for w in moved:
+            typer.echo(f"warning: {config}: {w.message}", err=True)
+        overrides = {"primitives": primitives, "shape": shape, "optim.iters": iters, "loss.kind": loss,
+                     "device": device, "seed": seed, "ranges.scale_min": scale_min, "ranges.scale_max": scale_max}
+        cfg = cfg.updated({k: v for k, v in overrides.items() if v is not None})
         grid_kw = {}
         if origin is not None:
             try:
@@ -78,7 +81,7 @@ def fit_command(
         console.print(f"fitting {cfg.primitives} {cfg.shape}s to {occ.source} "
                       f"({occ.num_occupied} occupied voxels, grid {occ.grid.shape}) on {cfg.device}, {n_threads} threads")
     try:
-        with _Progress(cfg.iters, quiet) as bar:
+        with _Progress(cfg.optim.iters, quiet) as bar:
             result, summary = fit_one(item, target, cfg, overwrite=force, save_prediction=save_prediction,
                                       progress=bar.update)
     except (FileExistsError, ValueError, FloatingPointError) as e:

@@ -50,6 +50,7 @@ def test_cli_fit_bad_input(tmp_path):
         (["fit", "--shape", "blob"], 2),
         (["fit", "--config", str(tmp_path / "nope.toml")], 2),
         (["fit", "--threads", "-2"], 2),
+        (["fit", "--scale-min", "20"], 2),
     ]:
         res = runner.invoke(_app(), args + ["--out", str(tmp_path / "o"), "--quiet"])
         assert res.exit_code == code, (args, res.output)
@@ -111,7 +112,7 @@ def test_cli_fits_surroundocc_and_occ3d_files(tmp_path):
     # the camera mask is honoured by the metric: only voxels inside it are counted
     g = load_grid(occ3d)
     assert g.mask is not None and g.mask.mean() == 0.5
-    res = fit(g.labels, g.grid, FitConfig(primitives=8, iters=2, eval_every=1), valid=g.mask)
+    res = fit(g.labels, g.grid, FitConfig(primitives=8, eval_every=1, optim={"iters": 2}), valid=g.mask)
     assert int(res.metrics.confusion.sum()) == int((g.mask & (g.labels != 0)).sum())
 
 
@@ -125,10 +126,14 @@ def test_cli_fit_help_states_the_config_defaults():
     hints = typing.get_type_hints(fit_command, include_extras=True)
     helps = {name: a.__metadata__[0].help for name, a in hints.items()
              if hasattr(a, "__metadata__") and getattr(a.__metadata__[0], "help", None)}
-    for name in ("primitives", "iters", "seed", "scale_min", "scale_max"):
+    settings = {"primitives": cfg.primitives, "iters": cfg.optim.iters, "seed": cfg.seed,
+                "scale_min": cfg.ranges.scale_min, "scale_max": cfg.ranges.scale_max}
+    for name, value in settings.items():
         m = re.search(r"default ([0-9.]+)", helps[name])
-        assert m and float(m.group(1)) == float(getattr(cfg, name)), (name, helps[name])
+        assert m and float(m.group(1)) == float(value), (name, helps[name])
     assert f"{cfg.shape} (default)" in helps["shape"]
+    assert f"{cfg.loss.kind} (default" in helps["loss"]
+    assert "0 = all cores" in helps["threads"]
 
 
 @pytest.mark.parametrize("shape", ["superquadric", "gaussian"])
@@ -151,7 +156,7 @@ def test_cli_fit_end_to_end_for_each_shape(tmp_path, shape):
         metrics = json.loads((out / "metrics.json").read_text())
         assert metrics["shape"] == shape and metrics["config"]["shape"] == shape
         assert metrics["primitives"] == 6 and metrics["iterations"] == 4 and metrics["pairs"] > 0
-        assert metrics["config"]["iters"] == 4 and metrics["config"]["scale_max"] == 4.0
+        assert metrics["config"]["optim"]["iters"] == 4 and metrics["config"]["ranges"]["scale_max"] == 4.0
         sq, grid, info = load_primitives(out / "primitives.safetensors")
         assert grid == GRID and sq.num_primitives == 6 and info["shape"] == shape
         assert info["extra"]["metrics"]["pairs"] == metrics["pairs"]
@@ -161,3 +166,18 @@ def test_cli_fit_end_to_end_for_each_shape(tmp_path, shape):
     sq, _, info = load_primitives(tmp_path / "one" / "primitives.safetensors")
     again = superquadric_mixture(sq, GRID, threshold=info["extra"]["config"]["threshold"]).labels()[0]
     assert np.array_equal(again.numpy(), pred)
+
+
+def test_cli_fit_reads_earlier_flat_config_names_with_a_warning(tmp_path):
+    _, labels = known_scene()
+    src = grid_file(tmp_path / "scene.npz", labels)
+    cfg = tmp_path / "old.toml"
+    cfg.write_text("[fit]\niters = 3\nscale_max = 4.0\n")
+    res = CliRunner().invoke(_app(), ["fit", str(src), "--out", str(tmp_path / "o"), "-p", "6", "--config", str(cfg),
+                                      "--quiet"])
+    assert res.exit_code == 0, res.output
+    lines = res.output.strip().splitlines()
+    assert f"warning: {cfg}: fit setting 'iters' is now 'optim.iters'" in lines
+    assert f"warning: {cfg}: fit setting 'scale_max' is now 'ranges.scale_max'" in lines
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert m["iterations"] == 3 and m["config"]["ranges"]["scale_max"] == 4.0

@@ -15,7 +15,8 @@ def test_recovers_a_scene_of_known_superquadrics():
     _, labels = known_scene()
     # sharper than the default (4, best on driving scenes with small objects): these clean
     # box-like shapes on a fine grid profit from a loss closer to the argmax
-    cfg = FitConfig(primitives=8, iters=150, eval_every=50, scale_max=4.0, patience=0, seed=1, sharpness=16.0)
+    cfg = FitConfig(primitives=8, eval_every=50, seed=1, optim={"iters": 150, "patience": 0},
+                    ranges={"scale_max": 4.0}, loss={"sharpness": 16.0})
     res = fit(labels, GRID, cfg)
     assert res.metrics.iou >= 0.98, res.metrics.to_dict()
     assert res.metrics.miou >= 0.97, res.metrics.to_dict()
@@ -25,7 +26,7 @@ def test_recovers_a_scene_of_known_superquadrics():
 
 def test_fit_is_reproducible_and_gaussians_keep_eps_one():
     _, labels = known_scene()
-    cfg = FitConfig(primitives=6, iters=15, shape="gaussian", eval_every=5, seed=3)
+    cfg = FitConfig(primitives=6, shape="gaussian", eval_every=5, seed=3, optim={"iters": 15})
     a = fit(labels, GRID, cfg)
     b = fit(labels, GRID, cfg)
     for name, t in a.superquadrics.tensors().items():
@@ -36,11 +37,11 @@ def test_fit_is_reproducible_and_gaussians_keep_eps_one():
 def test_bad_input_to_fit():
     labels = torch.full(GRID.shape, 17, dtype=torch.uint8)
     with pytest.raises(ValueError, match="no occupied voxel"):
-        fit(labels, GRID, FitConfig(primitives=4, iters=2))
+        fit(labels, GRID, FitConfig(primitives=4, optim={"iters": 2}))
     with pytest.raises(ValueError, match="shape"):
-        fit(labels[:5], GRID, FitConfig(primitives=4, iters=2))
+        fit(labels[:5], GRID, FitConfig(primitives=4, optim={"iters": 2}))
     with pytest.raises(ValueError, match="0..17"):
-        fit(labels.long() + 3, GRID, FitConfig(primitives=4, iters=2))
+        fit(labels.long() + 3, GRID, FitConfig(primitives=4, optim={"iters": 2}))
     with pytest.raises(ValueError, match="shape must be one of"):
         FitConfig(shape="blob")
 
@@ -54,7 +55,7 @@ def test_balanced_class_weights():
     assert nll_weights("uniform", t, None) is None
     assert nll_weights("reference", t, None)[17] == 0.5
     with pytest.raises(ValueError, match="class_weights"):
-        FitConfig(class_weights="heavy")
+        FitConfig(loss={"class_weights": "heavy"})
 
 
 def _densify_case():

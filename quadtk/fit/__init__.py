@@ -1,7 +1,8 @@
 """Fitting semantic superquadric mixtures to voxel grids (``quadtk fit``)."""
 
-from .config import FitConfig, LearningRates
+from .config import FIT_RANGES, FitConfig, LearningRates, LossConfig, OptimConfig, PruneSplitConfig
 from .fitter import FitResult, fit
 from .init import initialize
 
-__all__ = ["FitConfig", "LearningRates", "FitResult", "fit", "initialize"]
+__all__ = ["FIT_RANGES", "FitConfig", "LearningRates", "LossConfig", "OptimConfig", "PruneSplitConfig",
+           "FitResult", "fit", "initialize"]

@@ -1,15 +1,45 @@
-"""Settings of the fitter: one dataclass, readable from a JSON or TOML file."""
+"""Settings of the fitter: a dataclass of small groups, readable from a JSON or TOML file.
+
+The groups (:class:`OptimConfig`, :class:`LossConfig`, :class:`PruneSplitConfig` and the
+attribute ranges, a :class:`quadtk.core.ParamRanges`) stand alone, so that other settings (a
+training run's) can reuse them. A file holds a ``[fit]`` table (or the settings at its top level)
+with one sub-table per group::
+
+    [fit]
+    primitives = 1600
+    [fit.optim]
+    iters = 200
+    [fit.optim.lr]
+    means = 0.05
+    [fit.loss]
+    kind = "fit"
+    [fit.prune_split]
+    every = 50
+    [fit.ranges]
+    scale_max = 12.0
+
+The flat names of earlier versions (``iters``, ``densify_every``, ``scale_max``, a ``loss``
+string, ...) are still read, each with a warning naming its new key.
+"""
 
 from __future__ import annotations
 
 import json
 import tomllib
-from dataclasses import asdict, dataclass, field, fields
+import warnings
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
+
+from ..core.superquadrics import ParamRanges
 
 SHAPES = ("superquadric", "gaussian")
 LOSS_KINDS = ("fit", "head")
 CLASS_WEIGHTS = ("uniform", "reference", "balanced")
+
+FIT_RANGES = ParamRanges(scale_min=0.1, scale_max=12.0, eps_min=0.1, eps_max=2.0)
+"""The fitter's attribute ranges: semi-axes 0.1-12 m (whole roads and buildings; the network's
+``ParamRanges()`` stops at 3.2 m), exponents 0.1-2. Missing keys of a ``ranges`` table come
+from here."""
 
 
 @dataclass
@@ -26,97 +56,201 @@ class LearningRates:
 
 
 @dataclass
+class OptimConfig:
+    """Adam and when to stop.
+
+    Attributes:
+        iters: maximum number of Adam steps (0: evaluate the initialisation only).
+        lr: learning rates per attribute (:class:`LearningRates`).
+        adam_eps: Adam's epsilon. Larger than torch's 1e-8 so that primitives whose gradients
+            have faded (a single-voxel cone that already fits) are not pushed around by
+            full-size, sign-like steps (default scene: traffic-cone IoU 0.31 -> 0.54).
+        patience: stop when the loss has not improved by ``min_improvement`` (relative) for
+            this many iterations (0 = run all ``iters``).
+        min_improvement: see ``patience``.
+    """
+
+    iters: int = 200
+    lr: LearningRates = field(default_factory=LearningRates)
+    adam_eps: float = 1e-6
+    patience: int = 60
+    min_improvement: float = 1e-3
+
+    def __post_init__(self) -> None:
+        if isinstance(self.lr, dict):
+            self.lr = LearningRates(**self.lr)
+        if self.iters < 0:
+            raise ValueError(f"iters must be >= 0 (0 = evaluate the initialisation only), got {self.iters}")
+        if not self.adam_eps > 0:
+            raise ValueError(f"adam_eps must be positive, got {self.adam_eps}")
+
+
+@dataclass
+class LossConfig:
+    """The loss against the ground-truth grid.
+
+    Attributes:
+        kind: ``fit`` (Lovász over all non-noise voxels, empty included — the default) or
+            ``head`` (the reference network's loss, for parity).
+        class_weights: NLL weights of the ``fit`` loss: ``uniform``, ``reference`` (the head
+            loss's table, empty 0.5) or ``balanced`` (``sqrt(median count / count)`` per
+            class present, clipped to [1, 8]: rare, small classes weigh more).
+        sharpness: final occupancy sharpening of the ``fit`` loss (:func:`quadtk.losses.sharpen`),
+            ramped up linearly from 1 over the first ``sharpen_until`` of the run; it moves the
+            loss's optimum towards the argmax (IoU) optimum without changing the primitives.
+        sharpen_until: fraction of the run over which ``sharpness`` is ramped in.
+    """
+
+    kind: str = "fit"
+    class_weights: str = "balanced"
+    sharpness: float = 4.0
+    sharpen_until: float = 0.3
+
+    def __post_init__(self) -> None:
+        if self.kind not in LOSS_KINDS:
+            raise ValueError(f"loss must be one of {', '.join(LOSS_KINDS)}, got {self.kind!r}")
+        if self.class_weights not in CLASS_WEIGHTS:
+            raise ValueError(f"class_weights must be one of {', '.join(CLASS_WEIGHTS)}, got {self.class_weights!r}")
+        if self.sharpness < 1:
+            raise ValueError(f"sharpness must be >= 1, got {self.sharpness}")
+
+
+@dataclass
+class PruneSplitConfig:
+    """Prune-and-split (:mod:`quadtk.fit.fitter`): re-use useless primitives, keeping P.
+
+    Attributes:
+        every: iterations between prune-and-split steps (0 = never).
+        fraction: at most this fraction of P (at least 2 from P = 8 on) is pruned and re-used at
+            each step; only faded primitives and those worth under half a voxel (leave-one-out:
+            redundant or harmful) are pruned.
+        until: fraction of the iterations after which the set of primitives is frozen.
+    """
+
+    every: int = 50
+    fraction: float = 0.05
+    until: float = 0.7
+
+    def __post_init__(self) -> None:
+        if self.every < 0:
+            raise ValueError(f"prune_split.every must be >= 0 (0 = never), got {self.every}")
+        if not 0 <= self.fraction < 0.5:
+            raise ValueError(f"prune_split.fraction must be in [0, 0.5), got {self.fraction}")
+
+
+# group name -> its class; the ranges group is a ParamRanges completed from FIT_RANGES
+_GROUPS = {"optim": OptimConfig, "loss": LossConfig, "prune_split": PruneSplitConfig, "ranges": ParamRanges}
+# flat names of earlier versions -> (group, name)
+_MOVED = {
+    "iters": ("optim", "iters"), "lr": ("optim", "lr"), "adam_eps": ("optim", "adam_eps"),
+    "patience": ("optim", "patience"), "min_improvement": ("optim", "min_improvement"),
+    "class_weights": ("loss", "class_weights"), "sharpness": ("loss", "sharpness"),
+    "sharpen_until": ("loss", "sharpen_until"),
+    "densify_every": ("prune_split", "every"), "densify_fraction": ("prune_split", "fraction"),
+    "densify_until": ("prune_split", "until"),
+    "scale_min": ("ranges", "scale_min"), "scale_max": ("ranges", "scale_max"),
+    "eps_min": ("ranges", "eps_min"), "eps_max": ("ranges", "eps_max"),
+}
+
+
+def _ranges(value) -> ParamRanges:
+    return replace(FIT_RANGES, **value) if isinstance(value, dict) else value
+
+
+@dataclass
 class FitConfig:
     """Everything :func:`quadtk.fit.fit` needs to know besides the grid.
 
     Attributes:
         primitives: number of primitives P (kept constant by pruning-and-splitting).
         shape: ``superquadric`` or ``gaussian`` (eps1 = eps2 = 1, fixed).
-        iters: maximum number of Adam steps.
-        loss: ``fit`` (Lovász over all non-noise voxels, empty included — the default) or
-            ``head`` (the reference network's loss, for parity).
-        scale_min, scale_max: range of the semi-axes in metres.
-        eps_min, eps_max: range of the exponents.
+        ranges: ranges of the semi-axes (metres) and exponents (:data:`FIT_RANGES`).
+        init_eps: initial exponents of superquadrics (boxy shapes fit voxels better).
         threshold: the mixture's contribution threshold tau.
-        densify_every: iterations between prune-and-split steps (0 = never).
-        densify_fraction: at most this fraction of P (at least 2 from P = 8 on) is pruned and
-            re-used at each step; only faded primitives and those worth under half a voxel
-            (leave-one-out: redundant or harmful) are pruned (see :mod:`quadtk.fit.fitter`).
-        densify_until: fraction of ``iters`` after which the set of primitives is frozen.
-        patience: stop when the loss has not improved by ``min_improvement`` (relative) for
-            this many iterations (0 = run all ``iters``).
+        optim: Adam, iterations and stopping (:class:`OptimConfig`).
+        loss: the loss (:class:`LossConfig`).
+        prune_split: prune-and-split (:class:`PruneSplitConfig`).
         eval_every: iterations between IoU/mIoU evaluations for the progress display.
         seed: seeds the initialisation and every random choice.
         device: ``cpu`` or ``cuda``.
-        init_eps: initial exponents of superquadrics (boxy shapes fit voxels better).
-        class_weights: NLL weights of the ``fit`` loss: ``uniform``, ``reference`` (the head
-            loss's table, empty 0.5) or ``balanced`` (``sqrt(median count / count)`` per
-            class present, clipped to [1, 8]: rare, small classes weigh more).
-        adam_eps: Adam's epsilon. Larger than torch's 1e-8 so that primitives whose gradients
-            have faded (a single-voxel cone that already fits) are not pushed around by
-            full-size, sign-like steps (default scene: traffic-cone IoU 0.31 -> 0.54).
-        sharpness: final occupancy sharpening of the ``fit`` loss (:func:`quadtk.losses.sharpen`),
-            ramped up linearly from 1 over the first ``sharpen_until`` of the run; it moves the
-            loss's optimum towards the argmax (IoU) optimum without changing the primitives.
+
+    Groups may be given as dicts (``FitConfig(optim={"iters": 50})``); a ``ranges`` dict is
+    completed from :data:`FIT_RANGES`.
     """
 
     primitives: int = 1600
     shape: str = "superquadric"
-    iters: int = 200
-    loss: str = "fit"
-    scale_min: float = 0.1
-    scale_max: float = 12.0
-    eps_min: float = 0.1
-    eps_max: float = 2.0
+    ranges: ParamRanges = FIT_RANGES
+    init_eps: float = 0.5
     threshold: float = 0.01
-    densify_every: int = 50
-    densify_fraction: float = 0.05
-    densify_until: float = 0.7
-    patience: int = 60
-    min_improvement: float = 1e-3
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    prune_split: PruneSplitConfig = field(default_factory=PruneSplitConfig)
     eval_every: int = 10
     seed: int = 0
     device: str = "cpu"
-    init_eps: float = 0.5
-    sharpness: float = 4.0
-    sharpen_until: float = 0.3
-    class_weights: str = "balanced"
-    adam_eps: float = 1e-6
-    lr: LearningRates = field(default_factory=LearningRates)
 
     def __post_init__(self) -> None:
-        if isinstance(self.lr, dict):
-            self.lr = LearningRates(**self.lr)
+        self.ranges = _ranges(self.ranges)
+        for name in ("optim", "loss", "prune_split"):
+            value = getattr(self, name)
+            if isinstance(value, dict):
+                setattr(self, name, _GROUPS[name](**value))
         if self.primitives < 1:
             raise ValueError(f"primitives must be at least 1, got {self.primitives}")
         if self.shape not in SHAPES:
             raise ValueError(f"shape must be one of {', '.join(SHAPES)}, got {self.shape!r}")
-        if self.loss not in LOSS_KINDS:
-            raise ValueError(f"loss must be one of {', '.join(LOSS_KINDS)}, got {self.loss!r}")
-        if self.iters < 0:
-            raise ValueError(f"iters must be >= 0, got {self.iters}")
-        if not 0 < self.scale_min < self.scale_max:
-            raise ValueError(f"need 0 < scale_min < scale_max, got {self.scale_min}, {self.scale_max}")
-        if not 0 < self.eps_min < self.eps_max <= 4:
-            raise ValueError(f"need 0 < eps_min < eps_max <= 4, got {self.eps_min}, {self.eps_max}")
-        if not 0 <= self.densify_fraction < 0.5:
-            raise ValueError(f"densify_fraction must be in [0, 0.5), got {self.densify_fraction}")
-        if self.class_weights not in CLASS_WEIGHTS:
-            raise ValueError(f"class_weights must be one of {', '.join(CLASS_WEIGHTS)}, got {self.class_weights!r}")
-        if not self.adam_eps > 0:
-            raise ValueError(f"adam_eps must be positive, got {self.adam_eps}")
-        if self.sharpness < 1:
-            raise ValueError(f"sharpness must be >= 1, got {self.sharpness}")
+        if self.eval_every < 1:
+            raise ValueError(f"eval_every must be at least 1, got {self.eval_every}")
         if self.device not in ("cpu", "cuda"):
             raise ValueError(f"device must be cpu or cuda, got {self.device!r}")
 
     def to_dict(self) -> dict:
+        """The settings as nested dicts (what :meth:`from_dict` and the files read)."""
         return asdict(self)
+
+    def updated(self, changes: dict) -> "FitConfig":
+        """A copy with ``changes`` applied; keys name a setting by its path (``"optim.iters"``)."""
+        d = self.to_dict()
+        for key, value in changes.items():
+            *path, name = key.split(".")
+            table = d
+            for part in path:
+                table = table.setdefault(part, {})
+            table[name] = value
+        return FitConfig.from_dict(d)
 
     @classmethod
     def from_dict(cls, d: dict) -> "FitConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
+        """Settings from nested dicts (:meth:`to_dict`); earlier flat names are moved, with a
+        warning each. Unknown names are a ``ValueError`` naming them."""
+        d = dict(d)
+        if isinstance(d.get("loss"), str):  # the loss kind was a flat string
+            d["loss"] = {"kind": d["loss"]}
+            _warn_moved("loss", "loss.kind")
+        for old, (group, name) in _MOVED.items():
+            if old not in d:
+                continue
+            table = d.setdefault(group, {})
+            if not isinstance(table, dict):
+                raise ValueError(f"fit setting {group} must be a table")
+            if name in table:
+                raise ValueError(f"fit setting {old!r} given twice (also as {group}.{name})")
+            d[group] = {**table, name: d.pop(old)}
+            _warn_moved(old, f"{group}.{name}")
+        unknown = sorted(set(d) - {f.name for f in fields(cls)})
+        for group, kind in _GROUPS.items():
+            table = d.get(group)
+            if table is None:
+                continue
+            if not isinstance(table, dict):
+                raise ValueError(f"fit setting {group} must be a table")
+            unknown += [f"{group}.{k}" for k in sorted(set(table) - {f.name for f in fields(kind)})]
+            lr = table.get("lr") if group == "optim" else None
+            if lr is not None:
+                if not isinstance(lr, dict):
+                    raise ValueError("fit setting optim.lr must be a table")
+                unknown += [f"optim.lr.{k}" for k in sorted(set(lr) - {f.name for f in fields(LearningRates)})]
         if unknown:
             raise ValueError(f"unknown fit setting(s): {', '.join(unknown)}")
         return cls(**d)
@@ -140,3 +274,7 @@ class FitConfig:
             return cls.from_dict(d)
         except (TypeError, ValueError) as e:
             raise ValueError(f"{p}: {e}") from None
+
+
+def _warn_moved(old: str, new: str) -> None:
+    warnings.warn(f"fit setting {old!r} is now {new!r}", FutureWarning, stacklevel=3)

@@ -1,15 +1,15 @@
 """Fit a semantic superquadric mixture to a voxel grid by gradient descent through the mixture op.
 
 The loop: activate the raw parameters, evaluate :func:`quadtk.superquadric_mixture`, take
-the loss against the grid's labels, step Adam. Every ``densify_every`` iterations (until
-``densify_until`` of the run) the primitives are *pruned and split*, keeping P constant:
+the loss against the grid's labels, step Adam. Every ``prune_split.every`` iterations (until
+``prune_split.until`` of the run) the primitives are *pruned and split*, keeping P constant:
 
 1. each primitive's mass ``sum_v q_i(v)`` and error mass ``sum_v q_i(v) [v mispredicted]``
    are read off the kernels' backward (gradients with respect to the opacities), and its
    *worth* is counted by leaving it out (:func:`leave_one_out_worth`): the voxels occupied in
    the ground truth that only it keeps predicted occupied, minus the empty ones that only it
    keeps occupied — exact, from ``1 - p' = (1 - p) / (1 - q_i)`` over its support pairs;
-2. up to ``k = densify_fraction * P`` (at least 2 from P = 8 on, at most the number of
+2. up to ``k = prune_split.fraction * P`` (at least 2 from P = 8 on, at most the number of
    primitives with an error mass over 2 voxels) primitives are removed: first the faded ones
    (opacity below ``PRUNE_OPACITY``), then those worth less than ``PRUNE_MASS`` = half a voxel
    (worth 0: fully overlapped by others, or covering only voxels still predicted empty; below
@@ -26,8 +26,8 @@ the loss against the grid's labels, step Adam. Every ``densify_every`` iteration
    region of a class gets at least one primitive where the slots allow (largest regions first),
    sized and oriented to the region, with the region's class.
 
-Adam's moments are reset for every slot that changed. The run stops at ``iters``, or when
-the loss has not improved by ``min_improvement`` (relative) for ``patience`` iterations.
+Adam's moments are reset for every slot that changed. The run stops at ``optim.iters``, or when
+the loss has not improved by ``optim.min_improvement`` (relative) for ``optim.patience`` iterations.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ import torch
 
 from ..core.classes import EMPTY
 from ..core.grid import GridSpec
-from ..core.superquadrics import ParamRanges, Superquadrics, deactivate, quat_to_matrix
+from ..core.superquadrics import Superquadrics, deactivate, quat_to_matrix
 from ..losses import LOSSES
 from ..metrics import OccupancyMetrics, occupancy_metrics
 from ..ops import superquadric_mixture
@@ -99,25 +99,25 @@ class _Model:
     def __init__(self, init: Superquadrics, grid: GridSpec, cfg: FitConfig, device):
         self.grid = grid
         self.cfg = cfg
-        self.ranges = ParamRanges(cfg.scale_min, cfg.scale_max, cfg.eps_min, cfg.eps_max)
+        self.ranges = cfg.ranges
         self.lo = torch.tensor(grid.origin, device=device)
         self.hi = torch.tensor(grid.upper, device=device)
         self.params = {k: v.detach().to(device).clone().requires_grad_(True) for k, v in self._encode(init.to(device)).items()}
-        lr = cfg.lr
+        lr = cfg.optim.lr
         rates = {"means": lr.means, "log_scales": lr.scales, "quats": lr.quats, "opacity": lr.opacity,
                  "semantics": lr.semantics}
         if cfg.shape == "superquadric":
             rates["eps"] = lr.eps
         self.opt = torch.optim.Adam([{"params": [self.params[k]], "lr": r} for k, r in rates.items()],
-                                    eps=cfg.adam_eps)
-        steps = max(cfg.iters, 1)
+                                    eps=cfg.optim.adam_eps)
+        steps = max(cfg.optim.iters, 1)
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, lambda i: 0.1 ** min(i / steps, 1.0))
 
     def _encode(self, sq: Superquadrics) -> dict[str, torch.Tensor]:
         raw = deactivate(sq, self.grid, self.ranges)
         return {
             "means": sq.means.clone(),
-            "log_scales": torch.log(sq.scales.clamp(self.cfg.scale_min, self.cfg.scale_max)),
+            "log_scales": torch.log(sq.scales.clamp(self.ranges.scale_min, self.ranges.scale_max)),
             "quats": raw.quats,
             "eps": raw.eps,
             "opacity": raw.opacity,
@@ -226,7 +226,8 @@ def densify(model: _Model, pred: torch.Tensor, target: torch.Tensor, valid: torc
     """
     cfg = model.cfg
     P = cfg.primitives
-    k = max(int(cfg.densify_fraction * P), 2 if P >= 8 and cfg.densify_fraction > 0 else 0)  # small P: 1 split + 1 re-seed
+    fraction = cfg.prune_split.fraction
+    k = max(int(fraction * P), 2 if P >= 8 and fraction > 0 else 0)  # small P: 1 split + 1 re-seed
     wrong = (pred != target) & (target != 0)
     if valid is not None:
         wrong &= valid
@@ -259,7 +260,7 @@ def densify(model: _Model, pred: torch.Tensor, target: torch.Tensor, valid: torc
     axis = s.argmax(-1)
     ar = torch.arange(n_split)
     offset = R[ar, :, axis] * (0.5 * s[ar, axis])[:, None]
-    s[ar, axis] = (0.5 * s[ar, axis]).clamp_min(cfg.scale_min)
+    s[ar, axis] = (0.5 * s[ar, axis]).clamp_min(model.ranges.scale_min)
     halves = [sq.select(parents).replace(means=(sq.means[0, parents] + sign * offset)[None], scales=s[None])
               for sign in (1.0, -1.0)]
     model.write(parents, halves[0])
@@ -316,15 +317,15 @@ def fit(
 
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed + 1)
-    ranges = ParamRanges(cfg.scale_min, cfg.scale_max, cfg.eps_min, cfg.eps_max)
     eps0 = 1.0 if cfg.shape == "gaussian" else cfg.init_eps
     start = init if init is not None else initialize(target, grid, cfg.primitives, valid=valid_t, eps=eps0,
-                                                      ranges=ranges, seed=cfg.seed)
+                                                      ranges=cfg.ranges, seed=cfg.seed)
     if start.num_primitives != cfg.primitives:
         raise ValueError(f"init has {start.num_primitives} primitives, config asks for {cfg.primitives}")
     model = _Model(start, grid, cfg, device)
-    loss_fn = LOSSES[cfg.loss]
-    weights = nll_weights(cfg.class_weights, target, valid_t)
+    loss_cfg, optim, prune = cfg.loss, cfg.optim, cfg.prune_split
+    loss_fn = LOSSES[loss_cfg.kind]
+    weights = nll_weights(loss_cfg.class_weights, target, valid_t)
     weights = None if weights is None else weights.to(device)
     target_d = target.to(device)[None]
     valid_d = None if valid_t is None else valid_t.to(device)[None]
@@ -332,13 +333,14 @@ def fit(
     t0 = time.perf_counter()
     history: list[dict] = []
     best, since_best, stopped = math.inf, 0, "iters"
-    densify_stop = int(cfg.densify_until * cfg.iters)
+    densify_stop = int(prune.until * optim.iters)
     it = 0
-    for it in range(1, cfg.iters + 1):
+    for it in range(1, optim.iters + 1):
         out = superquadric_mixture(model.superquadrics(), grid, threshold=cfg.threshold, check=False)
-        if cfg.loss == "fit":
-            ramp = min(1.0, it / max(1.0, cfg.sharpen_until * cfg.iters))
-            loss = loss_fn(out, target_d, valid_d, weights=weights, sharpness=1.0 + (cfg.sharpness - 1.0) * ramp)
+        if loss_cfg.kind == "fit":
+            ramp = min(1.0, it / max(1.0, loss_cfg.sharpen_until * optim.iters))
+            loss = loss_fn(out, target_d, valid_d, weights=weights,
+                           sharpness=1.0 + (loss_cfg.sharpness - 1.0) * ramp)
         else:
             loss = loss_fn(out, target_d, valid_d)
         model.opt.zero_grad(set_to_none=True)
@@ -347,11 +349,11 @@ def fit(
         lv = float(loss.detach())
         if not math.isfinite(lv):
             raise FloatingPointError(f"the loss became {lv} at iteration {it}")
-        if lv < best * (1 - cfg.min_improvement):
+        if lv < best * (1 - optim.min_improvement):
             best, since_best = lv, 0
         else:
             since_best += 1
-        do_densify = cfg.densify_every and it % cfg.densify_every == 0 and it <= densify_stop
+        do_densify = prune.every and it % prune.every == 0 and it <= densify_stop
         if it % cfg.eval_every == 0 or it == 1 or do_densify:
             pred = out.labels()[0].detach().cpu()
             m = occupancy_metrics(pred, target, valid_t)
@@ -363,7 +365,7 @@ def fit(
             history.append(rec)
             if progress:
                 progress(rec)
-        if cfg.patience and since_best >= cfg.patience and it > densify_stop:
+        if optim.patience and since_best >= optim.patience and it > densify_stop:
             stopped = "converged"
             break
 
@@ -392,7 +394,7 @@ def fit(
 
 
 def nll_weights(kind: str, target: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor | None:
-    """``(18,)`` NLL class weights of the fit loss (``None`` = uniform); see ``FitConfig.class_weights``."""
+    """``(18,)`` NLL class weights of the fit loss (``None`` = uniform); see ``LossConfig.class_weights``."""
     if kind == "uniform":
         return None
     if kind == "reference":
