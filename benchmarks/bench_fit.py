@@ -2,7 +2,7 @@
 
     TI_SKIP_VERSION_CHECK=ON QUADTK_THREADS=2 .venv/bin/python -m benchmarks.bench_fit [--iters 150]
 
-Measures IoU, mIoU, fit time and primitive-voxel pairs of :func:`quadtk.fit.fit` for
+Measures IoU, mIoU, fit time and hull pairs (``FitResult.hull_pairs``) of :func:`quadtk.fit.fit` for
 ``shape="superquadric"`` and ``shape="gaussian"`` (eps1 = eps2 = 1 fixed), in one run:
 
 1. **Losses.** At one budget (``--loss-p``, default P=64 on the crop) both losses, ``fit`` and
@@ -203,7 +203,7 @@ def run_fit(labels, grid, shape: str, loss: str, P: int, iters: int, scale_max: 
     res = fit(labels, grid, cfg)
     cpu = time.process_time() - c0
     return {"shape": shape, "loss": loss, "P": P, "iou": res.metrics.iou, "miou": res.metrics.miou,
-            "seconds": res.seconds, "cpu": cpu, "pairs": res.pairs, "iterations": res.iterations,
+            "seconds": res.seconds, "cpu": cpu, "hull_pairs": res.hull_pairs, "iterations": res.iterations,
             "stopped": res.stopped, "confusion": res.metrics.confusion.clone(), "prediction": res.prediction}
 
 
@@ -225,7 +225,7 @@ def summarise(rows: list[dict]) -> dict:
         "iou_min": min(r["iou"] for r in rows), "iou_max": max(r["iou"] for r in rows),
         "miou_min": min(r["miou"] for r in rows), "miou_max": max(r["miou"] for r in rows),
         "pooled_iou": pooled.iou, "pooled_miou": pooled.miou, "per_class": pooled.per_class,
-        "seconds": _mean(rows, "seconds"), "cpu": _mean(rows, "cpu"), "pairs": _mean(rows, "pairs"),
+        "seconds": _mean(rows, "seconds"), "cpu": _mean(rows, "cpu"), "hull_pairs": _mean(rows, "hull_pairs"),
         "iterations": _mean(rows, "iterations"),
     }
 
@@ -350,23 +350,23 @@ def tables(res: dict) -> dict[str, tuple[list[str], list[list[str]]]]:
     area = res["area_ratio"]
     n = len(res["seeds"])
     hdr = ["shape", "loss", "P crop", "IoU (mean)", "mIoU (mean)", "IoU pooled", "mIoU pooled", "fit s", "CPU s",
-           "pairs", "iters"]
+           "hull pairs", "iters"]
     rows = []
     for (shape, loss), s in res["loss_table"].items():
         mark = " (used)" if res["best_loss"][shape] == loss else ""
         rows.append([shape, loss + mark, str(res["loss_p"]), _f(s["iou"]), _f(s["miou"]), _f(s["pooled_iou"]),
-                     _f(s["pooled_miou"]), _f(s["seconds"], 1), _f(s["cpu"], 1), _pairs(s["pairs"]),
+                     _f(s["pooled_miou"]), _f(s["seconds"], 1), _f(s["cpu"], 1), _pairs(s["hull_pairs"]),
                      _f(s["iterations"], 0)])
     T["losses"] = (hdr, rows)
     hdr = ["shape (loss)", "P crop", "≙ P full grid", "IoU mean [min, max]", "mIoU mean [min, max]", "IoU pooled",
-           "mIoU pooled", "fit s", "CPU s", "pairs", "iters"]
+           "mIoU pooled", "fit s", "CPU s", "hull pairs", "iters"]
     rows = []
     for (shape, P), s in res["sweep"].items():
         rows.append([f"{shape} ({res['best_loss'][shape]})", str(P), f"{P * area:.0f}",
                      f"{_f(s['iou'])} [{_f(s['iou_min'])}, {_f(s['iou_max'])}]",
                      f"{_f(s['miou'])} [{_f(s['miou_min'])}, {_f(s['miou_max'])}]",
                      _f(s["pooled_iou"]), _f(s["pooled_miou"]), _f(s["seconds"], 1), _f(s["cpu"], 1),
-                     _pairs(s["pairs"]), _f(s["iterations"], 0)])
+                     _pairs(s["hull_pairs"]), _f(s["iterations"], 0)])
     T["sweep"] = (hdr, rows)
     # superquadric minus gaussian, per budget
     hdr = ["P crop", "ΔIoU mean (SQ − G)", "ΔmIoU mean (SQ − G)", "scenes where SQ mIoU > G", "fit time ratio SQ / G"]
@@ -386,7 +386,7 @@ def tables(res: dict) -> dict[str, tuple[list[str], list[list[str]]]]:
     rows = [[c, _f(a[c]), _f(b[c])] for c in CLASS_NAMES[1:17] if a[c] is not None or b[c] is not None]
     T["per_class"] = (hdr, rows)
     hdr = ["object", "occupied voxels", "thin voxels", "shape (loss)", "P", "IoU", "thin recall", "thin IoU",
-           "thin recovered", "fit s", "pairs", "iters"]
+           "thin recovered", "fit s", "hull pairs", "iters"]
     rows = []
     objs = {o["name"]: o for o in res["objects"]}
     for r in res["object_rows"]:
@@ -394,27 +394,27 @@ def tables(res: dict) -> dict[str, tuple[list[str], list[list[str]]]]:
         rows.append([r["object"], str(o["occupied"]), str(o["thin_voxels"]), f"{r['shape']} ({r['loss']})", str(r["P"]),
                      _f(r["iou"]), _f(r["thin_recall"]), _f(r["thin_iou"]),
                      "yes" if r["thin_recall"] >= 0.5 and r["thin_iou"] >= 0.5 else "no", _f(r["seconds"], 1),
-                     _pairs(r["pairs"]), str(r["iterations"])])
+                     _pairs(r["hull_pairs"]), str(r["iterations"])])
     T["objects"] = (hdr, rows)
     if res["full_rows"]:
         hdr = ["shape (loss)", "P", "IoU mean [min, max]", "mIoU mean [min, max]", "mIoU pooled", "fit s mean",
-               "fit s max", "pairs", "iters"]
+               "fit s max", "hull pairs", "iters"]
         rows = []
         for (shape, P), s in res["full"].items():
             rs = [r for r in res["full_rows"] if r["shape"] == shape and r["P"] == P]
             rows.append([f"{shape} ({res['best_loss'][shape]})", str(P),
                          f"{_f(s['iou'])} [{_f(s['iou_min'])}, {_f(s['iou_max'])}]",
                          f"{_f(s['miou'])} [{_f(s['miou_min'])}, {_f(s['miou_max'])}]", _f(s["pooled_miou"]),
-                         _f(s["seconds"], 1), _f(max(r["seconds"] for r in rs), 1), _pairs(s["pairs"]),
+                         _f(s["seconds"], 1), _f(max(r["seconds"] for r in rs), 1), _pairs(s["hull_pairs"]),
                          _f(s["iterations"], 0)])
         T["full"] = (hdr, rows)
-        hdr = ["seed", "shape", "P", "IoU", "mIoU", "fit s", "pairs", "iters", "lowest classes"]
+        hdr = ["seed", "shape", "P", "IoU", "mIoU", "fit s", "hull pairs", "iters", "lowest classes"]
         rows = []
         for r in res["full_rows"]:
             pc = OccupancyMetrics(r["confusion"]).per_class
             low = sorted((v, c) for c, v in pc.items() if v is not None)[:2]
             rows.append([str(r["seed"]), r["shape"], str(r["P"]), _f(r["iou"]), _f(r["miou"]), _f(r["seconds"], 1),
-                         _pairs(r["pairs"]), str(r["iterations"]), ", ".join(f"{c} {v:.2f}" for v, c in low)])
+                         _pairs(r["hull_pairs"]), str(r["iterations"]), ", ".join(f"{c} {v:.2f}" for v, c in low)])
         T["full_runs"] = (hdr, rows)
         Pc = _class_budget(res["full_budgets"])
         a, b = res["full"][("superquadric", Pc)], res["full"][("gaussian", Pc)]
@@ -452,8 +452,9 @@ def section(res: dict, T: dict, meta: dict) -> str:
          f"200x200 area, so P on the crop has the primitive density of {area:.2f}·P on the full grid (column "
          f"'≙ P full grid'). 'mean' = mean of the per-scene scores [min, max over scenes]; 'pooled' = confusion "
          f"matrices summed over the scenes (SurroundOcc dataset-style mIoU over classes 1..16). fit s = wall-clock "
-         f"`FitResult.seconds`, CPU s = process CPU time of the fit (both threads), pairs = primitive-voxel pairs "
-         f"evaluated (inside the support boxes) by the final primitives. Kernels compiled by untimed warm-up fits "
+         f"`FitResult.seconds`, CPU s = process CPU time of the fit (both threads), hull pairs = primitive-voxel "
+         f"pairs the kernels visit for the final primitives (the voxels in the axis-aligned hulls of their support "
+         f"boxes, `FitResult.hull_pairs`). Kernels compiled by untimed warm-up fits "
          f"({res['warmup_s']:.0f} s) first.",
          "",
          f"### Loss, at P={res['loss_p']} on the crop (≙ {res['loss_p'] * area:.0f} on the full grid)",

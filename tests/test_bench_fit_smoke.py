@@ -14,7 +14,7 @@ def test_bench_fit_quick_runs(tmp_path):
     assert set(r["sweep"]) == {(s, p) for s in bench_fit.SHAPES for p in (4, 8)}
     for x in r["sweep_rows"]:
         assert x["loss"] == r["best_loss"][x["shape"]]
-        assert 0 <= x["iou"] <= 1 and 0 <= x["miou"] <= 1 and x["pairs"] > 0 and x["iterations"] >= 1
+        assert 0 <= x["iou"] <= 1 and 0 <= x["miou"] <= 1 and x["hull_pairs"] > 0 and x["iterations"] >= 1
     # objects: 3 objects x 2 shapes x 2 budgets, with a thin part of at most 2 voxels
     assert len(r["object_rows"]) == 3 * 2 * 2
     assert all(o["thin_voxels"] > 0 and 1 <= o["thin_thickness"] <= 2 for o in r["objects"])

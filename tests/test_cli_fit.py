@@ -155,11 +155,11 @@ def test_cli_fit_end_to_end_for_each_shape(tmp_path, shape):
     for out in (tmp_path / "one", tmp_path / "many" / "a", tmp_path / "many" / "b"):
         metrics = json.loads((out / "metrics.json").read_text())
         assert metrics["shape"] == shape and metrics["config"]["shape"] == shape
-        assert metrics["primitives"] == 6 and metrics["iterations"] == 4 and metrics["pairs"] > 0
+        assert metrics["primitives"] == 6 and metrics["iterations"] == 4 and metrics["hull_pairs"] > 0
         assert metrics["config"]["optim"]["iters"] == 4 and metrics["config"]["ranges"]["scale_max"] == 4.0
         sq, grid, info = load_primitives(out / "primitives.safetensors")
         assert grid == GRID and sq.num_primitives == 6 and info["shape"] == shape
-        assert info["extra"]["metrics"]["pairs"] == metrics["pairs"]
+        assert info["extra"]["metrics"]["hull_pairs"] == metrics["hull_pairs"]
         if shape == "gaussian":
             assert torch.all(sq.eps1 == 1) and torch.all(sq.eps2 == 1)
     pred = load_grid(tmp_path / "one" / "prediction.npz").labels

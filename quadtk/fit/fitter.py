@@ -63,7 +63,9 @@ class FitResult:
         prediction: ``(X, Y, Z)`` uint8 predicted labels.
         history: one dict per evaluation (iteration, loss, iou, miou, seconds).
         iterations: Adam steps taken; seconds: wall time of the fit.
-        pairs: primitive-voxel pairs with a contribution in the final evaluation.
+        hull_pairs: primitive-voxel pairs the kernels visit for the final primitives: the voxels
+            in the axis-aligned hulls of their support boxes (:func:`_count_hull_pairs`), an
+            upper bound on the pairs with a contribution and the measure of a fit's cost.
     """
 
     superquadrics: Superquadrics
@@ -72,7 +74,7 @@ class FitResult:
     history: list[dict] = field(default_factory=list)
     iterations: int = 0
     seconds: float = 0.0
-    pairs: int = 0
+    hull_pairs: int = 0
     stopped: str = "iters"
 
     def summary(self) -> dict:
@@ -81,7 +83,7 @@ class FitResult:
             "primitives": self.superquadrics.num_primitives,
             "iterations": self.iterations,
             "seconds": round(self.seconds, 3),
-            "pairs": self.pairs,
+            "hull_pairs": self.hull_pairs,
             "stopped": self.stopped,
         }
 
@@ -373,7 +375,7 @@ def fit(
         sq = model.superquadrics().detach()
         out = superquadric_mixture(sq, grid, threshold=cfg.threshold, check=False)
         pred = out.labels()[0].cpu()
-        pairs = _count_pairs(sq, grid, cfg.threshold)
+        hull_pairs = _count_hull_pairs(sq, grid, cfg.threshold)
     seconds = time.perf_counter() - t0
     metrics = occupancy_metrics(pred, target, valid_t)
     final = {"iteration": it, "loss": history[-1]["loss"] if history else float("nan"), "iou": metrics.iou,
@@ -388,7 +390,7 @@ def fit(
         history=history,
         iterations=it,
         seconds=seconds,
-        pairs=pairs,
+        hull_pairs=hull_pairs,
         stopped=stopped,
     )
 
@@ -413,8 +415,9 @@ def nll_weights(kind: str, target: torch.Tensor, valid: torch.Tensor | None) -> 
 
 
 @torch.no_grad()
-def _count_pairs(sq: Superquadrics, grid: GridSpec, threshold: float) -> int:
-    """Primitive-voxel pairs inside the support boxes (what the kernels evaluate)."""
+def _count_hull_pairs(sq: Superquadrics, grid: GridSpec, threshold: float) -> int:
+    """Primitive-voxel pairs in the axis-aligned hulls of the support boxes (the voxels the kernels
+    visit; they test the oriented box and evaluate only inside it)."""
     from ..core.superquadrics import world_to_local
     from ..ops.support import plan_support
 

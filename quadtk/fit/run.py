@@ -4,7 +4,7 @@ Outputs of one fit, in its output folder:
 
 - ``primitives.safetensors`` — the superquadrics (:mod:`quadtk.io.primitives`), with the
   fit's settings and metrics in the metadata;
-- ``metrics.json`` — IoU, mIoU, per-class IoU, primitives, iterations, time, pairs, source,
+- ``metrics.json`` — IoU, mIoU, per-class IoU, primitives, iterations, time, hull pairs, source,
   settings (written last: a folder with ``metrics.json`` is a finished fit);
 - ``prediction.npy`` / ``.npz`` (optional) — the predicted grid in the input's format.
 
