@@ -27,7 +27,7 @@ def fit_command(
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output folder (default out/fit/<name>).")] = None,
     primitives: Annotated[Optional[int], typer.Option("--primitives", "-p", help="Number of primitives P (default 1600).")] = None,
     shape: Annotated[Optional[str], typer.Option(help="superquadric (default), or gaussian (eps fixed to 1).")] = None,
-    iters: Annotated[Optional[int], typer.Option(help="Maximum Adam steps (default 200).")] = None,
+    iters: Annotated[Optional[int], typer.Option(help="Maximum Adam steps (default 200; 0 = evaluate the initialisation only).")] = None,
     loss: Annotated[Optional[str], typer.Option(help="fit (default: penalises false positives) or head (reference).")] = None,
     device: Annotated[Optional[str], typer.Option(help="cpu or cuda.")] = None,
     seed: Annotated[Optional[int], typer.Option(help="Random seed (default 0).")] = None,
@@ -114,8 +114,11 @@ def _dataset(source, out, cfg, shard, force, save_prediction, quiet):
                              on_frame=on_frame)
     except ValueError as e:
         fail(str(e))
+    means = ""
+    if report.done:
+        means = f"; over the {len(report.done)} fitted: mean IoU {report.mean('iou'):.4f}, mean mIoU {report.mean('miou'):.4f}"
     console.print(f"shard {sh[0]}/{sh[1]}: {len(report.done)} fitted, {len(report.skipped)} already done, "
-                  f"{len(report.failed)} failed; mean IoU {report.mean('iou'):.4f}, mean mIoU {report.mean('miou'):.4f}")
+                  f"{len(report.failed)} failed{means}")
     if report.failed:
         raise typer.Exit(1)
 

@@ -1,6 +1,7 @@
 """The ``quadtk fit`` command (cli/fit.py): outputs, errors, dataset mode, real formats, --help."""
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -49,6 +50,7 @@ def test_cli_fit_bad_input(tmp_path):
         (["fit", str(tmp_path / "junk.npy")], 1),
         (["fit", "--shape", "blob"], 2),
         (["fit", "--config", str(tmp_path / "nope.toml")], 2),
+        (["fit", "--iters", "-1"], 2),
         (["fit", "--threads", "-2"], 2),
         (["fit", "--scale-min", "20"], 2),
     ]:
@@ -70,11 +72,12 @@ def test_cli_dataset_mode_resumes_shards_and_reports_failures(tmp_path):
     base = ["fit", str(data), "--out", str(out), "-p", "6", "--iters", "5", "--scale-max", "4"]
     res = runner.invoke(_app(), base)
     assert res.exit_code == 1, res.output  # one frame failed
-    assert "2 fitted" in res.output and "1 failed" in res.output
+    assert "2 fitted" in res.output and "1 failed" in res.output and "over the 2 fitted: mean IoU" in res.output
     assert (out / "a" / "metrics.json").exists() and (out / "b" / "metrics.json").exists()
     assert "c:" in (out / "failures.log").read_text()
     res = runner.invoke(_app(), base + ["--shard", "0/2"])
     assert "already done" in res.output and "0 fitted" in res.output
+    assert "nan" not in res.output and "mean" not in res.output  # no frame fitted now: no mean
     res = runner.invoke(_app(), base + ["--shard", "3/2"])
     assert res.exit_code == 2 and "shard" in res.output
 
@@ -133,7 +136,7 @@ def test_cli_fit_help_states_the_config_defaults():
         assert m and float(m.group(1)) == float(value), (name, helps[name])
     assert f"{cfg.shape} (default)" in helps["shape"]
     assert f"{cfg.loss.kind} (default" in helps["loss"]
-    assert "0 = all cores" in helps["threads"]
+    assert "0 = evaluate the initialisation only" in helps["iters"] and "0 = all cores" in helps["threads"]
 
 
 @pytest.mark.parametrize("shape", ["superquadric", "gaussian"])
@@ -166,6 +169,19 @@ def test_cli_fit_end_to_end_for_each_shape(tmp_path, shape):
     sq, _, info = load_primitives(tmp_path / "one" / "primitives.safetensors")
     again = superquadric_mixture(sq, GRID, threshold=info["extra"]["config"]["threshold"]).labels()[0]
     assert np.array_equal(again.numpy(), pred)
+
+
+def test_cli_fit_zero_iterations_and_all_cores(tmp_path):
+    """--iters 0 evaluates the initialisation; --threads 0 uses all cores."""
+    _, labels = known_scene()
+    src = grid_file(tmp_path / "scene.npz", labels)
+    out = tmp_path / "out"
+    res = CliRunner().invoke(_app(), ["fit", str(src), "--out", str(out), "-p", "6", "--iters", "0", "--threads", "0",
+                                      "--quiet"])
+    torch.set_num_threads(int(os.environ["QUADTK_THREADS"]))  # the suite's thread count again
+    assert res.exit_code == 0, res.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["iterations"] == 0 and 0 < metrics["iou"] < 1
 
 
 def test_cli_fit_reads_earlier_flat_config_names_with_a_warning(tmp_path):

@@ -34,6 +34,17 @@ def test_fit_is_reproducible_and_gaussians_keep_eps_one():
     assert torch.all(a.superquadrics.eps1 == 1) and torch.all(a.superquadrics.eps2 == 1)
 
 
+def test_zero_iterations_evaluate_the_initialisation():
+    _, labels = known_scene()
+    res = fit(labels, GRID, FitConfig(primitives=6, seed=2, optim={"iters": 0}))
+    init = initialize(labels, GRID, 6, seed=2)
+    assert res.iterations == 0 and res.stopped == "iters"
+    torch.testing.assert_close(res.superquadrics.means, init.means, rtol=0, atol=1e-6)
+    torch.testing.assert_close(res.superquadrics.semantics, init.semantics, rtol=0, atol=1e-6)
+    assert 0 < res.metrics.iou < 1 and res.hull_pairs > 0
+
+
+
 def test_bad_input_to_fit():
     labels = torch.full(GRID.shape, 17, dtype=torch.uint8)
     with pytest.raises(ValueError, match="no occupied voxel"):

@@ -141,14 +141,18 @@ def dataset_frames(source: Path) -> list[tuple[str, Path]]:
 
 @dataclass
 class DatasetReport:
+    """What :func:`fit_dataset` did: frames fitted now (``done``, with their ``metrics``), already
+    finished before (``skipped``) and failed (``(name, reason)``)."""
+
     done: list[str]
     skipped: list[str]
     failed: list[tuple[str, str]]
     metrics: list[dict]
 
-    def mean(self, key: str) -> float:
+    def mean(self, key: str) -> float | None:
+        """Mean of ``key`` (``iou``, ``miou``) over the frames fitted now; ``None`` without one."""
         vals = [m[key] for m in self.metrics if isinstance(m.get(key), float) and m[key] == m[key]]
-        return float(np.mean(vals)) if vals else float("nan")
+        return float(np.mean(vals)) if vals else None
 
 
 def fit_dataset(source, out_dir, cfg: FitConfig, *, shard: tuple[int, int] = (0, 1), overwrite: bool = False,
