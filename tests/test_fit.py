@@ -1,6 +1,11 @@
 """The fitter (quadtk.fit.fitter): recovery of a known scene, reproducibility, prune-and-split."""
 
+import json
 import math
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -137,3 +142,49 @@ def test_prune_and_split_reuses_useless_primitives(kind):
     assert torch.isclose(op, torch.tensor(RESEED_OPACITY)).sum() == 1  # one slot re-seeded ...
     cls = after.semantics[0].argmax(-1)
     assert set(cls[[0, 1]].tolist()) <= {4, 10}  # ... both with a class of the missed voxels
+
+
+# A fit in a fresh process: a hollow building (its faces are found by RANSAC), a car, a cone and a
+# sparse bush (never fitted exactly), through two prune-and-split steps; prints a digest of the
+# primitives and the history.
+_FIT_IN_A_PROCESS = """
+import hashlib, json, torch
+from quadtk import GridSpec
+from quadtk.fit import FitConfig, fit
+from quadtk.ops.runtime import set_threads
+set_threads(2)
+grid = GridSpec((0.0, 0.0, 0.0), 0.5, (28, 24, 10))
+labels = torch.full(grid.shape, 17, dtype=torch.uint8)
+labels[2:20, 2:16, 0:8] = 15
+labels[3:19, 3:15, 0:7] = 17
+labels[21:26, 17:22, 0:3] = 4
+labels[22:24, 4:6, 0:2] = 8
+bush = torch.rand(10, 6, 4, generator=torch.Generator().manual_seed(0)) < 0.5
+labels[4:14, 17:23, 0:4][bush] = 16
+cfg = FitConfig(primitives=24, eval_every=6, seed=5, optim={"iters": 14}, prune_split={"every": 6, "until": 1.0})
+res = fit(labels, grid, cfg)
+h = hashlib.sha256()
+for name, t in res.superquadrics.tensors().items():
+    h.update(name.encode() + t.numpy().tobytes())
+steps = [r for r in res.history if "pruned" in r]
+print(json.dumps({"digest": h.hexdigest(), "steps": [[r["pruned"], r["reseeded"]] for r in steps],
+                  "loss": [r["loss"] for r in res.history[:-1]], "iou": res.metrics.iou}))
+"""
+
+
+def test_fits_in_separate_processes_are_bit_identical():
+    """Same seed, threads and machine: the same primitives, bit for bit, through the
+    initialisation's RANSAC planes and prune-and-split (both processes run at once)."""
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": str(root), "QUADTK_THREADS": "2"}
+    procs = [subprocess.Popen([sys.executable, "-c", _FIT_IN_A_PROCESS], cwd=root, env=env, text=True,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE) for _ in range(2)]
+    outs = []
+    for p in procs:
+        out, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err
+        outs.append(json.loads(out.strip().splitlines()[-1]))
+    a, b = outs
+    assert len(a["steps"]) == 2 and a["steps"][0][1] > 0, a  # the first step pruned and re-seeded
+    assert a == b
+
