@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -26,7 +27,7 @@ def fit_command(
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output folder (default out/fit/<name>).")] = None,
     primitives: Annotated[Optional[int], typer.Option("--primitives", "-p", help="Number of primitives P (default 1600).")] = None,
     shape: Annotated[Optional[str], typer.Option(help="superquadric (default), or gaussian (eps fixed to 1).")] = None,
-    iters: Annotated[Optional[int], typer.Option(help="Maximum Adam steps (default 200).")] = None,
+    iters: Annotated[Optional[int], typer.Option(help="Maximum Adam steps (default 200; 0 = evaluate the initialisation only).")] = None,
     loss: Annotated[Optional[str], typer.Option(help="fit (default: penalises false positives) or head (reference).")] = None,
     device: Annotated[Optional[str], typer.Option(help="cpu or cuda.")] = None,
     seed: Annotated[Optional[int], typer.Option(help="Random seed (default 0).")] = None,
@@ -37,21 +38,24 @@ def fit_command(
     voxel_size: Annotated[Optional[float], typer.Option(help="Voxel size for dense volumes without one.")] = None,
     save_prediction: Annotated[bool, typer.Option("--save-prediction", help="Also write the predicted grid.")] = False,
     shard: Annotated[Optional[str], typer.Option(help="Dataset mode: this process's share i/n (default torchrun's RANK/WORLD_SIZE).")] = None,
-    threads: Annotated[Optional[int], typer.Option(help="CPU threads (default QUADTK_THREADS or all cores).")] = None,
+    threads: Annotated[Optional[int], typer.Option(help="CPU threads (default QUADTK_THREADS or all cores; 0 = all cores).")] = None,
     force: Annotated[bool, typer.Option("--force", help="Replace existing outputs.")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar or table.")] = False,
 ) -> None:
     from quadtk.fit import FitConfig
-    from quadtk.fit.run import FitInput, builtin_scene, fit_one, set_threads
+    from quadtk.fit.run import FitInput, builtin_scene, fit_one
     from quadtk.io import GridFormatError, load_grid
+    from quadtk.ops.runtime import set_threads
 
     try:
-        cfg = FitConfig.from_file(config) if config else FitConfig()
-        overrides = dict(primitives=primitives, shape=shape, iters=iters, loss=loss, device=device, seed=seed,
-                         scale_min=scale_min, scale_max=scale_max)
-        d = cfg.to_dict()
-        d.update({k: v for k, v in overrides.items() if v is not None})
-        cfg = FitConfig.from_dict(d)
+        with warnings.catch_warnings(record=True) as moved:
+            warnings.simplefilter("always", FutureWarning)
+            cfg = FitConfig.from_file(config) if config else FitConfig()
+        for w in moved:
+            typer.echo(f"warning: {config}: {w.message}", err=True)
+        overrides = {"primitives": primitives, "shape": shape, "optim.iters": iters, "loss.kind": loss,
+                     "device": device, "seed": seed, "ranges.scale_min": scale_min, "ranges.scale_max": scale_max}
+        cfg = cfg.updated({k: v for k, v in overrides.items() if v is not None})
         grid_kw = {}
         if origin is not None:
             try:
@@ -60,9 +64,9 @@ def fit_command(
                 raise ValueError(f"--origin must be three numbers x,y,z, got {origin!r}") from None
         if voxel_size is not None:
             grid_kw["voxel_size"] = voxel_size
+        n_threads = set_threads(threads)
     except ValueError as e:
         fail(str(e), code=2)
-    n_threads = set_threads(threads)
 
     if grid is not None and (grid.is_dir() or grid.suffix == ".pkl"):
         _dataset(grid, out, cfg, shard, force, save_prediction, quiet)
@@ -77,7 +81,7 @@ def fit_command(
         console.print(f"fitting {cfg.primitives} {cfg.shape}s to {occ.source} "
                       f"({occ.num_occupied} occupied voxels, grid {occ.grid.shape}) on {cfg.device}, {n_threads} threads")
     try:
-        with _Progress(cfg.iters, quiet) as bar:
+        with _Progress(cfg.optim.iters, quiet) as bar:
             result, summary = fit_one(item, target, cfg, overwrite=force, save_prediction=save_prediction,
                                       progress=bar.update)
     except (FileExistsError, ValueError, FloatingPointError) as e:
@@ -88,7 +92,8 @@ def fit_command(
 
 
 def _dataset(source, out, cfg, shard, force, save_prediction, quiet):
-    from quadtk.fit.run import fit_dataset, parse_shard
+    from quadtk.fit.run import fit_dataset
+    from quadtk.parallel import parse_shard
 
     try:
         sh = parse_shard(shard)
@@ -109,8 +114,11 @@ def _dataset(source, out, cfg, shard, force, save_prediction, quiet):
                              on_frame=on_frame)
     except ValueError as e:
         fail(str(e))
+    means = ""
+    if report.done:
+        means = f"; over the {len(report.done)} fitted: mean IoU {report.mean('iou'):.4f}, mean mIoU {report.mean('miou'):.4f}"
     console.print(f"shard {sh[0]}/{sh[1]}: {len(report.done)} fitted, {len(report.skipped)} already done, "
-                  f"{len(report.failed)} failed; mean IoU {report.mean('iou'):.4f}, mean mIoU {report.mean('miou'):.4f}")
+                  f"{len(report.failed)} failed{means}")
     if report.failed:
         raise typer.Exit(1)
 

@@ -72,7 +72,7 @@ def train_command(
     val_every: Annotated[Optional[int], typer.Option("--val-every", help="Steps between validations (default 500).")] = None,
     ckpt_every: Annotated[Optional[int], typer.Option("--ckpt-every", help="Steps between checkpoints (default 100).")] = None,
     resume: Annotated[Optional[Path], typer.Option(help="Continue from this checkpoint (default: the run folder's newest).")] = None,
-    threads: Annotated[Optional[int], typer.Option(help="CPU threads per process (default QUADTK_THREADS or all cores).")] = None,
+    threads: Annotated[Optional[int], typer.Option(help="CPU threads per process (default QUADTK_THREADS or all cores; 0 = all cores).")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
     from quadtk.train import RunError, train
@@ -103,13 +103,13 @@ def train_command(
 
 
 def _threads(threads: int | None) -> None:
+    """torch and Taichi threads: ``--threads``, else QUADTK_THREADS, else all cores (0 = all cores)."""
     from quadtk.ops import runtime
 
-    if threads is not None:
-        if threads < 1:
-            fail("--threads must be at least 1", code=2)
-        runtime.configure(threads=threads)
-        runtime.set_torch_threads(threads)
+    try:
+        runtime.set_threads(threads)
+    except ValueError as e:
+        fail(e, code=2)
 
 
 class _Progress:

@@ -4,7 +4,7 @@ Outputs of one fit, in its output folder:
 
 - ``primitives.safetensors`` — the superquadrics (:mod:`quadtk.io.primitives`), with the
   fit's settings and metrics in the metadata;
-- ``metrics.json`` — IoU, mIoU, per-class IoU, primitives, iterations, time, pairs, source,
+- ``metrics.json`` — IoU, mIoU, per-class IoU, primitives, iterations, time, hull pairs, source,
   settings (written last: a folder with ``metrics.json`` is a finished fit);
 - ``prediction.npy`` / ``.npz`` (optional) — the predicted grid in the input's format.
 
@@ -22,7 +22,6 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-import torch
 
 from ..core.grid import GridSpec
 from ..io import OccupancyGrid, load_grid, save_grid, save_primitives
@@ -106,21 +105,6 @@ def fit_one(item: FitInput, out_dir, cfg: FitConfig, *, overwrite: bool = False,
 # ---------------------------------------------------------------------------------------
 
 
-def parse_shard(text: str | None) -> tuple[int, int]:
-    """``"i/n"`` → ``(i, n)``; default from torchrun's ``RANK`` / ``WORLD_SIZE`` or ``(0, 1)``."""
-    if text is None:
-        rank = int(os.environ.get("RANK", "0"))
-        world = int(os.environ.get("WORLD_SIZE", "1"))
-        return rank, world
-    try:
-        i, n = (int(v) for v in text.split("/"))
-    except ValueError:
-        raise ValueError(f"--shard must look like i/n (e.g. 0/4), got {text!r}") from None
-    if not (n >= 1 and 0 <= i < n):
-        raise ValueError(f"--shard i/n needs 0 <= i < n, got {text!r}")
-    return i, n
-
-
 def dataset_frames(source: Path) -> list[tuple[str, Path]]:
     """``(name, grid path)`` of every frame of a folder of grids or an infos pickle, sorted.
 
@@ -149,14 +133,18 @@ def dataset_frames(source: Path) -> list[tuple[str, Path]]:
 
 @dataclass
 class DatasetReport:
+    """What :func:`fit_dataset` did: frames fitted now (``done``, with their ``metrics``), already
+    finished before (``skipped``) and failed (``(name, reason)``)."""
+
     done: list[str]
     skipped: list[str]
     failed: list[tuple[str, str]]
     metrics: list[dict]
 
-    def mean(self, key: str) -> float:
+    def mean(self, key: str) -> float | None:
+        """Mean of ``key`` (``iou``, ``miou``) over the frames fitted now; ``None`` without one."""
         vals = [m[key] for m in self.metrics if isinstance(m.get(key), float) and m[key] == m[key]]
-        return float(np.mean(vals)) if vals else float("nan")
+        return float(np.mean(vals)) if vals else None
 
 
 def fit_dataset(source, out_dir, cfg: FitConfig, *, shard: tuple[int, int] = (0, 1), overwrite: bool = False,
@@ -195,13 +183,3 @@ def fit_dataset(source, out_dir, cfg: FitConfig, *, shard: tuple[int, int] = (0,
             on_frame(name, "done", summary)
     return report
 
-
-def set_threads(threads: int | None) -> int:
-    """Use ``threads`` (default ``QUADTK_THREADS`` or all cores) in torch and Taichi."""
-    from ..ops import runtime
-
-    n = threads or runtime.default_threads()
-    torch.set_num_threads(n)
-    if runtime.initialized_arch() is None:
-        runtime.configure(threads=n)
-    return n

@@ -183,11 +183,6 @@ def train(cfg: TrainConfig, run_dir, *, resume=None, stop_after: int | None = No
 
 def _train(cfg, run_dir, dist, resume, stop_after, on_step, log, t_start) -> TrainResult:
     from ..data import collate_occupancy
-    from ..ops import runtime
-
-    n_threads = runtime.set_torch_threads()
-    if runtime.initialized_arch() is None:
-        runtime.configure(threads=n_threads)
     cfg = resolve_model_config(cfg)
     device = dist.device
     run_dir.mkdir(parents=True, exist_ok=True)
