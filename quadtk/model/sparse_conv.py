@@ -110,9 +110,10 @@ def submanifold_conv3d(coords: torch.Tensor, feats: torch.Tensor, weight: torch.
     O, k = weight.shape[0], weight.shape[1]
     taps = weight.reshape(O, k ** 3, -1).permute(1, 2, 0).unbind(0)  # k^3 x (I, O); one stack in backward
     tap, out_rows, src = neighbour_pairs(coords, dims, k)
-    bounds = torch.searchsorted(tap, torch.arange(k ** 3 + 1, device=tap.device)).tolist()
-    gathered = feats[src]  # (H, I), grouped by tap
-    parts = [gathered[bounds[t] : bounds[t + 1]] @ taps[t] for t in range(k ** 3) if bounds[t + 1] > bounds[t]]
+    counts = torch.bincount(tap, minlength=k ** 3).tolist()
+    # split (not slicing): its backward is one concatenation, where each slice's would be a full-size zero fill
+    groups = feats[src].split(counts)  # (H, I) grouped by tap
+    parts = [g @ taps[t] for t, g in enumerate(groups) if counts[t]]
     out = feats.new_zeros(coords.shape[0], O)
     if parts:
         out = out.index_add(0, out_rows, torch.cat(parts))

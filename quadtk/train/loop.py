@@ -157,7 +157,7 @@ def _prepare_run(run_dir: Path, cfg: TrainConfig, resume, dist: Dist) -> tuple[d
     return ckpt, path
 
 
-def train(cfg: TrainConfig, run_dir, *, resume=None, stop_after: int | None = None,
+def train(cfg: TrainConfig, run_dir, *, resume=None, stop_after: int | None = None, time_limit_s: float | None = None,
           on_step: Callable[[dict], None] | None = None, log: Callable[[str], None] = print) -> TrainResult:
     """Train (or continue training) in ``run_dir``.
 
@@ -167,6 +167,8 @@ def train(cfg: TrainConfig, run_dir, *, resume=None, stop_after: int | None = No
         resume: None / "auto": continue from the folder's newest checkpoint if it has one;
             a path: continue from that checkpoint; False: refuse a folder that holds a run.
         stop_after: leave after this many steps of this call (a checkpoint is written first).
+        time_limit_s: leave after the first step that ends this many seconds into the call
+            (likewise with a checkpoint).
         on_step: called on rank 0 after every step with ``{"step", "steps", "loss", "lr",
             "frames_per_s"}`` (for progress bars).
         log: where one-line messages go (rank 0).
@@ -176,12 +178,13 @@ def train(cfg: TrainConfig, run_dir, *, resume=None, stop_after: int | None = No
     t_start = time.perf_counter()
     dist = setup(cfg.device)
     try:
-        return _train(cfg, Path(run_dir), dist, resume, stop_after, on_step, log if dist.main else (lambda m: None), t_start)
+        return _train(cfg, Path(run_dir), dist, resume, stop_after, time_limit_s, on_step,
+                      log if dist.main else (lambda m: None), t_start)
     finally:
         teardown(dist)
 
 
-def _train(cfg, run_dir, dist, resume, stop_after, on_step, log, t_start) -> TrainResult:
+def _train(cfg, run_dir, dist, resume, stop_after, time_limit_s, on_step, log, t_start) -> TrainResult:
     from ..data import collate_occupancy
     cfg = resolve_model_config(cfg)
     device = dist.device
@@ -308,11 +311,17 @@ def _train(cfg, run_dir, dist, resume, stop_after, on_step, log, t_start) -> Tra
                 writer.write(rec, {"train/loss": total, "train/lr": lr, "train/frames_per_s": rec["frames_per_s"]})
                 t_log, frames_since = time.perf_counter(), 0
             last_step = step == cfg.steps
+            leaving = bool(stop_after and done_here >= stop_after)
+            if time_limit_s is not None:
+                flag = torch.tensor([float(time.perf_counter() - t_start >= time_limit_s)], device=device)
+                if dist.enabled:  # every rank leaves at the same step
+                    torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
+                leaving = leaving or bool(flag.item())
             if (cfg.val_every and step % cfg.val_every == 0) or last_step:
                 final = validate()
-            if (cfg.ckpt_every and step % cfg.ckpt_every == 0) or last_step or (stop_after and done_here >= stop_after):
+            if (cfg.ckpt_every and step % cfg.ckpt_every == 0) or last_step or leaving:
                 checkpoint()
-            if stop_after and done_here >= stop_after:
+            if leaving:
                 break
     except KeyboardInterrupt:
         checkpoint()

@@ -1,0 +1,279 @@
+"""Training benchmark: the tiny network on the synthetic dataset, four variants side by side.
+
+    QUADTK_THREADS=2 .venv/bin/python -m benchmarks.bench_train            # resumes where it stopped
+
+Variants, all the ``tiny`` preset with the same P, steps and wall budget:
+
+- ``superquadric``: the preset (head loss, pruning-and-splitting k = 100);
+- ``gaussian``: eps1 = eps2 = 1 (the GaussianFormer-style baseline on the same code);
+- ``no-prune-split``: superquadrics with k = 0 (the blocks after the step still run);
+- ``fit-loss``: superquadrics trained with the fitting loss instead of the head loss.
+
+Each variant trains in its own run folder (``--runs``, default ``out/bench_train``) until
+``--steps`` steps or ``--budget`` minutes of training, whichever comes first; a call may stop
+earlier (``--max-minutes``) and a later call continues every unfinished variant from its
+checkpoint, so the benchmark can be done in several parts. Training time is summed over the
+parts (``bench_state.json`` in each run folder). Finished variants are evaluated on every
+held-out validation frame (``quadtk.train.evaluate``: SurroundOcc IoU, mIoU, latency), and
+the **voxel prior** (each voxel's most frequent training label; no images) is scored on the
+same frames. The table goes between ``<!-- bench_train:start -->`` and
+``<!-- bench_train:end -->`` of BENCHMARKS.md, the learning curves to ``docs/train_curves.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run as a script: make the project importable
+    sys.path.insert(0, str(ROOT))
+import benchmarks._env  # noqa: E402,F401  (thread defaults before torch)
+from benchmarks._report import machine, markers, write_section  # noqa: E402
+
+MARK_START, MARK_END = markers("bench_train")
+VARIANTS = {
+    "superquadric": {},
+    "gaussian": {"shape": "gaussian"},
+    "no-prune-split": {"prune_split": {"k": 0}},
+    "fit-loss": {"head": {"loss": "fit"}},
+}
+QUICK_MODEL = {"image_size": [48, 96], "dim": 16, "ffn_dim": 32, "blocks": 1, "neck": {"channels": 16},
+               "anchors": {"num": 40}, "attention": {"groups": 2}, "prune_split": {"k": 6, "extra_blocks": 1},
+               "head": {"grid": {"origin": [-12.0, -12.0, -5.0], "voxel_size": [0.5, 0.5, 0.5], "shape": [48, 48, 16]}}}
+
+
+def _merge(a: dict, b: dict) -> dict:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def variant_config(name: str, args):
+    from quadtk.train import TrainConfig
+
+    model = _merge({"preset": "tiny", **(QUICK_MODEL if args.quick else {})}, VARIANTS[name])
+    data = {"synth_root": str(args.data), "val_frames": args.val_frames}
+    if args.quick:
+        data.update(synth_train=4, synth_val=2)
+    return TrainConfig.from_dict({
+        "model": model, "data": data, "steps": args.steps, "seed": 0, "device": "cpu",
+        "val_every": args.val_every, "ckpt_every": args.ckpt_every, "log_every": 10,
+        "optim": {"warmup": min(500, max(1, args.steps // 10))},
+    })
+
+
+def _state(run: Path) -> dict:
+    p = run / "bench_state.json"
+    return json.loads(p.read_text()) if p.exists() else {"train_seconds": 0.0, "done": False}
+
+
+def _save_state(run: Path, state: dict) -> None:
+    from quadtk.io.atomic import atomic_path
+
+    run.mkdir(parents=True, exist_ok=True)
+    with atomic_path(run / "bench_state.json", overwrite=True) as tmp:
+        tmp.write_text(json.dumps(state, indent=2) + "\n")
+
+
+def train_variant(name: str, args, deadline: float, log) -> dict:
+    """Train one variant until its steps or budget are used, or the call's deadline; returns its state."""
+    from quadtk.train import train
+
+    run = args.runs / name
+    state = _state(run)
+    cfg = variant_config(name, args)
+    state["done"] = state.get("step", 0) >= cfg.steps or state["train_seconds"] >= args.budget * 60
+    if state["done"]:
+        return state
+    budget_left = args.budget * 60 - state["train_seconds"]
+    call_left = deadline - time.monotonic()
+    limit = min(budget_left, call_left)
+    if limit <= 0:
+        return state
+    log(f"{name}: training (budget left {budget_left / 60:.1f} min, this call {call_left / 60:.1f} min)")
+    t0 = time.monotonic()
+    res = train(cfg, run, time_limit_s=limit, log=log)
+    state["train_seconds"] += time.monotonic() - t0
+    state["step"] = res.step
+    state["done"] = res.step >= cfg.steps or state["train_seconds"] >= args.budget * 60
+    _save_state(run, state)
+    return state
+
+
+def evaluate_variant(name: str, args, log) -> dict:
+    """Score the variant's last checkpoint on every validation frame (cached in bench_state.json)."""
+    from quadtk.train import evaluate, model_predictor
+    from quadtk.train.data import open_dataset, resolve_splits
+    from quadtk.train.predict import load_model
+
+    run = args.runs / name
+    state = _state(run)
+    ckpt_path = run / "checkpoints" / "last.pt"
+    if "eval" in state and state["eval"].get("step") == state.get("step"):
+        return state["eval"]
+    model, cfg, ckpt = load_model(ckpt_path)
+    _, val = resolve_splits(cfg.data, cfg.model.head.grid, log=log)
+    ds = open_dataset(val, cfg.data, cfg.model.image_size)
+    log(f"{name}: evaluating step {ckpt['step']} on {len(ds)} frames")
+    res = evaluate(model_predictor(model, "cpu"), ds)
+    state["eval"] = {"step": ckpt["step"], **res.to_dict()}
+    _save_state(run, state)
+    return state["eval"]
+
+
+def prior_baseline(args, log) -> dict:
+    from quadtk.train import VoxelPrior, evaluate
+    from quadtk.train.data import open_dataset, resolve_splits
+
+    cfg = variant_config("superquadric", args)
+    path = args.runs / "prior.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    train_infos, val_infos = resolve_splits(cfg.data, cfg.model.head.grid, log=log)
+    log("voxel prior: counting the training labels")
+    prior = VoxelPrior.fit(open_dataset(train_infos, cfg.data, cfg.model.image_size))
+    res = evaluate(prior, open_dataset(val_infos, cfg.data, cfg.model.image_size))
+    out = res.to_dict()
+    args.runs.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=2) + "\n")
+    return out
+
+
+def curves(args) -> dict:
+    """Per variant: ``{"loss": [(step, loss)], "val": [(step, miou, iou)]}`` from metrics.jsonl."""
+    out = {}
+    for name in VARIANTS:
+        p = args.runs / name / "metrics.jsonl"
+        if not p.exists():
+            continue
+        loss, val = [], []
+        for line in p.read_text().splitlines():
+            r = json.loads(line)
+            if "loss" in r:
+                loss.append((r["step"], r["loss"]))
+            if "val" in r:
+                val.append((r["step"], r["val"]["miou"], r["val"]["iou"]))
+        out[name] = {"loss": loss, "val": val}
+    return out
+
+
+def plot(curve: dict, prior: dict | None, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    for name, c in curve.items():
+        if c["loss"]:
+            a.plot(*zip(*c["loss"]), label=name, lw=1)
+        if c["val"]:
+            steps, miou, _ = zip(*c["val"])
+            b.plot(steps, miou, marker="o", ms=3, label=name)
+    if prior:
+        b.axhline(prior["miou"], color="grey", ls="--", lw=1, label="voxel prior")
+    a.set(xlabel="step", ylabel="training loss", yscale="log", title="training loss (10-step records)")
+    b.set(xlabel="step", ylabel="val mIoU", title="validation mIoU (held-out frames)")
+    for ax in (a, b):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    from quadtk.io.atomic import atomic_path
+
+    with atomic_path(path, overwrite=True) as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+
+
+def _f(x, nd=4):
+    return "—" if x is None else f"{x:.{nd}f}"
+
+
+def report(args, info, states, evals, prior, cmd) -> tuple[list[list[str]], str]:
+    rows = []
+    for name in VARIANTS:
+        st, ev = states.get(name, {}), evals.get(name)
+        rows.append([name, str(st.get("step", 0)), f"{st.get('train_seconds', 0) / 60:.1f}", "yes" if st.get("done") else "no",
+                     _f(ev and ev["iou"]), _f(ev and ev["miou"]), _f(ev and ev["latency_s"], 3)])
+    if prior:
+        rows.append(["voxel prior (no images)", "—", "—", "—", _f(prior["iou"]), _f(prior["miou"]), "—"])
+    headers = ["variant", "steps", "train min", "finished", "val IoU", "val mIoU", "eval s/frame"]
+    date = _dt.datetime.now().strftime("%Y-%m-%d %H:%M")
+    lines = [
+        MARK_START,
+        f"## Training the tiny network (`benchmarks/bench_train.py`, {date})",
+        "",
+        f"Machine: {info['model']}, {info['cores']} cores; threads: {info['threads']}; load average at the report "
+        f"{info['load']}; torch {info['torch']}, Taichi {info['taichi']}. Synthetic dataset (`quadtk synth` defaults: "
+        f"{args.train_frames} train frames seed 0, {args.val_frames_total} held-out val frames seed 1, 224x400 images "
+        f"resized to the preset's 112x200). Every variant: `tiny` preset (P = 600), at most {args.steps} steps and "
+        f"{args.budget:.0f} min of training; scores of the last checkpoint on all held-out frames (SurroundOcc IoU and "
+        "mIoU over classes 1-16); eval s/frame = median inference latency, batch 1, warm.",
+        "",
+        f"Command: `{cmd}`",
+        "",
+        "| " + " | ".join(headers) + " |",
+        "|" + "---|" * len(headers),
+        *("| " + " | ".join(r) + " |" for r in rows),
+        "",
+        "Learning curves: `docs/train_curves.png`.",
+        MARK_END,
+    ]
+    return rows, "\n".join(lines)
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated subset of the variants")
+    ap.add_argument("--steps", type=int, default=3600, help="steps per variant (default 3600)")
+    ap.add_argument("--budget", type=float, default=120.0, help="training minutes per variant (default 120)")
+    ap.add_argument("--max-minutes", type=float, default=1e9, help="stop this call after about this many minutes")
+    ap.add_argument("--val-every", type=int, default=300, help="steps between validations for the curves")
+    ap.add_argument("--val-frames", type=int, default=10, help="frames of those validations (0 = all)")
+    ap.add_argument("--ckpt-every", type=int, default=100)
+    ap.add_argument("--data", type=Path, default=ROOT / "data" / "synth", help="synthetic dataset root")
+    ap.add_argument("--runs", type=Path, default=ROOT / "out" / "bench_train", help="run folders")
+    ap.add_argument("--quick", action="store_true", help="micro network, 4 + 2 frames (smoke test)")
+    ap.add_argument("--no-write", action="store_true", help="do not update BENCHMARKS.md or the plot")
+    ap.add_argument("--output", type=Path, default=ROOT / "BENCHMARKS.md")
+    args = ap.parse_args(argv)
+    names = [v for v in args.variants.split(",") if v]
+    for n in names:
+        if n not in VARIANTS:
+            ap.error(f"unknown variant {n!r}; known: {', '.join(VARIANTS)}")
+    args.train_frames, args.val_frames_total = (4, 2) if args.quick else (200, 50)
+    from rich.console import Console
+
+    console = Console(width=max(Console().width, 140))
+    log = lambda m: console.print(f"[dim]{m}[/dim]")  # noqa: E731
+    deadline = time.monotonic() + args.max_minutes * 60
+    states, evals = {}, {}
+    for name in names:
+        states[name] = train_variant(name, args, deadline, log)
+        if states[name]["done"]:
+            evals[name] = evaluate_variant(name, args, log)
+    prior = prior_baseline(args, log)
+    states = {n: _state(args.runs / n) for n in VARIANTS}  # every variant's standing, this call's or earlier
+    evals = {n: st["eval"] for n, st in states.items() if "eval" in st}
+    info = machine()
+    cmd = "QUADTK_THREADS={} .venv/bin/python -m benchmarks.bench_train{}".format(
+        info["threads"], "" if not (argv if argv is not None else sys.argv[1:]) else " " + " ".join(argv if argv is not None else sys.argv[1:]))
+    rows, md = report(args, info, states, evals, prior, cmd)
+    for r in rows:
+        console.print(" | ".join(r))
+    if not args.no_write:
+        plot(curves(args), prior, ROOT / "docs" / "train_curves.png")
+        write_section(args.output, "bench_train", md)
+        console.print(f"wrote {args.output} and docs/train_curves.png")
+    return {"rows": rows, "markdown": md, "states": states, "evals": evals, "prior": prior}
+
+
+if __name__ == "__main__":
+    main()
