@@ -40,3 +40,26 @@ def test_01_default_scene_gt(tmp_path):
     assert mod.main([str(tmp_path / "dense.npz")]) == 0
     dense = load_grid(tmp_path / "dense.npz")
     assert dense.grid == grid and np.array_equal(dense.labels, labels)
+
+
+def test_02_fit_and_look(tmp_path):
+    res = _run("02_fit_and_look.py", tmp_path / "ex02", "-p", "24", "--iters", "15")
+    assert res.returncode == 0, res.stderr
+    assert "IoU" in res.stdout and (tmp_path / "ex02" / "scene.ply").stat().st_size > 0
+    from quadtk.io import load_primitives
+
+    sq, grid, _ = load_primitives(tmp_path / "ex02" / "primitives.safetensors")
+    assert sq.num_primitives == 24 and grid.shape == (64, 64, 16)
+    assert (tmp_path / "ex02" / "compare.png").exists() or "no picture" in res.stdout
+
+
+def test_03_train_and_eval_then_04_predict_and_export(tmp_path):
+    res = _run("03_train_and_eval.py", tmp_path / "run", "--small", "--steps", "3", "--data", tmp_path / "data")
+    assert res.returncode == 0, res.stderr
+    assert "val IoU" in res.stdout and (tmp_path / "run" / "checkpoints" / "last.pt").exists()
+    res = _run("04_predict_and_export.py", tmp_path / "run" / "checkpoints" / "last.pt",
+               tmp_path / "data" / "synth_infos_val.pkl", tmp_path / "pred")
+    assert res.returncode == 0, res.stderr
+    (folder,) = (tmp_path / "pred").iterdir()
+    for name in ("primitives.safetensors", "prediction.npy", "scene.glb", "bev.png"):
+        assert (folder / name).stat().st_size > 0, name
