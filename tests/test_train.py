@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 from quadtk import GridSpec
 from quadtk.train import DataConfig, OptimConfig, TrainConfig, train
-from quadtk.train.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from quadtk.train.checkpoint import load_checkpoint, save_checkpoint
 from tests.test_model_quadricformer import micro
 
 GRID = GridSpec((-12.0, -12.0, -5.0), 0.5, (48, 48, 16))
