@@ -54,7 +54,7 @@ def build_config(preset, config, data, val_data, steps, batch_size, accumulate, 
 
 def train_command(
     preset: Annotated[Optional[str], typer.Option(help="Model preset: tiny (default), nuscenes-1600, nuscenes-6400, nuscenes-12800.")] = None,
-    config: Annotated[Optional[Path], typer.Option(help="TOML/JSON file with a [train] table (options given here win).")] = None,
+    config: Annotated[Optional[Path], typer.Option(help="TOML/JSON settings file, its train table (options given here win).")] = None,
     data: Annotated[Optional[Path], typer.Option(help="Training info pickle (or a folder with synth_infos_train.pkl); default: synthetic data.")] = None,
     val_data: Annotated[Optional[Path], typer.Option("--val-data", help="Validation info pickle (default: the train one with 'train' -> 'val').")] = None,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Run folder (default out/train/<preset>); an existing run continues.")] = None,
