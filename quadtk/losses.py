@@ -1,4 +1,4 @@
-"""Occupancy losses on the mixture's 18-class probabilities (DESIGN.md §5).
+"""Occupancy losses on the mixture's 18-class probabilities (docs/design.md §8).
 
 - :func:`occupancy_nll`: class-weighted negative log-likelihood of ``log(clamp(P, 1e-6, 1 - 1e-6))``.
 - :func:`lovasz_softmax`: the Lovász extension of the per-class Jaccard loss (Berman et al.,

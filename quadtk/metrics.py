@@ -1,4 +1,4 @@
-"""Occupancy metrics with the SurroundOcc conventions (DESIGN.md §5).
+"""Occupancy metrics with the SurroundOcc conventions (docs/design.md §8.5).
 
 An 18×18 confusion matrix over classes 0..17 (17 = empty) with the row and column of noise
 (0) zeroed; per-class ``IoU_c = TP / (TP + FP + FN)`` for the semantic classes 1..16; **mIoU**

@@ -55,7 +55,7 @@ PALETTE: tuple[tuple[int, int, int], ...] = (
     (255, 255, 255),
 )
 
-# Class weights of the reference head loss for 0..17 (DESIGN.md §5).
+# Class weights of the reference head loss for 0..17 (docs/design.md §8.2).
 REFERENCE_CLASS_WEIGHTS: tuple[float, ...] = (
     1.0155, 1.0690, 1.3001, 1.0725, 0.9464, 1.1009, 1.2696, 1.0626, 1.1890,
     1.0622, 1.0060, 0.8571, 1.0392, 0.9087, 0.8936, 0.8549, 0.8528, 0.5,

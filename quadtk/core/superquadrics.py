@@ -27,7 +27,7 @@ _TRAILING = {"means": (3,), "scales": (3,), "quats": (4,), "eps1": (), "eps2": (
 class ParamRanges:
     """Ranges of the activations that map raw parameters to superquadric attributes.
 
-    Defaults are the reference network's (DESIGN.md §3); fitting whole roads and buildings
+    Defaults are the reference network's (docs/design.md §3.4); fitting whole roads and buildings
     wants a larger ``scale_max``.
     """
 

@@ -1,6 +1,6 @@
 """Pinhole cameras of a nuScenes-like six-camera rig, and the projection conventions of quadtk.
 
-Frames and conventions (DESIGN.md §6):
+Frames and conventions (docs/design.md §2.3):
 
 * **LiDAR frame**: the frame of the occupancy grid (SurroundOcc). Metres, z up.
 * **Camera frame**: OpenCV convention, x right, y down, z forward (the optical axis).
@@ -137,7 +137,7 @@ def lidar2cam(sensor2lidar_rotation, sensor2lidar_translation) -> np.ndarray:
 
 
 def lidar2img(intrinsic, sensor2lidar_rotation, sensor2lidar_translation) -> np.ndarray:
-    """``K4 @ [R | -R t]`` (``float64 (4, 4)``) from a camera's stored calibration (DESIGN.md §6).
+    """``K4 @ [R | -R t]`` (``float64 (4, 4)``) from a camera's stored calibration (docs/design.md §2.3).
 
     Args:
         intrinsic: ``(3, 3)`` camera matrix K.

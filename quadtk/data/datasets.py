@@ -1,7 +1,7 @@
 """Torch datasets of six-camera frames with semantic occupancy ground truth (real or synthetic).
 
 :class:`OccupancyDataset` reads an info pickle in the SurroundOcc / mmdet3d layout
-(DESIGN.md §6) — nuScenes infos, GaussianFormer-style scene dictionaries, or what
+(docs/design.md §7.6) — nuScenes infos, GaussianFormer-style scene dictionaries, or what
 ``quadtk synth`` writes — the six camera images of each frame and its ground truth:
 
 * **SurroundOcc** (``occ_format="surroundocc"``): ``.npy`` rows ``[x, y, z, label]``. The path

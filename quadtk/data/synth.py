@@ -14,7 +14,7 @@ Layout of a dataset root (nuScenes-like; ``<stem>`` = ``synth-<split>-<seed>-<in
       synth_infos_<split>.pkl                       written last, atomically
       synth_<split>.manifest.json                   {"status": "in_progress" | "complete", ...}
 
-The info pickle follows the SurroundOcc / mmdet3d layout (DESIGN.md §6)::
+The info pickle follows the SurroundOcc / mmdet3d layout (docs/design.md §7.6)::
 
     {"infos": {"synth-<split>-<seed>-<index:05d>": [frame]},   # scene name -> frames (one each)
      "metadata": {"version": "quadtk-synth-1", "grid": GridSpec.to_dict(), "image_size": (H, W),

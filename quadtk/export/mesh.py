@@ -2,7 +2,7 @@
 
 Iso-level
 ---------
-A primitive's own occupancy is ``q = exp(-f/2)`` (DESIGN.md §3), so its ``q = 0.5`` surface is
+A primitive's own occupancy is ``q = exp(-f/2)`` (docs/design.md §3.2), so its ``q = 0.5`` surface is
 the level set ``f(t) = 2 ln 2``. Both terms of ``f`` are homogeneous of degree ``2/eps1`` in
 ``t``: for ``t = lam * t0``
 
@@ -550,7 +550,7 @@ def primitives_to_labels(
 ) -> np.ndarray:
     """Label volume ``(X, Y, Z)`` uint8 of the primitives' own ``q >= level`` regions.
 
-    The picture-level counterpart of the meshes (not the mixture of DESIGN.md §3, which lives in
+    The picture-level counterpart of the meshes (not the mixture of docs/design.md §3.3, which lives in
     ``quadtk.ops``): a voxel centre inside at least one kept primitive's iso-surface gets the
     argmax class of the primitive with the largest ``opacity * q`` there, all others are 17
     (empty). Each primitive is evaluated only on the voxels of the axis-aligned box around its

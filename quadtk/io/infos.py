@@ -1,4 +1,4 @@
-"""Reading nuScenes-style info pickles (the SurroundOcc / mmdet3d layout, DESIGN.md §6).
+"""Reading nuScenes-style info pickles (the SurroundOcc / mmdet3d layout, docs/design.md §7.6).
 
 An info pickle holds ``infos``: a flat list of frame dicts, or a dict scene name -> ordered
 list of frames (GaussianFormer-style), plus an optional ``metadata`` dict; ``quadtk synth``

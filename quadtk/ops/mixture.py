@@ -1,6 +1,6 @@
 """The mixture op: semantic superquadrics + a voxel grid → occupancy and class probabilities.
 
-For every voxel centre ``x`` (DESIGN.md §3):
+For every voxel centre ``x`` (docs/design.md §3):
 
     q_i(x)   = cut(exp(-f_i(x) / 2))                (see :mod:`quadtk.ops.support` for the cut)
     p_occ(x) = 1 - prod_i (1 - q_i(x))              (as -expm1(sum_i log(1 - min(q_i, Q_CAP))))

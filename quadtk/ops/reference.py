@@ -19,7 +19,7 @@ _CHUNK_PAIRS = 1 << 22
 
 
 def pair_occupancy(d, rot, log_scales, eps1, eps2, threshold: float) -> torch.Tensor:
-    """Cut occupancy ``q_cut`` of primitive-voxel pairs (DESIGN.md §3, log domain).
+    """Cut occupancy ``q_cut`` of primitive-voxel pairs (docs/design.md §3.2; log domain: §4.1).
 
     Args:
         d: ``(K, 3)`` voxel centre minus primitive mean; rot: ``(K, 3, 3)`` world-to-local;
