@@ -66,7 +66,7 @@ def bench_superquadrics(tmp: Path, primitives: int, repeats: int, resolution: in
     sq = random_superquadrics(primitives, grid, seed=0)
     src = save_primitives(tmp / "prims.safetensors", sq, grid)
     M.scene_mesh(sq, resolution=resolution, min_opacity=0.0)  # warm-up: sample tables ...
-    for fmt in ("ply", "glb"):  # ... and Open3D's import (about 2 s on first use)
+    for fmt in ("ply", "glb"):  # ... and Open3D's import (slow on first use)
         W.write_mesh(M.superquadric_mesh(), tmp / f"warm.{fmt}", overwrite=True)
     rows = []
     t, tmin, mesh = _median_time(lambda: M.scene_mesh(sq, resolution=resolution, min_opacity=0.0), repeats)

@@ -21,7 +21,7 @@ Measures IoU, mIoU, fit time and hull pairs (``FitResult.hull_pairs``) of :func:
    its 1-voxel neighbourhood outside the main body, so fattening counts as false positives).
 4. ``--full``: also the full 200x200x16 grid of the scenes ``--full-seeds`` (default 0..4; seed 0 is
    the built-in default scene) with P in ``--full-p`` (default 400, 1600, 6400), both shapes,
-   each with its loss from step 1. This is the issue's headline sweep; with it the plot shows
+   each with its loss from step 1. This is the headline sweep; with it the plot shows
    mIoU and IoU against P on the full grid.
 
 Every fit runs ``--iters`` iterations at most (patience as in :class:`quadtk.fit.FitConfig`;
@@ -425,7 +425,7 @@ def tables(res: dict) -> dict[str, tuple[list[str], list[list[str]]]]:
 
 
 def _class_budget(budgets) -> int:
-    """The full-grid budget of the per-class table: 1600 (the issue's headline) if swept, else the largest."""
+    """The full-grid budget of the per-class table: 1600 (the default P) if swept, else the largest."""
     return 1600 if 1600 in budgets else max(budgets)
 
 

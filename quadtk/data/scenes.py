@@ -35,8 +35,8 @@ Layout (all sizes in metres, so any :class:`~quadtk.core.grid.GridSpec` works):
 
 Object counts in :class:`SceneConfig` are for the 100 m x 100 m SurroundOcc area and scale
 with the grid's ground area. Everything is drawn from ``numpy.random.default_rng(seed)``, so the
-same seed gives the same volume bit for bit (for a given numpy version). One 200x200x16 scene
-takes about 0.1-0.2 s on one CPU core.
+same seed gives the same volume bit for bit (for a given numpy version). Generation times:
+``BENCHMARKS.md`` (bench_synth).
 
 Example:
     >>> from quadtk.core import GridSpec

@@ -495,7 +495,7 @@ def voxel_mesh(labels: np.ndarray, grid: GridSpec, include_noise: bool = False) 
 
     Classes 1..16 are drawn (and 0 with ``include_noise``); 17 (empty) and any other value are
     skipped. Each exposed face has its own four vertices (flat colour and normal), two triangles
-    counter-clockwise from outside. Vectorised numpy; a 200x200x16 scene takes well under a second.
+    counter-clockwise from outside. Vectorised numpy (timings: ``BENCHMARKS.md``, bench_export).
 
     Args:
         labels: ``(X, Y, Z)`` integer labels (uint8) on ``grid``.

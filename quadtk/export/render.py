@@ -9,12 +9,12 @@ Python subprocess (this file run as a script, importing only numpy and Open3D): 
 that cannot start, or crashes inside Filament, then becomes a one-line :class:`RenderError`
 instead of killing the caller, and Filament's console chatter stays out of the caller's output.
 (In-process rendering, ``isolate=False``, also works with Open3D 0.20, which allows several
-renderers per process.) A render normally takes 1-3 s, even for 850k triangles at 800x640 on 2
-CPU cores; Filament on Mesa has been seen to hang, rarely (once in CI, never in 100 tries here),
-so each attempt has a time limit scaled to the mesh (:func:`_attempt_timeout`), a hung worker is
-killed and the render is tried again, up to ``_ATTEMPTS`` times, and the error names the stage it
-hung in. The worker leaves with ``os._exit`` once the image is on disk, skipping Filament's
-teardown. Because this file also runs as that script, the rest of quadtk is imported inside the
+renderers per process.) Filament on Mesa can hang, rarely, so each attempt has a time limit
+scaled to the mesh (:func:`_attempt_timeout`, far above a normal render's time), a hung worker
+is killed and the render is tried again, up to ``_ATTEMPTS`` times, and the error names the
+stage it hung in (render times, and how often one hung: ``BENCHMARKS.md``, export notes). The
+worker leaves with ``os._exit`` once the image is on disk, skipping Filament's teardown.
+Because this file also runs as that script, the rest of quadtk is imported inside the
 functions that use it.
 
 Colours: lighting is baked into the vertex colours (Lambert with a fixed sun plus ambient,
@@ -288,7 +288,8 @@ def _worker_main(job_dir: Path) -> None:
 
 @lru_cache(maxsize=1)
 def renderer_available() -> str | None:
-    """``None`` if the offscreen renderer works here, else the one-line reason (cached; ~2 s)."""
+    """``None`` if the offscreen renderer works here, else the one-line reason (cached: the check
+    renders a small picture in a worker process)."""
     from .mesh import superquadric_mesh
 
     try:

@@ -64,7 +64,7 @@ class OptimConfig:
         lr: learning rates per attribute (:class:`LearningRates`).
         adam_eps: Adam's epsilon. Larger than torch's 1e-8 so that primitives whose gradients
             have faded (a single-voxel cone that already fits) are not pushed around by
-            full-size, sign-like steps (default scene: traffic-cone IoU 0.31 -> 0.54).
+            full-size, sign-like steps (docs/design.md §9.5).
         patience: stop when the loss has not improved by ``min_improvement`` (relative) for
             this many iterations (0 = run all ``iters``).
         min_improvement: see ``patience``.

@@ -14,10 +14,8 @@ the loss against the grid's labels, step Adam. Every ``prune_split.every`` itera
    (opacity below ``PRUNE_OPACITY``), then those worth less than ``PRUNE_MASS`` = half a voxel
    (worth 0: fully overlapped by others, or covering only voxels still predicted empty; below
    0: only false positives), smaller mass first. A primitive that alone predicts one voxel
-   right (a traffic cone) is worth 1 and stays; so does one on a thin part. (Earlier rules:
-   below half the median mass of the class, which kept removing the one primitive on a handle;
-   then mass on correctly predicted voxels, which never found the redundant primitives and
-   pruned nothing on the driving scenes.)
+   right (a traffic cone) is worth 1 and stays; so does one on a thin part. (Why this rule and
+   not the mass-based ones before it: docs/design.md §9.5.)
 3. half of the freed slots split the worst-fitting primitives (largest error mass) in two
    along their longest axis (two halves of half the extent, offset by half of it);
 4. the other half are re-seeded over the *missed regions* — ground-truth voxels of classes

@@ -14,8 +14,8 @@
    k-means over a shell cuts it into corner chunks whose primitives fill the empty inside.
 2. Primitives are shared out among the classes present in proportion to ``count^0.75`` (small
    classes get relatively more), with at least one per component where the budget allows
-   (a scene with 13 one-voxel cones gives the cones 13 primitives, not the 3 their voxel count
-   would earn; without this the fit has to find the other ten by re-seeding, and mostly does not).
+   (every one-voxel cone gets its own, not the few their voxel count would earn; re-seeding
+   rarely finds the rest: docs/design.md §9.5).
 3. Within a class the same rule shares its primitives among its objects (with those minimums),
    and each object's voxels are split into that many clusters by k-means (k-means++ seeding;
    thin objects piece by piece).
