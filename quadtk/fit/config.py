@@ -24,13 +24,12 @@ string, ...) are still read, each with a warning naming its new key.
 
 from __future__ import annotations
 
-import json
-import tomllib
 import warnings
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 from ..core.superquadrics import ParamRanges
+from ..io.settings import read_config_file
 
 SHAPES = ("superquadric", "gaussian")
 LOSS_KINDS = ("fit", "head")
@@ -258,22 +257,12 @@ class FitConfig:
     @classmethod
     def from_file(cls, path) -> "FitConfig":
         """Read a ``.json`` or ``.toml`` file of settings (a ``[fit]`` table or the top level)."""
-        p = Path(path)
-        try:
-            text = p.read_text()
-        except OSError as e:
-            raise ValueError(f"{p}: cannot read config ({e.strerror})") from None
-        try:
-            d = tomllib.loads(text) if p.suffix.lower() == ".toml" else json.loads(text)
-        except (ValueError, tomllib.TOMLDecodeError) as e:
-            raise ValueError(f"{p}: not valid {'TOML' if p.suffix.lower() == '.toml' else 'JSON'} ({e})") from None
-        if not isinstance(d, dict):
-            raise ValueError(f"{p}: config must be a table of settings")
+        d = read_config_file(path)
         d = d.get("fit", d)
         try:
             return cls.from_dict(d)
         except (TypeError, ValueError) as e:
-            raise ValueError(f"{p}: {e}") from None
+            raise ValueError(f"{Path(path)}: {e}") from None
 
 
 def _warn_moved(old: str, new: str) -> None:
