@@ -7,6 +7,9 @@ block), :mod:`.prune_split`, :mod:`.head` (mixture-op decoder and loss), :mod:`.
 
 The network imports the geometry core (:mod:`quadtk.core`, :mod:`quadtk.ops`), the losses and
 the primitives file reader; it never imports :mod:`quadtk.data`, :mod:`quadtk.fit` or the CLI.
+
+The design (shapes, key points, masking, pooling, the pruning-and-splitting rule, presets) is in
+docs/design.md §10.
 """
 
 from .backbone import LoadReport, WeightsError, load_backbone_weights

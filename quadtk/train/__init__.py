@@ -8,6 +8,9 @@ grids of predicted frames).
 
 Data comes only through :mod:`quadtk.data`; metrics from :mod:`quadtk.metrics`; primitives files
 through :func:`quadtk.io.save_primitives`.
+
+The design (frame order, checkpoints and resuming, one GPU per rank, evaluation) is in
+docs/design.md §11.
 """
 
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
