@@ -124,3 +124,17 @@ def machine() -> dict:
         "taichi": version("taichi"),
         "python": platform.python_version(),
     }
+
+
+def machine_line(info: dict) -> str:
+    """``Machine: <cpu>, N cores; threads: T (torch and Taichi); load average ...; versions.`` of :func:`machine`."""
+    return (f"Machine: {info['model']}, {info['cores']} cores; threads: {info['threads']} (torch and Taichi); "
+            f"load average at start {info['load']}; torch {info['torch']}, Taichi {info['taichi']}, Python {info['python']}.")
+
+
+def command_line(module: str, argv, threads: int) -> str:
+    """The shell command that reruns a benchmark: ``QUADTK_THREADS=T .venv/bin/python -m MODULE ARGS``."""
+    import sys
+
+    args = list(argv) if argv is not None else sys.argv[1:]
+    return f"QUADTK_THREADS={threads} .venv/bin/python -m {module}" + ("" if not args else " " + " ".join(args))

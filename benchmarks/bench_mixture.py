@@ -38,7 +38,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script: make the project importable
     sys.path.insert(0, str(ROOT))
-from benchmarks._report import machine, markers, maxrss_mb as _maxrss_mb, write_section  # noqa: E402
+from benchmarks._report import command_line, machine, markers, maxrss_mb as _maxrss_mb, write_section  # noqa: E402
 from benchmarks._report import run_worker as _run_worker  # noqa: E402
 
 MARK_START, MARK_END = markers("bench_mixture")
@@ -310,8 +310,7 @@ def main(argv=None) -> dict:
     for line in notes(rows, first, info):
         console.print(line)
     grid_desc = ("32x32x8 of 0.5 m (quick)" if args.quick else "GridSpec.surroundocc() 200x200x16 of 0.5 m")
-    args_line = "QUADTK_THREADS={} .venv/bin/python -m benchmarks.bench_mixture{}".format(
-        info["threads"], "" if argv is None and len(sys.argv) < 2 else " " + " ".join(argv if argv is not None else sys.argv[1:]))
+    args_line = command_line("benchmarks.bench_mixture", argv, info["threads"])
     section = render_markdown(rows, first, info, args_line, grid_desc, repeats)
     if not args.no_write:
         write_section(args.output, "bench_mixture", section)

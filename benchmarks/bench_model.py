@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script: make the project importable
     sys.path.insert(0, str(ROOT))
 import benchmarks._env  # noqa: E402,F401  (thread defaults before torch)
-from benchmarks._report import machine, markers, maxrss_mb, run_worker, write_section  # noqa: E402
+from benchmarks._report import command_line, machine, machine_line, markers, maxrss_mb, run_worker, write_section  # noqa: E402
 
 MARK_START, MARK_END = markers("bench_model")
 PARTS = ("backbone", "encoder", "head", "loss", "backward", "optimizer")
@@ -201,15 +201,12 @@ def main(argv=None) -> dict:
     for line in lines:
         console.print(line)
     date = _dt.datetime.now().strftime("%Y-%m-%d %H:%M")
-    cmd = "QUADTK_THREADS={} .venv/bin/python -m benchmarks.bench_model{}".format(
-        info["threads"], "" if not (argv if argv is not None else sys.argv[1:]) else " " + " ".join(argv if argv is not None else sys.argv[1:]))
+    cmd = command_line("benchmarks.bench_model", argv, info["threads"])
     md = [
         MARK_START,
         f"## The network (`benchmarks/bench_model.py`, {date})",
         "",
-        f"Machine: {info['model']}, {info['cores']} cores; threads: {info['threads']} (torch and Taichi); load average "
-        f"at start {info['load']}; torch {info['torch']}, Taichi {info['taichi']}, Python {info['python']}. "
-        f"Wall-clock medians of {repeats} after one warm-up, seconds per call for the whole batch. train = forward, "
+        machine_line(info) + f" Wall-clock medians of {repeats} after one warm-up, seconds per call for the whole batch. train = forward, "
         "mixture head on each supervised block, loss, backward, AdamW step; infer = eval mode without gradients, "
         "head on the final block. Inputs: random images, the rig's lidar2img, scene seed 0 as labels. "
         "Peak RSS = `ru_maxrss` of a fresh subprocess per row (runtime included).",

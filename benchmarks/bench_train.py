@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script: make the project importable
     sys.path.insert(0, str(ROOT))
 import benchmarks._env  # noqa: E402,F401  (thread defaults before torch)
-from benchmarks._report import machine, markers, write_section  # noqa: E402
+from benchmarks._report import command_line, machine, machine_line, markers, write_section  # noqa: E402
 
 MARK_START, MARK_END = markers("bench_train")
 VARIANTS = {
@@ -210,8 +210,7 @@ def report(args, info, states, evals, prior, cmd) -> tuple[list[list[str]], str]
         MARK_START,
         f"## Training the tiny network (`benchmarks/bench_train.py`, {date})",
         "",
-        f"Machine: {info['model']}, {info['cores']} cores; threads: {info['threads']}; load average at the report "
-        f"{info['load']}; torch {info['torch']}, Taichi {info['taichi']}. Synthetic dataset (`quadtk synth` defaults: "
+        machine_line(info) + " Synthetic dataset (`quadtk synth` defaults: "
         f"{args.train_frames} train frames seed 0, {args.val_frames_total} held-out val frames seed 1, 224x400 images "
         f"resized to the preset's 112x200). Every variant: `tiny` preset (P = 600), at most {args.steps} steps and "
         f"{args.budget:.0f} min of training; scores of the last checkpoint on all held-out frames (SurroundOcc IoU and "
@@ -263,8 +262,7 @@ def main(argv=None) -> dict:
     states = {n: _state(args.runs / n) for n in VARIANTS}  # every variant's standing, this call's or earlier
     evals = {n: st["eval"] for n, st in states.items() if "eval" in st}
     info = machine()
-    cmd = "QUADTK_THREADS={} .venv/bin/python -m benchmarks.bench_train{}".format(
-        info["threads"], "" if not (argv if argv is not None else sys.argv[1:]) else " " + " ".join(argv if argv is not None else sys.argv[1:]))
+    cmd = command_line("benchmarks.bench_train", argv, info["threads"])
     rows, md = report(args, info, states, evals, prior, cmd)
     for r in rows:
         console.print(" | ".join(r))

@@ -37,3 +37,30 @@ def fail_on(error: Exception) -> NoReturn:
     text = str(error).strip()
     what = f"{type(error).__name__}: {text.splitlines()[0]}" if text else type(error).__name__
     fail(f"{what} (`quadtk --debug <command> ...` shows the traceback)")
+
+
+class ProgressBar:
+    """A rich progress bar — label, bar, done/total, an info text, elapsed and remaining time —
+    or nothing at all when ``quiet``; use as a context manager and call :meth:`update`."""
+
+    def __init__(self, label: str, total: int, quiet: bool = False):
+        self.label, self.total, self.quiet = label, total, quiet
+
+    def __enter__(self) -> "ProgressBar":
+        if not self.quiet:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+            self.bar = Progress(TextColumn(self.label), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+                                TimeElapsedColumn(), TimeRemainingColumn(), console=console)
+            self.bar.__enter__()
+            self.task = self.bar.add_task(self.label, total=self.total, info="")
+        return self
+
+    def update(self, completed: int, info: str = "") -> None:
+        if not self.quiet:
+            self.bar.update(self.task, completed=completed, info=info)
+
+    def __exit__(self, *exc) -> bool:
+        if not self.quiet:
+            self.bar.__exit__(*exc)
+        return False

@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from ._common import console, fail
+from ._common import ProgressBar, console, fail
 
 HELP = (
     "Evaluate a checkpoint: SurroundOcc IoU (occupied vs empty) and mIoU over classes 1-16, a per-class "
@@ -47,10 +47,9 @@ def eval_command(
     model, cfg, ckpt = load_model(checkpoint, dev)
     infos = data if data is not None else resolve_splits(cfg.data, cfg.model.head.grid, log=console.print)[split == "val"]
     dataset = open_dataset(Path(infos), cfg.data, cfg.model.image_size)
-    with _bar(quiet) as bar:
-        task = bar.add_task("eval", total=len(dataset) if not frames else min(frames, len(dataset))) if bar else None
+    with ProgressBar("eval", len(dataset) if not frames else min(frames, len(dataset)), quiet) as bar:
         res = evaluate(model_predictor(model, dev), dataset, frames=frames, device=dev,
-                       progress=(lambda d, t: bar.update(task, completed=d)) if bar else None)
+                       progress=lambda done, total: bar.update(done))
     report = {"checkpoint": str(checkpoint), "step": ckpt["step"], "data": str(infos), "device": dev, **res.to_dict()}
     target = out or _default_out(Path(checkpoint), "val" if data is None and split == "val" else Path(infos).stem, ckpt["step"])
     target.parent.mkdir(parents=True, exist_ok=True)
@@ -65,26 +64,6 @@ def eval_command(
 def _default_out(ckpt: Path, split: str, step: int) -> Path:
     run = ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt.parent
     return run / "eval" / f"{split}-step{step}.json"
-
-
-class _bar:
-    """A rich progress bar, or None when quiet (used as a context manager)."""
-
-    def __init__(self, quiet: bool):
-        self.quiet = quiet
-
-    def __enter__(self):
-        if self.quiet:
-            return None
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-        self.p = Progress(TextColumn("eval"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), console=console)
-        return self.p.__enter__()
-
-    def __exit__(self, *exc):
-        if not self.quiet:
-            self.p.__exit__(*exc)
-        return False
 
 
 def _table(report: dict) -> None:

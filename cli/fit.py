@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from ._common import console, fail
+from ._common import ProgressBar, console, fail
 
 HELP = (
     "Fit semantic superquadrics to ground-truth voxel occupancy.\n\n"
@@ -81,9 +81,10 @@ def fit_command(
         console.print(f"fitting {cfg.primitives} {cfg.shape}s to {occ.source} "
                       f"({occ.num_occupied} occupied voxels, grid {occ.grid.shape}) on {cfg.device}, {n_threads} threads")
     try:
-        with _Progress(cfg.optim.iters, quiet) as bar:
+        with ProgressBar("fit", cfg.optim.iters, quiet) as bar:
             result, summary = fit_one(item, target, cfg, overwrite=force, save_prediction=save_prediction,
-                                      progress=bar.update)
+                                      progress=lambda r: bar.update(r["iteration"], f"loss {r['loss']:.4f}  IoU {r['iou']:.4f}  "
+                                                                                    f"mIoU {r['miou']:.4f}"))
     except (FileExistsError, ValueError, FloatingPointError) as e:
         fail(str(e))
     if not quiet:
@@ -121,34 +122,6 @@ def _dataset(source, out, cfg, shard, force, save_prediction, quiet):
                   f"{len(report.failed)} failed{means}")
     if report.failed:
         raise typer.Exit(1)
-
-
-class _Progress:
-    """A rich progress bar showing loss, IoU and mIoU while the fit runs."""
-
-    def __init__(self, total: int, quiet: bool):
-        self.total, self.quiet = total, quiet
-
-    def __enter__(self):
-        if not self.quiet:
-            from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-            self.bar = Progress(TextColumn("fit"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                                TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=console)
-            self.bar.__enter__()
-            self.task = self.bar.add_task("fit", total=self.total, info="")
-        return self
-
-    def update(self, rec: dict) -> None:
-        if self.quiet:
-            return
-        info = f"loss {rec['loss']:.4f}  IoU {rec['iou']:.4f}  mIoU {rec['miou']:.4f}"
-        self.bar.update(self.task, completed=rec["iteration"], info=info)
-
-    def __exit__(self, *exc):
-        if not self.quiet:
-            self.bar.__exit__(*exc)
-        return False
 
 
 def _print_table(summary: dict) -> None:

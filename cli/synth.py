@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from ._common import fail
+from ._common import ProgressBar, fail
 
 
 class ImageFormat(str, Enum):
@@ -29,8 +29,6 @@ def synth(
 
     Rerunning an interrupted run with the same settings resumes it.
     """
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
     from quadtk.data.cameras import parse_resolution
     from quadtk.data.synth import SynthConfig, SynthError, generate_dataset
 
@@ -40,12 +38,9 @@ def synth(
     except ValueError as e:
         fail(e, code=2)
 
-    columns = (TextColumn(f"synth {split}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn())
     try:
-        with Progress(*columns, transient=False) as bar:
-            task = bar.add_task("frames", total=scenes)
-            report = generate_dataset(out, config, force=force,
-                                      progress=lambda done, total: bar.update(task, completed=done, total=total))
+        with ProgressBar(f"synth {split}", scenes) as bar:
+            report = generate_dataset(out, config, force=force, progress=lambda done, total: bar.update(done))
     except SynthError as e:
         fail(e)
     if report.already_complete:

@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from ._common import console, fail
+from ._common import ProgressBar, console, fail
 
 HELP = (
     "Train the QuadricFormer network on camera frames with occupancy ground truth.\n\n"
@@ -89,8 +89,9 @@ def train_command(
         console.print(f"run {run_dir}; settings:")
         console.print_json(json.dumps(cfg.to_dict()))
     try:
-        with _Progress(cfg.steps, quiet) as bar:
-            result = train(cfg, run_dir, resume=resume, on_step=bar.update, log=console.print)
+        with ProgressBar("train", cfg.steps, quiet) as bar:
+            result = train(cfg, run_dir, resume=resume, log=console.print, on_step=lambda r: bar.update(
+                r["step"], f"loss {r['loss']:.4f}  lr {r['lr']:.2e}  {r['frames_per_s']:.2f} frames/s"))
     except (RunError, CheckpointError, FileNotFoundError, FloatingPointError) as e:
         fail(e)
     except KeyboardInterrupt:
@@ -110,31 +111,3 @@ def _threads(threads: int | None) -> None:
         runtime.set_threads(threads)
     except ValueError as e:
         fail(e, code=2)
-
-
-class _Progress:
-    """A rich progress bar: step, loss, learning rate, frames per second, time left."""
-
-    def __init__(self, total: int, quiet: bool):
-        self.total, self.quiet = total, quiet
-
-    def __enter__(self):
-        if not self.quiet:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-            self.bar = Progress(TextColumn("train"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
-                                TimeElapsedColumn(), TimeRemainingColumn(), console=console)
-            self.bar.__enter__()
-            self.task = self.bar.add_task("train", total=self.total, info="")
-        return self
-
-    def update(self, rec: dict) -> None:
-        if self.quiet:
-            return
-        info = f"loss {rec['loss']:.4f}  lr {rec['lr']:.2e}  {rec['frames_per_s']:.2f} frames/s"
-        self.bar.update(self.task, completed=rec["step"], info=info)
-
-    def __exit__(self, *exc):
-        if not self.quiet:
-            self.bar.__exit__(*exc)
-        return False

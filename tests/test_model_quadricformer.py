@@ -128,3 +128,39 @@ def test_wrong_inputs_are_clear_errors():
         model(images[:, :4], l2i[:, :4])
     with pytest.raises(ValueError, match=r"lidar2img \(B, N, 4, 4\)"):
         model(images, l2i[..., :3, :])
+
+
+@pytest.fixture(scope="module")
+def one_frame(tmp_path_factory):
+    """One synthetic frame on the 24 x 24 m grid: (images, lidar2img, labels) at the micro size."""
+    from quadtk.data import OccupancyDataset, SynthConfig, collate_occupancy, generate_dataset
+    from quadtk.data.transforms import IMAGENET, ImageAugConfig, MultiViewTransform
+
+    root = tmp_path_factory.mktemp("one_frame")
+    generate_dataset(root, SynthConfig(scenes=1, seed=3, resolution=(48, 84), grid=GRID))
+    ds = OccupancyDataset(root / "synth_infos_train.pkl",
+                          transform=MultiViewTransform(ImageAugConfig(size=(H, W), normalize=IMAGENET)))
+    b = collate_occupancy([ds[0]])
+    return b["images"], b["lidar2img"], b["labels"]
+
+
+@pytest.mark.parametrize("shape", ["superquadric", "gaussian"])
+def test_one_frame_is_overfitted(one_frame, shape):
+    from quadtk.metrics import occupancy_metrics
+
+    images, l2i, labels = one_frame
+    torch.manual_seed(0)
+    model = QuadricFormer(micro(shape, dim=32, ffn_dim=64, anchors={"num": 96, "scale": 1.0}))
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
+    first = None
+    for step in range(300):
+        L = model.loss(model(images, l2i), labels)
+        opt.zero_grad()
+        L["loss"].backward()
+        opt.step()
+        first = first if first is not None else float(L["loss"])
+        if float(L["loss"]) * 5 <= first:
+            break
+    assert float(L["loss"]) * 5 <= first, f"loss {first:.3f} -> {float(L['loss']):.3f} in {step + 1} steps"
+    _, occ = model.predict(images, l2i)
+    assert occupancy_metrics(occ.labels(), labels).iou > 0.5

@@ -81,3 +81,12 @@ def test_spconv_request_without_spconv_is_a_clear_error(monkeypatch):
     monkeypatch.setattr(sc, "spconv_available", lambda: False)
     with pytest.raises(ValueError, match="spconv is not installed"):
         sc.SparseConv3d(4, 3, 1.0, GRID, impl="spconv")
+
+
+def test_auto_uses_spconv_only_for_cuda_tensors(monkeypatch):
+    import quadtk.model.sparse_conv as sc
+
+    monkeypatch.setattr(sc, "spconv_available", lambda: True)
+    conv = sc.SparseConv3d(4, 3, 1.0, GRID, impl="auto")
+    assert not conv.uses_spconv(torch.device("cpu")) and conv.uses_spconv(torch.device("cuda"))
+    assert not sc.SparseConv3d(4, 3, 1.0, GRID, impl="torch").uses_spconv(torch.device("cuda"))

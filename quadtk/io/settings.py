@@ -26,6 +26,12 @@ class ConfigError(ValueError):
     """A settings file or dict that does not fit its dataclass; the message is one line."""
 
 
+def require(ok: bool, message: str) -> None:
+    """A settings check: raise ``ValueError(message)`` unless ``ok``."""
+    if not ok:
+        raise ValueError(message)
+
+
 def _unwrap_optional(tp):
     """``X | None`` → ``X`` (other types unchanged)."""
     args = typing.get_args(tp)

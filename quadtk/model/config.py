@@ -20,7 +20,7 @@ from dataclasses import dataclass, field, replace
 
 from ..core.grid import GridSpec
 from ..core.superquadrics import ParamRanges
-from ..io.settings import config_from_dict, config_to_dict, read_config_file, write_config_file
+from ..io.settings import config_from_dict, config_to_dict, read_config_file, require, write_config_file
 
 SHAPES = ("superquadric", "gaussian")
 LOSSES = ("head", "fit")
@@ -28,11 +28,6 @@ RESNET_DEPTHS = (18, 34, 50, 101)
 SPARSE_IMPLS = ("auto", "torch", "spconv")
 PRUNE_CRITERIA = ("volume", "opacity_volume")
 ANCHOR_INITS = ("uniform", "file")
-
-
-def _check(ok: bool, message: str) -> None:
-    if not ok:
-        raise ValueError(message)
 
 
 @dataclass(frozen=True)
@@ -59,11 +54,11 @@ class BackboneConfig:
     lr_mult: float = 0.1
 
     def __post_init__(self) -> None:
-        _check(self.depth in RESNET_DEPTHS, f"backbone.depth must be one of {RESNET_DEPTHS}, got {self.depth}")
-        _check(all(s in (1, 2, 3, 4) for s in self.dcn_stages), f"backbone.dcn_stages must be in 1..4, got {self.dcn_stages}")
-        _check(0 <= self.frozen_stages <= 4, f"backbone.frozen_stages must be in 0..4, got {self.frozen_stages}")
-        _check(0.0 <= self.min_match <= 1.0, f"backbone.min_match must be in [0, 1], got {self.min_match}")
-        _check(self.lr_mult >= 0, f"backbone.lr_mult must be >= 0, got {self.lr_mult}")
+        require(self.depth in RESNET_DEPTHS, f"backbone.depth must be one of {RESNET_DEPTHS}, got {self.depth}")
+        require(all(s in (1, 2, 3, 4) for s in self.dcn_stages), f"backbone.dcn_stages must be in 1..4, got {self.dcn_stages}")
+        require(0 <= self.frozen_stages <= 4, f"backbone.frozen_stages must be in 0..4, got {self.frozen_stages}")
+        require(0.0 <= self.min_match <= 1.0, f"backbone.min_match must be in [0, 1], got {self.min_match}")
+        require(self.lr_mult >= 0, f"backbone.lr_mult must be >= 0, got {self.lr_mult}")
 
 
 @dataclass(frozen=True)
@@ -74,8 +69,8 @@ class NeckConfig:
     extra_levels: int = 1
 
     def __post_init__(self) -> None:
-        _check(self.channels >= 1, f"neck.channels must be >= 1, got {self.channels}")
-        _check(0 <= self.extra_levels <= 3, f"neck.extra_levels must be in 0..3, got {self.extra_levels}")
+        require(self.channels >= 1, f"neck.channels must be >= 1, got {self.channels}")
+        require(0 <= self.extra_levels <= 3, f"neck.extra_levels must be in 0..3, got {self.extra_levels}")
 
     @property
     def levels(self) -> int:
@@ -105,11 +100,11 @@ class AnchorConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        _check(self.init in ANCHOR_INITS, f"anchors.init must be one of {ANCHOR_INITS}, got {self.init!r}")
-        _check(self.init != "file" or self.file, "anchors.init = 'file' needs anchors.file")
-        _check(self.num >= 1 or (self.init == "file" and self.num == 0), f"anchors.num must be >= 1, got {self.num}")
-        _check(self.scale > 0 and self.eps > 0, "anchors.scale and anchors.eps must be positive")
-        _check(0 < self.opacity < 1, f"anchors.opacity must be in (0, 1), got {self.opacity}")
+        require(self.init in ANCHOR_INITS, f"anchors.init must be one of {ANCHOR_INITS}, got {self.init!r}")
+        require(self.init != "file" or self.file, "anchors.init = 'file' needs anchors.file")
+        require(self.num >= 1 or (self.init == "file" and self.num == 0), f"anchors.num must be >= 1, got {self.num}")
+        require(self.scale > 0 and self.eps > 0, "anchors.scale and anchors.eps must be positive")
+        require(0 < self.opacity < 1, f"anchors.opacity must be in (0, 1), got {self.opacity}")
 
 
 @dataclass(frozen=True)
@@ -134,8 +129,8 @@ class AttentionConfig:
     dropout: float = 0.0
 
     def __post_init__(self) -> None:
-        _check(self.groups >= 1 and self.learned_points >= 0, "attention.groups >= 1 and learned_points >= 0")
-        _check(self.fixed_scale >= 0 and self.learned_range >= 0, "attention scales must be >= 0")
+        require(self.groups >= 1 and self.learned_points >= 0, "attention.groups >= 1 and learned_points >= 0")
+        require(self.fixed_scale >= 0 and self.learned_range >= 0, "attention scales must be >= 0")
 
     @property
     def num_points(self) -> int:
@@ -149,17 +144,18 @@ class SparseConvConfig:
     Attributes:
         kernel: odd kernel size (cells).
         cell: cell size in metres; primitives in one cell are pooled (mean) first.
-        impl: ``auto`` (spconv when installed, else the PyTorch one), ``torch`` or ``spconv``.
+        impl: ``auto`` (spconv for CUDA tensors when installed, else the PyTorch one), ``torch``
+            or ``spconv``; both read the same parameters.
     """
 
     kernel: int = 5
     cell: float = 1.0
-    impl: str = "torch"
+    impl: str = "auto"
 
     def __post_init__(self) -> None:
-        _check(self.kernel >= 1 and self.kernel % 2 == 1, f"sparse_conv.kernel must be odd, got {self.kernel}")
-        _check(self.cell > 0, f"sparse_conv.cell must be positive, got {self.cell}")
-        _check(self.impl in SPARSE_IMPLS, f"sparse_conv.impl must be one of {SPARSE_IMPLS}, got {self.impl!r}")
+        require(self.kernel >= 1 and self.kernel % 2 == 1, f"sparse_conv.kernel must be odd, got {self.kernel}")
+        require(self.cell > 0, f"sparse_conv.cell must be positive, got {self.cell}")
+        require(self.impl in SPARSE_IMPLS, f"sparse_conv.impl must be one of {SPARSE_IMPLS}, got {self.impl!r}")
 
 
 @dataclass(frozen=True)
@@ -178,8 +174,8 @@ class PruneSplitConfig:
     extra_blocks: int = 2
 
     def __post_init__(self) -> None:
-        _check(self.k >= 0 and self.extra_blocks >= 0, "prune_split.k and extra_blocks must be >= 0")
-        _check(self.criterion in PRUNE_CRITERIA, f"prune_split.criterion must be one of {PRUNE_CRITERIA}, got {self.criterion!r}")
+        require(self.k >= 0 and self.extra_blocks >= 0, "prune_split.k and extra_blocks must be >= 0")
+        require(self.criterion in PRUNE_CRITERIA, f"prune_split.criterion must be one of {PRUNE_CRITERIA}, got {self.criterion!r}")
 
 
 @dataclass(frozen=True)
@@ -205,10 +201,10 @@ class HeadConfig:
     supervise_last: int = 2
 
     def __post_init__(self) -> None:
-        _check(self.loss in LOSSES, f"head.loss must be one of {LOSSES}, got {self.loss!r}")
-        _check(self.backend in ("auto", "taichi", "torch"), f"head.backend must be auto, taichi or torch, got {self.backend!r}")
-        _check(len(self.position_bound) == 3 and min(self.position_bound) > 0, "head.position_bound must be 3 positive numbers")
-        _check(self.supervise_last >= 1, f"head.supervise_last must be >= 1, got {self.supervise_last}")
+        require(self.loss in LOSSES, f"head.loss must be one of {LOSSES}, got {self.loss!r}")
+        require(self.backend in ("auto", "taichi", "torch"), f"head.backend must be auto, taichi or torch, got {self.backend!r}")
+        require(len(self.position_bound) == 3 and min(self.position_bound) > 0, "head.position_bound must be 3 positive numbers")
+        require(self.supervise_last >= 1, f"head.supervise_last must be >= 1, got {self.supervise_last}")
 
 
 @dataclass(frozen=True)
@@ -236,11 +232,11 @@ class ModelConfig:
     head: HeadConfig = field(default_factory=HeadConfig)
 
     def __post_init__(self) -> None:
-        _check(self.shape in SHAPES, f"shape must be one of {SHAPES}, got {self.shape!r}")
-        _check(len(self.image_size) == 2 and min(self.image_size) >= 32, f"image_size must be (H, W) >= 32, got {self.image_size}")
-        _check(self.dim >= 1 and self.ffn_dim >= 1 and self.blocks >= 1, "dim, ffn_dim and blocks must be >= 1")
-        _check(self.dim % self.attention.groups == 0, f"dim {self.dim} must be divisible by attention.groups {self.attention.groups}")
-        _check(self.head.supervise_last <= self.num_blocks,
+        require(self.shape in SHAPES, f"shape must be one of {SHAPES}, got {self.shape!r}")
+        require(len(self.image_size) == 2 and min(self.image_size) >= 32, f"image_size must be (H, W) >= 32, got {self.image_size}")
+        require(self.dim >= 1 and self.ffn_dim >= 1 and self.blocks >= 1, "dim, ffn_dim and blocks must be >= 1")
+        require(self.dim % self.attention.groups == 0, f"dim {self.dim} must be divisible by attention.groups {self.attention.groups}")
+        require(self.head.supervise_last <= self.num_blocks,
                f"head.supervise_last ({self.head.supervise_last}) exceeds the {self.num_blocks} blocks")
 
     @property

@@ -14,8 +14,10 @@ Two implementations with one parameter layout, ``weight (out, k, k, k, in)`` and
   any device, deterministic;
 - ``spconv``: ``spconv.pytorch.SubMConv3d`` (when the package is installed).
 
-``impl="auto"`` takes spconv when it imports, else the PyTorch one; the tests check that both
-give the same result on the same input.
+``impl="auto"`` takes spconv for CUDA tensors when it imports, else the PyTorch one. spconv
+2.3.8's CPU build is never chosen automatically: in our checks against a dense ``conv3d`` it gave
+wrong outputs on most inputs of 1,200 or more cells, and its backward needs CUDA. The tests check
+the PyTorch implementation against a dense convolution, and against spconv on a GPU.
 """
 
 from __future__ import annotations
@@ -130,14 +132,23 @@ class SparseConv3d(nn.Module):
 
     def __init__(self, channels: int, kernel: int, cell: float, grid: GridSpec, impl: str = "auto"):
         super().__init__()
+        if impl not in ("auto", "torch", "spconv"):
+            raise ValueError(f"sparse_conv.impl must be auto, torch or spconv, got {impl!r}")
         if impl == "spconv" and not spconv_available():
-            raise ValueError("sparse_conv.impl = 'spconv' but spconv is not installed (pip install spconv)")
-        self.impl = "spconv" if impl == "spconv" or (impl == "auto" and spconv_available()) else "torch"
+            raise ValueError("sparse_conv.impl = 'spconv' but spconv is not installed (pip install spconv-cu12x)")
+        self.impl = impl
         self.kernel, self.cell, self.grid = kernel, float(cell), grid
         self.weight = nn.Parameter(torch.empty(channels, kernel, kernel, kernel, channels))
         self.bias = nn.Parameter(torch.zeros(channels))
         nn.init.kaiming_uniform_(self.weight.view(channels, -1), a=math.sqrt(5))  # as nn.Conv3d: fan-in k^3 C
         self._spconv = None  # the spconv module, kept out of the state dict (it borrows our parameters)
+
+    def uses_spconv(self, device: torch.device) -> bool:
+        """Whether inputs on ``device`` go to spconv: always for ``impl="spconv"``; for ``"auto"`` on
+        CUDA when spconv imports (its CPU build is not used: see the module docstring)."""
+        if self.impl == "spconv":
+            return True
+        return self.impl == "auto" and device.type == "cuda" and spconv_available()
 
     def _spconv_forward(self, coords, pooled, dims, batch_size):
         import spconv.pytorch as spconv
@@ -159,7 +170,7 @@ class SparseConv3d(nn.Module):
         B, P, C = feats.shape
         cells, dims = cell_indices(means, self.grid, self.cell)
         coords, pooled, owner = pool_cells(cells, feats)
-        if self.impl == "spconv":
+        if self.uses_spconv(feats.device):
             out = self._spconv_forward(coords, pooled, dims, B)
         else:
             out = submanifold_conv3d(coords, pooled, self.weight, self.bias, dims)

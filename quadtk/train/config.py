@@ -21,18 +21,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
-from ..io.settings import ConfigError, config_from_dict, config_to_dict, read_config_file, write_config_file
+from ..io.settings import ConfigError, config_from_dict, config_to_dict, read_config_file, require, write_config_file
 from ..model.config import ModelConfig, from_overrides, preset
 
 #: Settings that may differ between a run and its resumption (they do not change what a step computes).
 RESUMABLE_CHANGES = ("steps", "val_every", "ckpt_every", "log_every", "keep_checkpoints", "data.workers",
                      "data.val_frames", "device")
 DEVICES = ("auto", "cpu", "cuda")
-
-
-def _check(ok: bool, message: str) -> None:
-    if not ok:
-        raise ValueError(message)
 
 
 @dataclass(frozen=True)
@@ -67,9 +62,9 @@ class DataConfig:
     val_frames: int = 0
 
     def __post_init__(self) -> None:
-        _check(self.occ_format in ("auto", "surroundocc", "occ3d"), f"data.occ_format must be auto, surroundocc or occ3d, got {self.occ_format!r}")
-        _check(self.synth_train >= 1 and self.synth_val >= 1, "data.synth_train and data.synth_val must be >= 1")
-        _check(self.workers >= 0 and self.val_frames >= 0, "data.workers and data.val_frames must be >= 0")
+        require(self.occ_format in ("auto", "surroundocc", "occ3d"), f"data.occ_format must be auto, surroundocc or occ3d, got {self.occ_format!r}")
+        require(self.synth_train >= 1 and self.synth_val >= 1, "data.synth_train and data.synth_val must be >= 1")
+        require(self.workers >= 0 and self.val_frames >= 0, "data.workers and data.val_frames must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -92,9 +87,9 @@ class OptimConfig:
     accumulate: int = 1
 
     def __post_init__(self) -> None:
-        _check(self.lr > 0 and 0 <= self.min_lr <= self.lr, f"need 0 <= optim.min_lr <= optim.lr, lr > 0; got {self.min_lr}, {self.lr}")
-        _check(self.warmup >= 0 and self.grad_clip >= 0 and self.weight_decay >= 0, "optim.warmup, grad_clip and weight_decay must be >= 0")
-        _check(self.accumulate >= 1, f"optim.accumulate must be >= 1, got {self.accumulate}")
+        require(self.lr > 0 and 0 <= self.min_lr <= self.lr, f"need 0 <= optim.min_lr <= optim.lr, lr > 0; got {self.min_lr}, {self.lr}")
+        require(self.warmup >= 0 and self.grad_clip >= 0 and self.weight_decay >= 0, "optim.warmup, grad_clip and weight_decay must be >= 0")
+        require(self.accumulate >= 1, f"optim.accumulate must be >= 1, got {self.accumulate}")
 
 
 @dataclass(frozen=True)
@@ -128,10 +123,10 @@ class TrainConfig:
     keep_checkpoints: int = 2
 
     def __post_init__(self) -> None:
-        _check(self.steps >= 1, f"steps must be >= 1, got {self.steps}")
-        _check(self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}")
-        _check(self.device in DEVICES, f"device must be one of {DEVICES}, got {self.device!r}")
-        _check(min(self.val_every, self.ckpt_every, self.log_every, self.keep_checkpoints) >= 0,
+        require(self.steps >= 1, f"steps must be >= 1, got {self.steps}")
+        require(self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}")
+        require(self.device in DEVICES, f"device must be one of {DEVICES}, got {self.device!r}")
+        require(min(self.val_every, self.ckpt_every, self.log_every, self.keep_checkpoints) >= 0,
                "val_every, ckpt_every, log_every and keep_checkpoints must be >= 0")
 
     def replace(self, **changes) -> "TrainConfig":
