@@ -158,8 +158,8 @@ def test_one_frame_is_overfitted(one_frame, shape):
         opt.zero_grad()
         L["loss"].backward()
         opt.step()
-        first = first if first is not None else float(L["loss"])
-        if float(L["loss"]) * 5 <= first:
+        first = first if first is not None else L["loss"].item()
+        if L["loss"].item() * 5 <= first:
             break
     assert float(L["loss"]) * 5 <= first, f"loss {first:.3f} -> {float(L['loss']):.3f} in {step + 1} steps"
     _, occ = model.predict(images, l2i)
