@@ -13,7 +13,9 @@ Each variant trains in its own run folder (``--runs``, default ``out/bench_train
 ``--steps`` steps or ``--budget`` minutes of training, whichever comes first; a call may stop
 earlier (``--max-minutes``) and a later call continues every unfinished variant from its
 checkpoint, so the benchmark can be done in several parts. Training time is summed over the
-parts (``bench_state.json`` in each run folder). Finished variants are evaluated on every
+parts (``bench_state.json`` in each run folder). A finished variant's figures and curves go to
+``--results`` (``benchmarks/results/bench_train/<variant>.json``, small and kept in git), so the
+report does not need the run folders and a later run trains only the variants without a result. Finished variants are evaluated on every
 held-out validation frame (``quadtk.train.evaluate``: SurroundOcc IoU, mIoU, latency), and
 the **voxel prior** (each voxel's most frequent training label; no images) is scored on the
 same frames. The table goes between ``<!-- bench_train:start -->`` and
@@ -81,6 +83,30 @@ def _save_state(run: Path, state: dict) -> None:
         tmp.write_text(json.dumps(state, indent=2) + "\n")
 
 
+def _result(args, name: str) -> dict | None:
+    """The committed result of a finished variant (``--results``), if it matches ``--steps``."""
+    p = args.results / f"{name}.json"
+    if not p.exists():
+        return None
+    r = json.loads(p.read_text())
+    return r if r.get("steps") == args.steps else None
+
+
+def save_result(args, name: str, state: dict, info: dict) -> dict:
+    """Keep a finished variant's figures and curves in ``--results`` (small JSON, kept in git:
+    run folders with their checkpoints need not survive for the report)."""
+    from quadtk.io.atomic import atomic_path
+
+    r = {"variant": name, "steps": args.steps, "step": state.get("step"), "train_seconds": state["train_seconds"],
+         "budget_min": args.budget, "eval": state.get("eval"), "curve": curves(args).get(name),
+         "machine": info, "date": _dt.datetime.now().strftime("%Y-%m-%d %H:%M"),
+         "config": variant_config(name, args).to_dict()}
+    args.results.mkdir(parents=True, exist_ok=True)
+    with atomic_path(args.results / f"{name}.json", overwrite=True) as tmp:
+        tmp.write_text(json.dumps(r, indent=1) + "\n")
+    return r
+
+
 def train_variant(name: str, args, deadline: float, log) -> dict:
     """Train one variant until its steps or budget are used, or the call's deadline; returns its state."""
     from quadtk.train import train
@@ -132,7 +158,7 @@ def prior_baseline(args, log) -> dict:
     from quadtk.train.data import open_dataset, resolve_splits
 
     cfg = variant_config("superquadric", args)
-    path = args.runs / "prior.json"
+    path = args.results / "prior.json"
     if path.exists():
         return json.loads(path.read_text())
     train_infos, val_infos = resolve_splits(cfg.data, cfg.model.head.grid, log=log)
@@ -140,7 +166,7 @@ def prior_baseline(args, log) -> dict:
     prior = VoxelPrior.fit(open_dataset(train_infos, cfg.data, cfg.model.image_size))
     res = evaluate(prior, open_dataset(val_infos, cfg.data, cfg.model.image_size))
     out = res.to_dict()
-    args.runs.mkdir(parents=True, exist_ok=True)
+    args.results.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=2) + "\n")
     return out
 
@@ -149,6 +175,10 @@ def curves(args) -> dict:
     """Per variant: ``{"loss": [(step, loss)], "val": [(step, miou, iou)]}`` from metrics.jsonl."""
     out = {}
     for name in VARIANTS:
+        r = _result(args, name) if (args.results / f"{name}.json").exists() else None
+        if r and r.get("curve"):
+            out[name] = r["curve"]
+            continue
         p = args.runs / name / "metrics.jsonl"
         if not p.exists():
             continue
@@ -239,6 +269,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--ckpt-every", type=int, default=100)
     ap.add_argument("--data", type=Path, default=ROOT / "data" / "synth", help="synthetic dataset root")
     ap.add_argument("--runs", type=Path, default=ROOT / "out" / "bench_train", help="run folders")
+    ap.add_argument("--results", type=Path, default=ROOT / "benchmarks" / "results" / "bench_train",
+                    help="finished variants' figures and curves (JSON, kept in git)")
     ap.add_argument("--quick", action="store_true", help="micro network, 4 + 2 frames (smoke test)")
     ap.add_argument("--no-write", action="store_true", help="do not update BENCHMARKS.md or the plot")
     ap.add_argument("--output", type=Path, default=ROOT / "BENCHMARKS.md")
@@ -253,14 +285,20 @@ def main(argv=None) -> dict:
     console = Console(width=max(Console().width, 140))
     log = lambda m: console.print(f"[dim]{m}[/dim]")  # noqa: E731
     deadline = time.monotonic() + args.max_minutes * 60
-    states, evals = {}, {}
     for name in names:
-        states[name] = train_variant(name, args, deadline, log)
-        if states[name]["done"]:
-            evals[name] = evaluate_variant(name, args, log)
+        if _result(args, name) is not None:
+            continue
+        state = train_variant(name, args, deadline, log)
+        if state["done"]:
+            evaluate_variant(name, args, log)
+            save_result(args, name, _state(args.runs / name), machine())
     prior = prior_baseline(args, log)
-    states = {n: _state(args.runs / n) for n in VARIANTS}  # every variant's standing, this call's or earlier
-    evals = {n: st["eval"] for n, st in states.items() if "eval" in st}
+    states, evals = {}, {}
+    for n in VARIANTS:  # every variant's standing: its committed result, else its run folder
+        r = _result(args, n)
+        states[n] = ({"step": r["step"], "train_seconds": r["train_seconds"], "done": True} if r else _state(args.runs / n))
+        if r and r.get("eval"):
+            evals[n] = r["eval"]
     info = machine()
     cmd = command_line("benchmarks.bench_train", argv, info["threads"])
     rows, md = report(args, info, states, evals, prior, cmd)

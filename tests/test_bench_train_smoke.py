@@ -7,7 +7,7 @@ def test_bench_train_quick_runs_every_variant_and_resumes(tmp_path):
     from benchmarks.bench_train import VARIANTS, main
 
     args = ["--quick", "--steps", "2", "--val-every", "1", "--val-frames", "1", "--no-write",
-            "--runs", str(tmp_path / "runs"), "--data", str(tmp_path / "data")]
+            "--runs", str(tmp_path / "runs"), "--data", str(tmp_path / "data"), "--results", str(tmp_path / "res")]
     res = main(args)
     names = [r[0] for r in res["rows"]]
     assert names[: len(VARIANTS)] == list(VARIANTS) and names[-1].startswith("voxel prior")
@@ -15,6 +15,9 @@ def test_bench_train_quick_runs_every_variant_and_resumes(tmp_path):
         assert row[1] == "2" and row[3] == "yes" and row[4] != "—" and row[5] != "—"
     state = json.loads((tmp_path / "runs" / "gaussian" / "bench_state.json").read_text())
     assert state["done"] and state["eval"]["frames"] == 2
+    result = json.loads((tmp_path / "res" / "gaussian.json").read_text())
+    assert result["steps"] == 2 and result["eval"]["frames"] == 2 and result["curve"]["val"]
+    assert (tmp_path / "res" / "prior.json").exists()
     again = main(args + ["--steps", "3"])  # more steps: the finished runs continue from their checkpoints
     assert all(r[1] == "3" for r in again["rows"][: len(VARIANTS)])
     assert "bench_train:start" in again["markdown"]
