@@ -123,9 +123,14 @@ def train_variant(name: str, args, deadline: float, log) -> dict:
     if limit <= 0:
         return state
     log(f"{name}: training (budget left {budget_left / 60:.1f} min, this call {call_left / 60:.1f} min)")
-    t0 = time.monotonic()
-    res = train(cfg, run, time_limit_s=limit, log=log)
-    state["train_seconds"] += time.monotonic() - t0
+    t0, base = time.monotonic(), state["train_seconds"]
+
+    def keep_time(info: dict) -> None:  # a killed call keeps the time up to its last checkpoint
+        if cfg.ckpt_every and info["step"] % cfg.ckpt_every == 0:
+            _save_state(run, dict(state, train_seconds=base + time.monotonic() - t0, step=info["step"]))
+
+    res = train(cfg, run, time_limit_s=limit, on_step=keep_time, log=log)
+    state["train_seconds"] = base + time.monotonic() - t0
     state["step"] = res.step
     state["done"] = res.step >= cfg.steps or state["train_seconds"] >= args.budget * 60
     _save_state(run, state)
