@@ -81,15 +81,13 @@ def lovasz_softmax(probs: torch.Tensor, target: torch.Tensor, classes: list[int]
 
 
 def _per_voxel(out, target: torch.Tensor, mask: torch.Tensor | None):
-    """Channels-first views ``(C, N)`` of the probabilities and ``(N,)`` labels, log_free, valid."""
-    probs = out.probs
-    C = probs.shape[1]
-    p = probs.transpose(0, 1).reshape(C, -1)  # a view for B = 1
+    """Flat ``(N,)`` labels, log_free, occupancy and valid (not noise, inside ``mask``) voxels;
+    class probabilities come from ``out.probs_at`` / ``out.prob_of`` for the voxels needed."""
     t = target.reshape(-1).long()
     valid = t != NOISE
     if mask is not None:
         valid = valid & mask.reshape(-1).bool()
-    return p, t, out.log_free.reshape(-1), out.occupancy.reshape(-1), valid
+    return t, out.log_free.reshape(-1), out.occupancy.reshape(-1), valid
 
 
 def _weights(weights, like):
@@ -156,15 +154,22 @@ def head_loss(out, target, mask=None, weights=None) -> torch.Tensor:
         out: a :class:`quadtk.ops.MixtureOutput` with ``probs`` (B, 18, X, Y, Z).
         target: ``(B, X, Y, Z)`` labels; mask: optional ``(B, X, Y, Z)`` bool.
     """
-    p, t, log_free, occ, valid = _per_voxel(out, target, mask)
-    w = _weights(weights, p)
-    nll = occupancy_nll(p.T, t, w, valid)
+    t, _, occ, valid = _per_voxel(out, target, mask)
+    w = _weights(weights, occ)
+    vidx = torch.nonzero(valid).reshape(-1)
+    if vidx.numel() == 0:
+        return out.occupancy.sum() * 0
+    tv = t[vidx]
+    # only the target class's probability enters: no (C + 1, N) tensor is made
+    picked = -torch.log(out.prob_of(vidx, tv).clamp(PROB_EPS, 1 - PROB_EPS))
+    wt = w[tv]
+    nll = (picked * wt).sum() / wt.sum()
     idx = torch.nonzero(valid & (t != EMPTY)).reshape(-1)
     if idx.numel() == 0:
         return 10.0 * nll
     tk = t[idx]
-    classes = torch.nonzero(torch.bincount(tk, minlength=p.shape[0])).reshape(-1).tolist()
-    return 10.0 * nll + lovasz_softmax_batched(p.index_select(1, idx), tk, classes)
+    classes = torch.nonzero(torch.bincount(tk, minlength=NUM_CLASSES)).reshape(-1).tolist()
+    return 10.0 * nll + lovasz_softmax_batched(out.probs_at(idx), tk, classes)
 
 
 def sharpen(probs_a: torch.Tensor, occ_a: torch.Tensor, log_free_a: torch.Tensor, k: float) -> torch.Tensor:
@@ -199,8 +204,8 @@ def fit_loss(out, target, mask=None, weights=None, active_above: float = 1e-3, s
     foreground of ``empty`` with an error below ``active_above``. In the Lovász sort, items
     with an error below ``skip_below`` are left out (each would add less than that).
     """
-    p, t, log_free, occ, valid = _per_voxel(out, target, mask)
-    w = torch.ones(p.shape[0], dtype=p.dtype, device=p.device) if weights is None else weights
+    t, log_free, occ, valid = _per_voxel(out, target, mask)
+    w = torch.ones(NUM_CLASSES, dtype=occ.dtype, device=occ.device) if weights is None else weights
     active = valid & ((t != EMPTY) | (occ >= active_above))
     idx = torch.nonzero(active).reshape(-1)
     # inactive (empty, p_occ < active_above) voxels: -log(1 - p') with p' = sigmoid(k logit p).
@@ -212,7 +217,7 @@ def fit_loss(out, target, mask=None, weights=None, active_above: float = 1e-3, s
         rest_nll = rest[valid & ~active].sum()
     else:
         rest_nll = 0.0
-    pa = sharpen(p.index_select(1, idx), occ[idx], log_free[idx], sharpness)
+    pa = sharpen(out.probs_at(idx), occ[idx], log_free[idx], sharpness)
     nll, n_rest = _nll(pa, t, rest_nll, valid, idx, w)
     if idx.numel() == 0:
         return nll

@@ -10,6 +10,7 @@ from quadtk import GridSpec, Superquadrics, superquadric_mixture
 from quadtk.core.random import random_superquadrics
 from quadtk.core.superquadrics import world_to_local
 from quadtk.ops import DEFAULT_THRESHOLD, backend_function, plan_support, reference
+from quadtk.ops.constants import SEM_EPS
 
 from .conftest import requires_grad
 
@@ -54,7 +55,8 @@ def test_taichi_matches_twin_forward_and_backward(dtype):
 
 
 def test_backend_functions_share_signature_and_return(backend):
-    """One function per backend: the same arguments, the same (log_free, weight, occupancy, probs)."""
+    """One function per backend: the same arguments, the same (log_free, weight, occupancy,
+    index, sem): class distributions only at the voxels with evidence."""
     fn = backend_function(backend)
     positional = lambda f: [n for n, p in inspect.signature(f).parameters.items()  # noqa: E731
                             if p.kind is p.POSITIONAL_OR_KEYWORD]
@@ -63,15 +65,42 @@ def test_backend_functions_share_signature_and_return(backend):
     rot = world_to_local(sq.quats)
     plan = plan_support(sq.means, rot, sq.scales, sq.eps1, SMALL, DEFAULT_THRESHOLD, eps2=sq.eps2)
     args = (sq.means, rot, sq.scales.log(), sq.eps1, sq.eps2, sq.opacity)
-    log_free, weight, occ, probs = fn(*args, sq.semantics, plan)
+    log_free, weight, occ, index, sem = fn(*args, sq.semantics, plan)
     N = SMALL.num_voxels
-    assert log_free.shape == weight.shape == occ.shape == (2, N) and probs.shape == (2, 18, N)
+    assert log_free.shape == weight.shape == occ.shape == (2, N)
     assert occ.max() > 0.5
     torch.testing.assert_close(occ, -torch.expm1(log_free))
-    torch.testing.assert_close(probs.sum(1), torch.ones(2, N, dtype=torch.float64))
+    listed = weight.reshape(-1) > SEM_EPS
+    assert 0 < int(listed.sum()) < 2 * N, "some voxels but not all should carry evidence"
+    assert torch.equal(index, torch.nonzero(listed).reshape(-1))
+    assert sem.shape == (index.numel(), 18 - 1)
+    torch.testing.assert_close(sem.sum(1), torch.ones(index.numel(), dtype=torch.float64))
     out = superquadric_mixture(sq, SMALL, backend=backend)
-    assert torch.equal(out.probs, probs.reshape(out.probs.shape))
-    assert fn(*args, None, plan)[3] is None
+    assert torch.equal(out.sem_index, index) and torch.equal(out.sem, sem)
+    torch.testing.assert_close(out.probs.sum(1), torch.ones(2, *SMALL.shape, dtype=torch.float64))
+    assert fn(*args, None, plan)[3] is None and fn(*args, None, plan)[4] is None
+
+
+def test_compact_and_dense_outputs_agree(backend):
+    """probs_at / prob_of / labels / select of the listed-voxel form equal the dense layout."""
+    from quadtk.ops import MixtureOutput
+
+    out = superquadric_mixture(scene(P=6), SMALL, backend=backend)
+    dense = MixtureOutput(out.occupancy, out.probs.detach().clone(), out.log_free, out.weight)
+    N = SMALL.num_voxels
+    flat = torch.randperm(2 * N, generator=torch.Generator().manual_seed(0))[:500]
+    flat = torch.cat([flat, out.sem_index[:50]])
+    torch.testing.assert_close(out.probs_at(flat), dense.probs_at(flat))
+    cls = torch.randint(0, 18, flat.shape, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(out.prob_of(flat, cls), dense.prob_of(flat, cls))
+    assert torch.equal(out.labels(), dense.labels())
+    for b in range(2):
+        torch.testing.assert_close(out.select(b).probs, dense.select(b).probs)
+    # a voxel with occupancy but (almost) no evidence is uniform: class 0 wins only above C / (C + 1)
+    lone = MixtureOutput(torch.tensor([[0.99, 0.5]]), None, torch.log1p(-torch.tensor([[0.99, 0.5]])),
+                         torch.zeros(1, 2), sem_index=torch.zeros(0, dtype=torch.long), sem=torch.zeros(0, 17))
+    assert lone.labels().tolist() == [[0, 17]]
+    assert torch.equal(lone.labels(), lone.probs.argmax(1))
 
 
 def test_semantics_off_matches(backend):

@@ -422,7 +422,7 @@ def _labels_of(item, grid, bev_method: str):
         from ..ops import superquadric_mixture
 
         out = superquadric_mixture(item.map(lambda t: t[:1].float()), grid, semantics=True)
-        return out.probs[0].argmax(dim=0).to("cpu").numpy().astype(np.uint8)
+        return out.labels()[0].to("cpu").numpy().astype(np.uint8)
     if bev_method == "iso":
         return primitives_to_labels(item, grid)
     raise ValueError(f"unknown BEV method {bev_method!r}; use 'mixture' or 'iso'")

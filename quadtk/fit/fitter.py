@@ -196,7 +196,9 @@ def leave_one_out_worth(sq: Superquadrics, grid: GridSpec, threshold: float, tar
     sq = sq.map(lambda t: t[:1])
     out = superquadric_mixture(sq, grid, threshold=threshold, check=False)
     occ = out.occupancy[0].reshape(-1)
-    smax = (out.probs[0, :-1].amax(0).reshape(-1) / occ.clamp_min(1e-12)).clamp(1e-6, 1.0)
+    smax = torch.full_like(occ, 1.0 / out.num_classes)  # largest class share: uniform, or listed
+    smax[out.sem_index] = out.sem.amax(1)
+    smax = smax.clamp(1e-6, 1.0)
     log_free = out.log_free[0].reshape(-1)
     limit = torch.log(smax / (1.0 + smax))  # occupied while log(1 - p) < log(s / (1 + s))
     occupied = log_free < limit

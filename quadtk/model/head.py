@@ -40,7 +40,5 @@ class OccupancyHead(nn.Module):
         fn = _LOSSES[self.cfg.loss]
         terms = []
         for b in range(labels.shape[0]):
-            one = MixtureOutput(occupancy=out.occupancy[b : b + 1], probs=out.probs[b : b + 1],
-                                log_free=out.log_free[b : b + 1], weight=out.weight[b : b + 1])
-            terms.append(fn(one, labels[b : b + 1], None if mask is None else mask[b : b + 1]))
+            terms.append(fn(out.select(b), labels[b : b + 1], None if mask is None else mask[b : b + 1]))
         return torch.stack(terms).mean()

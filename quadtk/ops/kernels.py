@@ -7,23 +7,25 @@ and the ellipsoid bound (:mod:`quadtk.ops.support`) analytically, tests each vox
 range cheaply (box, ellipsoid: no logarithm), evaluates the cut occupancy and accumulates
 ``prod(1 - q)``, ``a q`` and ``a q c`` in thread-local arrays (no memory traffic per pair).
 At the end it writes the finished outputs of its voxels once: ``log_free``, ``weight``,
-``occupancy = -expm1(log_free)``, the class distribution ``sem`` and ``probs``
-(the work of :func:`quadtk.ops.mixture.assemble`, fused). ``log(1 - q)`` is accumulated as
-a product, folded into a logarithm whenever it falls below ``1e-30`` (factors are at least
-``1 - Q_CAP``, so it never underflows): one logarithm per voxel instead of one per pair.
+``occupancy = -expm1(log_free)`` and, where the evidence ``weight`` exceeds ``SEM_EPS``, the
+class distribution ``sem = votes / weight`` (elsewhere it is uniform and nothing is written;
+:func:`quadtk.ops.taichi_backend.listed_voxels` gathers the written rows). ``log(1 - q)`` is
+accumulated as a product, folded into a logarithm whenever it falls below ``1e-30`` (factors are
+at least ``1 - Q_CAP``, so it never underflows): one logarithm per voxel instead of one per pair.
 Columns are disjoint and the order of primitives is fixed: results are deterministic.
 On CUDA the same code gives one GPU thread per column chunk.
 
 Backward: ``prep`` turns the upstream gradients of the outputs into per-voxel gradients of the
-sums (``d/d log_free``, ``d/d weight``, ``d/d votes``: the backward of ``assemble``), laid out
-``(B, N, 2 + C)`` so a pair reads one contiguous record; ``bwd`` runs one thread per *work
+sums: ``G`` ``(B, N, 2)`` = ``d/d log_free``, ``d/d weight`` on the whole grid, and ``Gs``
+``(M, C)`` = ``d/d votes`` on the M listed voxels only (``slot`` maps a voxel to its row, -1
+for the others, whose uniform distribution has no gradient); ``bwd`` runs one thread per *work
 item*, a block of x rows and y columns of one primitive's hull (``items``: ``b, p, x0, x1, y0,
 y1``; :func:`quadtk.ops.taichi_backend.work_items` cuts large hulls into items of similar size,
 so one large primitive is not one long serial thread). A thread re-evaluates its pairs column by
 column, accumulates the gradients of the primitive's attributes in registers and stores them once
 into the item's row; the rows of a primitive are summed in a fixed order afterwards
 (deterministic, no atomics). Without an upstream
-gradient on ``probs`` the class part is compiled out (no 17 reads per pair).
+gradient on the class distributions the class part is compiled out (no 17 reads per pair).
 
 Primitive attributes travel in a packed table ``(B, P, 24)``:
 ``[0:3] mean, [3:12] world-to-local rotation (row-major), [12:15] log scale,
@@ -162,7 +164,6 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
         log_free: nd(2),
         weight: nd(2),
         occ: nd(2),
-        probs: nd(3),
         sem_out: nd(3),
         ox: dt, oy: dt, oz: dt, vx: dt, vy: dt, vz: dt,
         X: ti.i32, Y: ti.i32, Z: ti.i32,
@@ -225,43 +226,35 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
                     occ[b, n] = o
                     if ti.static(C > 0):
                         W = wt[k]
-                        probs[b, C, n] = 1.0 - o
-                        for c in ti.static(range(C)):
-                            s = ti.cast(1.0 / C, dt)
-                            if W > SEM_EPS:
-                                s = vt[k, c] / W
-                            sem_out[b, n, c] = s
-                            probs[b, c, n] = o * s
+                        if W > SEM_EPS:  # elsewhere the distribution is uniform: nothing to store
+                            for c in ti.static(range(C)):
+                                sem_out[b, n, c] = vt[k, c] / W
 
     def make_prep(sem_grad: bool):
-        GW = 2 + (C if sem_grad else 0)
-
         @ti.kernel
         def prep(
-            log_free: nd(2), weight: nd(2), occ: nd(2), sem_s: nd(3),
-            g_log_free: nd(2), g_weight: nd(2), g_occ: nd(2), g_probs: nd(3), G: nd(3),
+            log_free: nd(2), weight: nd(2), sem: nd(2), index: nd(1, ti.i32),
+            g_log_free: nd(2), g_weight: nd(2), g_occ: nd(2), g_sem: nd(2), G: nd(3), Gs: nd(2),
         ):
-            """Backward of the per-voxel assembly: G = [dL/dlog_free, dL/dweight, dL/dvotes]."""
+            """Backward of the per-voxel assembly: ``G = [dL/dlog_free, dL/dweight]`` on the grid
+            and ``Gs = dL/dvotes`` on the listed voxels (``sem = votes / weight`` there)."""
             for b, n in ti.ndrange(log_free.shape[0], log_free.shape[1]):
-                go = g_occ[b, n]
-                gw = g_weight[b, n]
-                if ti.static(sem_grad):
-                    o = occ[b, n]
-                    W = weight[b, n]
-                    go -= g_probs[b, C, n]
+                G[b, n, 0] = g_log_free[b, n] - g_occ[b, n] * ti.exp(log_free[b, n])  # occ = -expm1(log_free)
+                G[b, n, 1] = g_weight[b, n]
+            if ti.static(sem_grad):
+                N = log_free.shape[1]
+                for m in range(index.shape[0]):
+                    b = index[m] // N
+                    n = index[m] % N
+                    inv_w = 1.0 / weight[b, n]  # listed voxels have weight > SEM_EPS
+                    gw = ti.cast(0.0, dt)
                     for c in ti.static(range(C)):
-                        go += g_probs[b, c, n] * sem_s[b, n, c]
-                    inv_w = ti.cast(0.0, dt)
-                    if W > SEM_EPS:
-                        inv_w = 1.0 / W
-                    for c in ti.static(range(C)):
-                        gv = g_probs[b, c, n] * o * inv_w  # d/dvotes_c of sem_c = votes_c / weight
-                        G[b, n, 2 + c] = gv
-                        gw -= gv * sem_s[b, n, c]
-                G[b, n, 0] = g_log_free[b, n] - go * ti.exp(log_free[b, n])  # occ = -expm1(log_free)
-                G[b, n, 1] = gw
+                        gv = g_sem[m, c] * inv_w  # d/dvotes_c of sem_c = votes_c / weight
+                        Gs[m, c] = gv
+                        gw -= gv * sem[m, c]
+                    G[b, n, 1] += gw
 
-        return prep, GW
+        return prep
 
     def make_bwd(sem_grad: bool):
         CG = C if sem_grad else 0
@@ -273,6 +266,8 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
             ranges: nd(3, ti.i32),
             items: nd(2, ti.i32),
             G: nd(3),
+            slot: nd(2, ti.i32),
+            Gs: nd(2),
             g_tab: nd(2),
             g_sem: nd(2),
             ox: dt, oy: dt, oz: dt, vx: dt, vy: dt, vz: dt,
@@ -314,10 +309,13 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
                                     d = ti.Vector([x - m[0], y - m[1], zc - m[2]], dt)
                                     n = (ix * Y + iy) * Z + iz
                                     gw = G[b, n, 1]
-                                    for k in ti.static(range(CG)):
-                                        gv = G[b, n, 2 + k]
-                                        gw += gv * c[k]
-                                        g_c[k] += a * qc * gv
+                                    if ti.static(CG > 0):
+                                        sl = slot[b, n]
+                                        if sl >= 0:  # a voxel with a class distribution of its own
+                                            for k in ti.static(range(CG)):
+                                                gv = Gs[sl, k]
+                                                gw += gv * c[k]
+                                                g_c[k] += a * qc * gv
                                     g_a += qc * gw
                                     dlog = ti.cast(0.0, dt)
                                     if qc < cap:

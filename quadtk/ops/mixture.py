@@ -16,8 +16,6 @@ installed. Both are differentiable with respect to every attribute.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 
 from ..core.grid import GridSpec
@@ -28,28 +26,120 @@ from .support import DEFAULT_THRESHOLD, check_threshold, plan_support
 BACKENDS = ("auto", "taichi", "torch")
 
 
-@dataclass
 class MixtureOutput:
     """Result of :func:`superquadric_mixture` (B scenes on a grid of shape X, Y, Z).
 
     Attributes:
         occupancy: ``(B, X, Y, Z)`` p_occ in [0, 1].
-        probs: ``(B, C + 1, X, Y, Z)`` class probabilities, channel C = empty; ``None`` when
-            called with ``semantics=False``.
         log_free: ``(B, X, Y, Z)`` log(1 - p_occ), for losses that want it without rounding.
         weight: ``(B, X, Y, Z)`` sum_i a_i q_i, the opacity-weighted evidence behind ``sem``.
+        sem_index: ``(M,)`` int64 flat indices ``b * X*Y*Z + (x * Y + y) * Z + z`` (increasing)
+            of the *listed* voxels, those whose evidence ``weight`` exceeds ``SEM_EPS``; the
+            class distribution of every other voxel is uniform. ``None`` without semantics.
+        sem: ``(M, C)`` class distributions of the listed voxels (rows sum to 1).
+        probs: ``(B, C + 1, X, Y, Z)`` class probabilities ``[p_occ * sem_0..C-1, 1 - p_occ]``
+            (channel C = empty), laid out densely on first access (differentiable); ``None``
+            without semantics. Losses use :meth:`probs_at` / :meth:`prob_of` instead, which
+            touch only the voxels they need.
+
+    It can also be made from dense ``probs`` (``MixtureOutput(occupancy=..., probs=...,
+    log_free=..., weight=...)``); the methods work the same on either form.
     """
 
-    occupancy: torch.Tensor
-    probs: torch.Tensor | None
-    log_free: torch.Tensor
-    weight: torch.Tensor
+    def __init__(self, occupancy, probs=None, log_free=None, weight=None, *, sem_index=None, sem=None):
+        self.occupancy = occupancy
+        self.log_free = log_free
+        self.weight = weight
+        self.sem_index = sem_index
+        self.sem = sem
+        self._probs = probs
+        self._slot = None
+        if probs is not None and sem is not None:
+            raise ValueError("give either dense probs or the listed voxels' sem, not both")
+
+    @property
+    def num_classes(self) -> int | None:
+        """C, the number of classes besides empty (``None`` without semantics)."""
+        if self.sem is not None:
+            return self.sem.shape[1]
+        return None if self._probs is None else self._probs.shape[1] - 1
+
+    @property
+    def probs(self) -> torch.Tensor | None:
+        if self._probs is None and self.sem is not None:
+            B, shape = self.occupancy.shape[0], tuple(self.occupancy.shape[1:])
+            occ = self.occupancy.reshape(-1, 1)
+            full = torch.full((occ.shape[0], self.num_classes), 1.0 / self.num_classes, dtype=occ.dtype, device=occ.device)
+            full = full.index_copy(0, self.sem_index, self.sem)
+            dense = torch.cat([occ * full, 1.0 - occ], dim=1)  # (B * N, C + 1)
+            self._probs = dense.reshape(B, -1, self.num_classes + 1).transpose(1, 2).reshape(B, -1, *shape)
+        return self._probs
+
+    def _slots(self) -> torch.Tensor:
+        """``(B * N,)`` row of each voxel in ``sem`` (-1: not listed)."""
+        if self._slot is None:
+            slot = torch.full((self.occupancy.numel(),), -1, dtype=torch.long, device=self.occupancy.device)
+            slot[self.sem_index] = torch.arange(self.sem_index.numel(), device=slot.device)
+            self._slot = slot
+        return self._slot
+
+    def _check_semantics(self) -> None:
+        if self.sem is None and self._probs is None:
+            raise ValueError("this MixtureOutput has no class probabilities (made with semantics=False)")
+
+    def probs_at(self, flat: torch.Tensor) -> torch.Tensor:
+        """``(C + 1, K)`` class probabilities at the flat voxel indices ``flat`` ``(K,)``
+        (``b * N + n``), differentiable; only those voxels are touched."""
+        self._check_semantics()
+        if self.sem is None:
+            C1 = self._probs.shape[1]
+            return self._probs.transpose(0, 1).reshape(C1, -1).index_select(1, flat)
+        occ = self.occupancy.reshape(-1).index_select(0, flat)[:, None]
+        slot = self._slots().index_select(0, flat)
+        rows = self.sem.index_select(0, slot.clamp_min(0))
+        rows = torch.where((slot >= 0)[:, None], rows, torch.full_like(rows, 1.0 / self.num_classes))
+        return torch.cat([occ * rows, 1.0 - occ], dim=1).T
+
+    def prob_of(self, flat: torch.Tensor, classes: torch.Tensor) -> torch.Tensor:
+        """``(K,)`` probability of class ``classes[k]`` (0..C, C = empty) at voxel ``flat[k]``."""
+        self._check_semantics()
+        C = self.num_classes
+        if self.sem is None:
+            C1 = self._probs.shape[1]
+            return self._probs.transpose(0, 1).reshape(C1, -1)[classes, flat]
+        occ = self.occupancy.reshape(-1).index_select(0, flat)
+        slot = self._slots().index_select(0, flat)
+        cls = classes.clamp_max(C - 1)
+        s = self.sem[slot.clamp_min(0), cls]
+        s = torch.where(slot >= 0, s, torch.full_like(s, 1.0 / C))
+        return torch.where(classes >= C, 1.0 - occ, occ * s)
+
+    def select(self, b: int) -> "MixtureOutput":
+        """Scene ``b`` of the batch as a batch of one."""
+        one = slice(b, b + 1)
+        if self.sem is None:
+            probs = None if self._probs is None else self._probs[one]
+            return MixtureOutput(self.occupancy[one], probs, self.log_free[one], self.weight[one])
+        N = self.occupancy[0].numel()
+        keep = torch.nonzero(self.sem_index // N == b).reshape(-1)
+        return MixtureOutput(self.occupancy[one], None, self.log_free[one], self.weight[one],
+                             sem_index=self.sem_index.index_select(0, keep) - b * N, sem=self.sem.index_select(0, keep))
 
     def labels(self, occupied_threshold: float = 0.5) -> torch.Tensor:
-        """``(B, X, Y, Z)`` int64 prediction: argmax of ``probs``, or binary occupancy (1/empty)."""
-        if self.probs is not None:
-            return self.probs.argmax(dim=1)
-        return (self.occupancy > occupied_threshold).long()
+        """``(B, X, Y, Z)`` int64 prediction: argmax of ``probs`` (the first class on ties), or
+        binary occupancy (1/empty) without semantics."""
+        if self.sem is None:
+            if self._probs is not None:
+                return self._probs.argmax(dim=1)
+            return (self.occupancy > occupied_threshold).long()
+        C = self.num_classes
+        occ = self.occupancy.detach().reshape(-1)
+        # a voxel with the uniform distribution: class 0 if p_occ / C >= 1 - p_occ, else empty
+        out = torch.where(occ * (1.0 / C) >= 1.0 - occ, 0, C)
+        o = occ.index_select(0, self.sem_index)[:, None]
+        listed = torch.cat([o * self.sem.detach(), 1.0 - o], dim=1).argmax(dim=1)
+        out = out.index_copy(0, self.sem_index, listed)
+        return out.reshape(self.occupancy.shape)
 
 
 def _check(sq: Superquadrics, grid: GridSpec, backend: str, check_values: bool) -> None:
@@ -77,7 +167,7 @@ def backend_function(backend: str):
     """The mixture function of ``backend`` ("taichi" or "torch").
 
     Both take ``(means, rot, log_scales, eps1, eps2, opacity, semantics, plan)`` and return
-    ``(log_free, weight, occupancy, probs)`` (see :func:`quadtk.ops.reference.mixture`).
+    ``(log_free, weight, occupancy, index, sem)`` (see :func:`quadtk.ops.reference.mixture`).
     """
     if backend == "taichi":
         from . import taichi_backend  # imports no Taichi until a kernel runs
@@ -131,12 +221,8 @@ def superquadric_mixture(
     plan = plan_support(sq.means, rot, sq.scales, sq.eps1, grid, threshold, eps2=sq.eps2)
     sem_in = sq.semantics if semantics else None
     options = {"dense": True} if dense else {}
-    log_free, weight, occ, probs = backend_function(backend)(
+    log_free, weight, occ, index, sem = backend_function(backend)(
         sq.means, rot, log_scales, sq.eps1, sq.eps2, sq.opacity, sem_in, plan, **options)
-    B, shape = log_free.shape[0], (log_free.shape[0], *grid.shape)
-    return MixtureOutput(
-        occupancy=occ.reshape(shape),
-        probs=None if probs is None else probs.reshape(B, probs.shape[1], *grid.shape),
-        log_free=log_free.reshape(shape),
-        weight=weight.reshape(shape),
-    )
+    shape = (log_free.shape[0], *grid.shape)
+    return MixtureOutput(occ.reshape(shape), None, log_free.reshape(shape), weight.reshape(shape),
+                         sem_index=index, sem=sem)

@@ -124,23 +124,26 @@ def accumulate(means, rot, log_scales, eps1, eps2, opacity, semantics, plan: Sup
 
 
 def assemble(log_free, weight, votes):
-    """Occupancy and class probabilities from the per-voxel sums of :func:`accumulate`.
+    """Occupancy and class distributions from the per-voxel sums of :func:`accumulate`.
 
     Args:
         log_free, weight: ``(B, N)``; votes: ``(B, N, C)`` or ``None``.
     Returns:
-        ``occupancy`` ``(B, N)`` = -expm1(log_free) and ``probs`` ``(B, C + 1, N)`` =
-        ``[occupancy * sem_0..C-1, 1 - occupancy]`` with ``sem = votes / weight`` (uniform
-        where ``weight <= SEM_EPS``); ``probs`` is ``None`` without votes.
+        ``occupancy`` ``(B, N)`` = -expm1(log_free), and the *listed* voxels ``index`` ``(M,)``
+        (int64 flat ``b * N + n``, increasing: those with ``weight > SEM_EPS``) with their class
+        distributions ``sem`` ``(M, C)`` = votes / weight (the distribution is uniform at every
+        other voxel); ``index`` and ``sem`` are ``None`` without votes. The class
+        probabilities are ``[occupancy * sem_0..C-1, 1 - occupancy]``
+        (:class:`quadtk.ops.MixtureOutput` lays them out).
     """
     occ = -torch.expm1(log_free)
     if votes is None:
-        return occ, None
+        return occ, None, None
     C = votes.shape[-1]
-    w = weight[..., None]
-    sem = torch.where(w > SEM_EPS, votes / w.clamp_min(SEM_EPS), torch.full_like(votes, 1.0 / C))
-    probs = torch.cat([occ[..., None] * sem, (1.0 - occ)[..., None]], dim=-1)  # (B, N, C + 1)
-    return occ, probs.transpose(1, 2)
+    flat_w = weight.reshape(-1)
+    index = torch.nonzero(flat_w.detach() > SEM_EPS).reshape(-1)
+    sem = votes.reshape(-1, C).index_select(0, index) / flat_w.index_select(0, index)[:, None]
+    return occ, index, sem
 
 
 def mixture(means, rot, log_scales, eps1, eps2, opacity, semantics, plan: SupportPlan, *, dense: bool = False):
@@ -151,10 +154,10 @@ def mixture(means, rot, log_scales, eps1, eps2, opacity, semantics, plan: Suppor
         eps1, eps2, opacity ``(B, P)``, semantics ``(B, P, C)`` or ``None``; plan: the support.
         dense: evaluate every primitive-voxel pair instead of the support (for tests).
     Returns:
-        ``(log_free, weight, occupancy, probs)``: ``(B, N)`` each and ``probs`` ``(B, C + 1, N)``
-        (``None`` without semantics), N = X*Y*Z in ``[x, y, z]`` order (:func:`accumulate`,
-        :func:`assemble`).
+        ``(log_free, weight, occupancy, index, sem)``: ``(B, N)`` each, N = X*Y*Z in
+        ``[x, y, z]`` order, and the listed voxels with their class distributions
+        (:func:`assemble`; ``None`` without semantics).
     """
     log_free, weight, votes = accumulate(means, rot, log_scales, eps1, eps2, opacity, semantics, plan, dense=dense)
-    occ, probs = assemble(log_free, weight, votes)
-    return log_free, weight, occ, probs
+    occ, index, sem = assemble(log_free, weight, votes)
+    return log_free, weight, occ, index, sem

@@ -1,9 +1,11 @@
 """The Taichi backend: a ``torch.autograd.Function`` around the kernels of :mod:`.kernels`.
 
 :func:`mixture` has the signature and the return value of the twin's
-(:func:`quadtk.ops.reference.mixture`). The kernels finish the per-voxel assembly themselves
-(occupancy, class distribution, ``probs`` channel-first) and its backward, so no
-``(B, N, C + 1)`` torch temporaries are made.
+(:func:`quadtk.ops.reference.mixture`). The kernels finish the per-voxel sums themselves
+(occupancy, and the class distribution where the evidence is above ``SEM_EPS``) and their
+backward; class distributions are kept only for those *listed* voxels (:func:`listed_voxels`,
+typically 10-20 % of a driving scene's grid), so nothing of size ``(B, C + 1, N)`` is written
+or read unless a caller asks for the dense ``MixtureOutput.probs``.
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ import torch
 from torch.autograd.function import once_differentiable
 
 from . import runtime
-from .constants import Q_CAP, T_FLOOR
+from .constants import Q_CAP, SEM_EPS, T_FLOOR
 from .kernels import GRAD_WIDTH, ZC, build
 from .support import SupportPlan, bin_tiles, cutoff_level, segments
 
@@ -68,6 +70,17 @@ def _dummy(**kw):
     return torch.zeros(1, 1, 1, **kw)
 
 
+def listed_voxels(weight: torch.Tensor):
+    """The voxels with a class distribution of their own (``weight > SEM_EPS``; elsewhere it is
+    uniform): ``(M,)`` int64 flat indices ``b * N + n`` in increasing order, and the ``(B, N)``
+    int32 map from each voxel to its row (-1: not listed)."""
+    flat = weight.reshape(-1)
+    index = torch.nonzero(flat > SEM_EPS).reshape(-1)
+    slot = torch.full(flat.shape, -1, dtype=torch.int32, device=flat.device)
+    slot[index] = torch.arange(index.numel(), dtype=torch.int32, device=flat.device)
+    return index, slot.reshape(weight.shape)
+
+
 class _MixtureFunction(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means, rot, log_scales, eps1, eps2, opacity, semantics, plan, tile):
@@ -95,8 +108,8 @@ class _MixtureFunction(torch.autograd.Function):
         log_free = torch.empty(B, N, **kw)
         weight = torch.empty(B, N, **kw)
         occ = torch.empty(B, N, **kw)
-        probs = torch.empty(B, C + 1, N, **kw) if C else _dummy(**kw)
-        sem_out = torch.empty(B, N, C, **kw) if C else _dummy(**kw)
+        # rows are written only where weight > SEM_EPS (gathered below); the rest stays unread
+        sem_grid = torch.empty(B, N, C, **kw) if C else _dummy(**kw)
         tiles, start, prims = bin_tiles(plan, tile)
         ranges = plan.ranges
         if not P:  # Taichi wants non-empty arrays; no tile lists anything, so these stay unread
@@ -105,36 +118,44 @@ class _MixtureFunction(torch.autograd.Function):
         else:
             table_k = table
         fwd(
-            table_k, sem, ranges, start, prims, log_free, weight, occ, probs, sem_out,
+            table_k, sem, ranges, start, prims, log_free, weight, occ, sem_grid,
             *_grid_args(plan), X, Y, Z, tile[0], tile[1], *tiles,
             plan.threshold, T_FLOOR, Q_CAP, _level(plan),
         )
-        ctx.save_for_backward(table, sem, log_free, weight, occ, sem_out)
+        if C:
+            index, slot = listed_voxels(weight)
+            sem_rows = sem_grid.reshape(B * N, C).index_select(0, index)
+        else:
+            index = torch.zeros(0, dtype=torch.long, device=means.device)
+            slot, sem_rows = None, None
+        ctx.save_for_backward(table, sem, log_free, weight, sem_rows, index.to(torch.int32), slot)
         ctx.plan = plan
         ctx.num_classes = C
-        ctx.mark_non_differentiable(sem_out)
-        return log_free, weight, occ, (probs if C else None)
+        ctx.mark_non_differentiable(index)
+        return log_free, weight, occ, sem_rows, index
 
     @staticmethod
     @once_differentiable
-    def backward(ctx, g_log_free, g_weight, g_occ, g_probs):
-        table, sem, log_free, weight, occ, sem_s = ctx.saved_tensors
+    def backward(ctx, g_log_free, g_weight, g_occ, g_sem_rows, _g_index):
+        table, sem, log_free, weight, sem_rows, index, slot = ctx.saved_tensors
         plan, C = ctx.plan, ctx.num_classes
         B, P = table.shape[:2]
         N = plan.grid.num_voxels
         kw = dict(dtype=table.dtype, device=table.device)
         g_tab = torch.zeros(B * P, GRAD_WIDTH, **kw)
-        sem_grad = bool(C) and g_probs is not None
+        M = index.shape[0]
+        sem_grad = bool(C) and g_sem_rows is not None and M > 0
         g_sem = torch.zeros(B * P, C, **kw) if C else None
         if P and (g_log_free is not None or g_weight is not None or g_occ is not None or sem_grad):
             zero = lambda g: torch.zeros(B, N, **kw) if g is None else g.contiguous()  # noqa: E731
             _, prep, bwd = build(_DTYPES[table.dtype], C)
-            prep_k, gw = prep[sem_grad]
-            G = torch.empty(B, N, gw, **kw)
-            prep_k(
-                log_free.detach(), weight.detach(), occ.detach(), sem_s if C else _dummy(**kw),
+            G = torch.empty(B, N, 2, **kw)
+            Gs = torch.empty(M, C, **kw) if sem_grad else _dummy(**kw)[0]
+            prep[sem_grad](
+                log_free.detach(), weight.detach(), sem_rows.detach() if sem_grad else _dummy(**kw)[0],
+                index if sem_grad else torch.zeros(1, dtype=torch.int32, device=table.device),
                 zero(g_log_free), zero(g_weight), zero(g_occ),
-                g_probs.contiguous() if sem_grad else _dummy(**kw), G,
+                g_sem_rows.contiguous() if sem_grad else _dummy(**kw)[0], G, Gs,
             )
             X, Y, Z = plan.grid.shape
             items = work_items(plan.ranges, ITEM_VOXELS.get(table.device.type, ITEM_VOXELS["cpu"]))
@@ -142,8 +163,9 @@ class _MixtureFunction(torch.autograd.Function):
                 W = items.shape[0]
                 part = torch.empty(W, GRAD_WIDTH, **kw)
                 part_sem = torch.empty(W, C, **kw) if sem_grad else _dummy(**kw)[0]
+                slot_k = slot if sem_grad else torch.zeros(1, 1, dtype=torch.int32, device=table.device)
                 bwd[sem_grad](
-                    table, sem, plan.ranges, items, G, part, part_sem,
+                    table, sem, plan.ranges, items, G, slot_k, Gs, part, part_sem,
                     *_grid_args(plan), Y, Z, plan.threshold, T_FLOOR, Q_CAP, _level(plan),
                 )
                 owner = items[:, 0].long() * P + items[:, 1].long()
@@ -180,4 +202,5 @@ def mixture(means, rot, log_scales, eps1, eps2, opacity, semantics, plan: Suppor
         raise ValueError(f"the Taichi forward needs tiles {ZC} voxels tall, got {tile}")
     args = [t.contiguous() for t in (means, rot, log_scales, eps1, eps2, opacity)]
     sem = None if semantics is None else semantics.contiguous()
-    return _MixtureFunction.apply(*args, sem, plan, tuple(tile))
+    log_free, weight, occ, sem_rows, index = _MixtureFunction.apply(*args, sem, plan, tuple(tile))
+    return log_free, weight, occ, (None if sem is None else index), sem_rows
