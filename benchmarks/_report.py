@@ -28,6 +28,18 @@ def write_section(path: Path, name: str, section: str) -> None:
         tmp.write_text(text)
 
 
+def rich_table(title: str, header, rows):
+    """A ``rich`` table of string cells, for printing a benchmark's table on the console."""
+    from rich.table import Table
+
+    tab = Table(title=title)
+    for h in header:
+        tab.add_column(h)
+    for r in rows:
+        tab.add_row(*r)
+    return tab
+
+
 def cpu_model() -> str:
     """The CPU's model name from ``lscpu`` (or what platform knows)."""
     import platform

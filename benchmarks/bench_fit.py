@@ -12,8 +12,8 @@ Measures IoU, mIoU, fit time and hull pairs (``FitResult.hull_pairs``) of :func:
    of ``generate_scene(seed)`` on the SurroundOcc grid, seeds ``--seeds`` (default 1..5),
    P in {16, 64, 256} on the crop: the primitive density of P in {160, 640, 2560} on the full
    200x200x16 grid (the crop covers 64*64 of 200*200 columns, 1/9.77 of the area).
-3. **Objects.** Binary 64^3 grids (0.5 m voxels, one class: 15 manmade) voxelised from Open3D
-   meshes by inside/outside tests at voxel centres (``open3d.t.geometry.RaycastingScene``), each
+3. **Objects.** Binary 64^3 grids (0.5 m voxels, one class: 15 manmade; ``benchmarks/_objects.py``)
+   voxelised from Open3D meshes by inside/outside tests at voxel centres (``open3d.t.geometry.RaycastingScene``), each
    with a thin part 2 voxels thick: a torus tyre with a disc, a capsule (cylinder + two spheres)
    with a fin, a box with a hole through it (box minus cylinder) and a handle. P in {1, 4, 16}
    (P=1: one primitive per object). Reported: IoU, the thin part's recall (fraction of its
@@ -58,21 +58,20 @@ import benchmarks._env  # noqa: E402, F401  (thread and Taichi defaults, before 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from quadtk.core.classes import CLASS_NAMES, EMPTY  # noqa: E402
+from quadtk.core.classes import CLASS_NAMES  # noqa: E402
 from quadtk.core.grid import GridSpec  # noqa: E402
 from quadtk.data.scenes import generate_scene  # noqa: E402
 from quadtk.fit import FitConfig, fit  # noqa: E402
 from quadtk.io.atomic import atomic_path  # noqa: E402
 from quadtk.metrics import OccupancyMetrics, occupancy_metrics  # noqa: E402
 
-from benchmarks._report import cpu_model, loadavg, markers, write_section  # noqa: E402
+from benchmarks._objects import build_objects  # noqa: E402
+from benchmarks._report import cpu_model, loadavg, markers, rich_table, write_section  # noqa: E402
 
 MARK_START, MARK_END = markers("bench_fit")
 SHAPES = ("superquadric", "gaussian")
 LOSSES = ("fit", "head")
 FULL_GRID = GridSpec.surroundocc()
-OBJECT_CLASS = 15  # manmade
-THIN = 2  # thickness of the objects' thin parts, voxels
 
 
 # ---------------------------------------------------------------------------------------------
@@ -84,113 +83,6 @@ def crop_scene(seed: int, lo: tuple[int, int, int], size: tuple[int, int, int]):
     grid = FULL_GRID.crop(lo, size)
     sl = tuple(slice(a, a + n) for a, n in zip(lo, size))
     return np.ascontiguousarray(labels[sl]), grid
-
-
-def _occupancy(mesh, centres: np.ndarray) -> np.ndarray:
-    """Inside/outside of a watertight legacy Open3D mesh at ``centres`` ``(..., 3)`` (bool)."""
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
-    occ = scene.compute_occupancy(o3d.core.Tensor(centres.astype(np.float32)), nthreads=0, nsamples=3)
-    return occ.numpy().astype(bool)
-
-
-def build_objects(n: int = 64) -> list[dict]:
-    """Binary object grids ``n^3`` voxelised from Open3D meshes (coordinates in voxel units).
-
-    Each mesh is tested on its own (overlapping meshes break the ray-parity test) and the
-    occupancies are combined with boolean operations. Every object has a thin part exactly
-    ``THIN`` voxels thick: its faces lie on voxel boundaries (integers), 0.5 voxel away from
-    the voxel centres that are tested.
-    """
-    import open3d as o3d
-
-    G = o3d.geometry.TriangleMesh
-    s = n / 64.0
-    c = n / 2.0
-    idx = np.arange(n) + 0.5
-    centres = np.stack(np.meshgrid(idx, idx, idx, indexing="ij"), axis=-1)
-
-    def box(lo, hi):
-        lo = np.round(np.asarray(lo, float))
-        hi = np.round(np.asarray(hi, float))
-        m = G.create_box(*(hi - lo))
-        m.translate(lo)
-        return m
-
-    def cylinder(radius, height, centre, axis="z"):
-        m = G.create_cylinder(radius=radius, height=height, resolution=96, split=1)
-        if axis == "x":
-            m.rotate(m.get_rotation_matrix_from_xyz((0.0, math.pi / 2, 0.0)), center=(0, 0, 0))
-        m.translate(centre)
-        return m
-
-    def sphere(radius, centre):
-        m = G.create_sphere(radius=radius, resolution=48)
-        m.translate(centre)
-        return m
-
-    objs = []
-    # 1. wheel: a torus tyre around z with a disc THIN voxels thick filling its hole
-    R, r = 18 * s, 7 * s
-    torus = G.create_torus(torus_radius=R, tube_radius=r, radial_resolution=96, tubular_resolution=48)
-    torus.translate((c, c, c))
-    body = _occupancy(torus, centres)
-    z0 = round(c) - THIN // 2
-    disc = cylinder(R, THIN, (c, c, z0 + THIN / 2))
-    thin = _occupancy(disc, centres) & ~body
-    objs.append({"name": "torus + disc", "body": body, "thin": thin,
-                 "what": f"torus R={R:g}, r={r:g} voxels, disc radius {R:g} in its plane, {THIN} voxels thick"})
-    # 2. capsule along x (cylinder + two spheres) with a fin THIN voxels thick on top
-    rc, half = 8 * s, 16 * s
-    zc = round(0.4 * n)
-    parts = [cylinder(rc, 2 * half, (c, c, zc), axis="x"), sphere(rc, (c - half, c, zc)), sphere(rc, (c + half, c, zc))]
-    body = np.zeros(centres.shape[:3], bool)
-    for m in parts:
-        body |= _occupancy(m, centres)
-    y0 = round(c) - THIN // 2
-    fin = box((c - 10 * s, y0, zc), (c + 10 * s, y0 + THIN, zc + rc + 16 * s))
-    thin = _occupancy(fin, centres) & ~body
-    objs.append({"name": "capsule + fin", "body": body, "thin": thin,
-                 "what": f"cylinder r={rc:g}, length {2 * half:g} + two spheres r={rc:g}; fin {round(20 * s)}x{THIN} voxels"})
-    # 3. box with a hole through it (box minus cylinder) and a U-shaped handle of THIN x THIN bars
-    blo, bhi = np.round(np.array([12, 16, 8]) * s), np.round(np.array([44, 48, 40]) * s)
-    hole_c = ((blo[0] + bhi[0]) / 2, (blo[1] + bhi[1]) / 2, (blo[2] + bhi[2]) / 2)
-    body = _occupancy(box(blo, bhi), centres) & ~_occupancy(
-        cylinder(9 * s, (bhi[2] - blo[2]) + 4, hole_c), centres)
-    x0, x1 = bhi[0], bhi[0] + round(10 * s)
-    za, zb = round(blo[2] + 8 * s), round(bhi[2] - 8 * s)
-    bars = [box((x0 - 1, y0, za), (x1, y0 + THIN, za + THIN)), box((x0 - 1, y0, zb - THIN), (x1, y0 + THIN, zb)),
-            box((x1 - THIN, y0, za), (x1, y0 + THIN, zb))]
-    handle = np.zeros_like(body)
-    for m in bars:
-        handle |= _occupancy(m, centres)
-    thin = handle & ~body
-    objs.append({"name": "box with hole + handle", "body": body, "thin": thin,
-                 "what": f"box {int(bhi[0] - blo[0])}x{int(bhi[1] - blo[1])}x{int(bhi[2] - blo[2])} minus cylinder r={9 * s:g}; "
-                         f"U handle of {THIN}x{THIN} bars"})
-    grid = GridSpec((0.0, 0.0, 0.0), (0.5, 0.5, 0.5), (n, n, n))
-    for o in objs:
-        occ = o["body"] | o["thin"]
-        labels = np.full((n, n, n), EMPTY, np.uint8)
-        labels[occ] = OBJECT_CLASS
-        o.update(labels=labels, grid=grid, occupied=int(occ.sum()), thin_voxels=int(o["thin"].sum()),
-                 thin_thickness=_thickness(o["thin"]))
-        # the thin part and its 1-voxel neighbourhood outside the main body
-        t = torch.from_numpy(o["thin"])[None, None].float()
-        near = torch.nn.functional.max_pool3d(t, 3, stride=1, padding=1)[0, 0].bool().numpy()
-        o["thin_region"] = near & ~o["body"]
-    return objs
-
-
-def _thickness(mask: np.ndarray) -> int:
-    """Smallest extent of ``mask`` along x, y or z counted in one column (max over columns)."""
-    best = None
-    for a in range(3):
-        cnt = int(mask.sum(axis=a).max()) if mask.any() else 0
-        best = cnt if best is None else min(best, cnt)
-    return best or 0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -599,7 +491,6 @@ def main(argv=None) -> dict:
         ap.error("--loss-p must be one of --p")
 
     from rich.console import Console
-    from rich.table import Table
 
     from quadtk.ops.runtime import set_threads
 
@@ -618,12 +509,7 @@ def main(argv=None) -> dict:
     meta["load_after"] = loadavg()
     T = tables(res)
     for name, (hdr, rows) in T.items():
-        tab = Table(title=name)
-        for h in hdr:
-            tab.add_column(h)
-        for r in rows:
-            tab.add_row(*r)
-        console.print(tab)
+        console.print(rich_table(name, hdr, rows))
     text = section(res, T, meta)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
