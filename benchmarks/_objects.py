@@ -2,9 +2,15 @@
 
 Voxel ``(i, j, k)`` of an ``n^3`` grid has its centre at ``(i, j, k) + 0.5``; every object is
 tested at the voxel centres and holds one class (``OBJECT_CLASS``) on empty (17), on the
-0.5 m grid :func:`object_grid`. :func:`build_objects` (``bench_fit``): voxelised from Open3D
-meshes, each with a thin part ``THIN`` voxels thick (a torus with a disc, a capsule with a fin,
-a box with a hole and a handle).
+0.5 m grid :func:`object_grid`. Two families, both deterministic:
+
+- :func:`build_objects` (``bench_fit``): voxelised from Open3D meshes, each with a thin part
+  ``THIN`` voxels thick (a torus with a disc, a capsule with a fin, a box with a hole and a
+  handle).
+- :func:`shape_objects` (``bench_objects``): procedural, built from implicit tests at the voxel
+  centres: ``insect`` (a body with six legs and two antennae, each limb a digital line one voxel
+  thick running diagonally), ``nut`` (a hexagonal prism with a cylindrical bore), ``plane`` (a
+  fuselage with wings, tail and fins: plates one or two voxels thick, some tilted) and ``chair``.
 """
 
 from __future__ import annotations
@@ -48,6 +54,154 @@ def dilate(mask: np.ndarray) -> np.ndarray:
         for dy in range(3):
             for dz in range(3):
                 out |= p[dx:dx + X, dy:dy + Y, dz:dz + Z]
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# procedural objects (bench_objects)
+# ---------------------------------------------------------------------------------------------
+def digital_line(p0, p1) -> np.ndarray:
+    """Voxels ``(m + 1, 3)`` of the straight segment from the voxel holding ``p0`` to the one holding
+    ``p1`` (voxel units): one voxel in each slice across its dominant axis, consecutive voxels
+    26-adjacent, so the line is one voxel thick."""
+    a = np.floor(np.asarray(p0, float))
+    b = np.floor(np.asarray(p1, float))
+    m = int(np.abs(b - a).max())
+    k = np.arange(m + 1)[:, None] / max(m, 1)
+    return np.floor(a + (b - a) * k + 0.5).astype(np.int64)
+
+
+def _mask_of(voxels: np.ndarray, n: int) -> np.ndarray:
+    m = np.zeros((n, n, n), bool)
+    m[tuple(voxels.T)] = True
+    return m
+
+
+def _ellipsoid(P: np.ndarray, centre, semi) -> np.ndarray:
+    return (((P - np.asarray(centre, float)) / np.asarray(semi, float)) ** 2).sum(-1) <= 1.0
+
+
+def _box(P: np.ndarray, lo, hi) -> np.ndarray:
+    """Voxel centres in ``[round(lo), round(hi))``: faces on voxel boundaries."""
+    lo, hi = np.round(np.asarray(lo, float)), np.round(np.asarray(hi, float))
+    return np.all((P >= lo) & (P < hi), axis=-1)
+
+
+def _plate(P: np.ndarray, axis: int, mid: np.ndarray, thickness: int, outline: np.ndarray) -> np.ndarray:
+    """A plate over ``outline`` whose mid-surface is at coordinate ``mid`` along ``axis``: the voxel
+    centres within ``thickness / 2`` of it, i.e. ``thickness`` voxels in each column along ``axis``
+    (``mid`` kept off the voxel boundaries). A tilted mid-surface gives a tilted plate."""
+    return outline & (np.abs(P[..., axis] - mid) < thickness / 2)
+
+
+def insect(n: int) -> dict:
+    """A body (abdomen, thorax, head: three ellipsoids) with six two-segment legs and two antennae,
+    each limb segment a :func:`digital_line`, one voxel thick, none along a grid axis."""
+    c = n / 2.0
+    P = voxel_centres(n)
+    zb = 0.45 * n
+    head = (0.685 * n, c, zb + 0.02 * n)
+    body = (_ellipsoid(P, (0.36 * n, c, zb), (0.15 * n, 0.085 * n, 0.075 * n))
+            | _ellipsoid(P, (0.56 * n, c, zb), (0.075 * n, 0.065 * n, 0.06 * n))
+            | _ellipsoid(P, head, (0.05 * n,) * 3))
+    segments = []
+    for i, dx in enumerate((-0.08, 0.0, 0.08)):  # back, middle and front legs, spreading out
+        for side in (-1.0, 1.0):
+            hip = np.array([(0.50 + 0.06 * i) * n, c + side * 0.03 * n, zb])
+            knee = hip + np.array([dx * n, side * 0.17 * n, 0.11 * n])
+            foot = knee + np.array([1.6 * dx * n, side * 0.22 * n, 0.05 * n - knee[2]])
+            segments += [(hip, knee), (knee, foot)]
+    for side in (-1.0, 1.0):  # antennae: forwards, outwards and up from the head
+        segments.append((np.array([0.70 * n, c + side * 0.015 * n, zb + 0.03 * n]),
+                         np.array([0.93 * n, c + side * 0.17 * n, zb + 0.30 * n])))
+    lines = [digital_line(a, b) for a, b in segments]
+    limbs = _mask_of(np.concatenate(lines), n) & ~body
+    joints = np.array([digital_line(a, b)[-1] for a, b in segments[0:12:2]])  # the knees
+    return {"name": "insect", "occ": body | limbs, "body": body, "thin": limbs,
+            "segments": [np.asarray(b, float) - np.asarray(a, float) for a, b in segments], "lines": lines,
+            "joints": joints,
+            "what": "three-ellipsoid body with six two-segment legs and two antennae, every limb a digital "
+                    "line one voxel thick running diagonally"}
+
+
+def nut(n: int) -> dict:
+    """A hexagonal prism around z (turned 15 degrees about z) with a cylindrical bore along its axis."""
+    c = n / 2.0
+    P = voxel_centres(n) - c
+    R, h, rb = 0.40 * n, 0.36 * n, 0.17 * n
+    apothem = R * math.cos(math.pi / 6)
+    occ = np.abs(P[..., 2]) <= h / 2
+    for k in range(3):  # the three pairs of faces
+        a = math.radians(15 + 30 + 60 * k)
+        occ &= np.abs(P[..., 0] * math.cos(a) + P[..., 1] * math.sin(a)) <= apothem
+    occ &= P[..., 0] ** 2 + P[..., 1] ** 2 >= rb ** 2
+    return {"name": "nut", "occ": occ, "body": occ, "thin": np.zeros_like(occ),
+            "geometry": {"centre": c, "circumradius": R, "apothem": apothem, "height": h, "bore": rb},
+            "what": f"hexagonal prism (across corners {2 * R:.1f}, height {h:.1f} voxels) with a bore of "
+                    f"diameter {2 * rb:.1f} along its axis"}
+
+
+def plane(n: int) -> dict:
+    """A fuselage (an ellipsoid along x) with swept main wings 2 voxels thick tilted up 12 degrees
+    (dihedral), flat tail planes 1 voxel thick and two fins 1 voxel thick canted out 20 degrees."""
+    c = n / 2.0
+    P = voxel_centres(n)
+    x, y, z = P[..., 0], P[..., 1], P[..., 2]
+    zc = 0.5 * n
+    body = _ellipsoid(P, (0.5 * n, c, zc), (0.42 * n, 0.07 * n, 0.07 * n))
+    u = np.abs(y - c)  # distance from the symmetry plane
+    le, chord = 0.60 * n - 0.35 * u, 0.20 * n - 0.25 * u  # main wing: swept, tapered
+    wing = _plate(P, 2, zc - 0.02 * n + 0.3 + math.tan(math.radians(12)) * u, 2,
+                  (u <= 0.44 * n) & (x <= le) & (x >= le - chord))
+    le, chord = 0.22 * n - 0.3 * u, 0.10 * n - 0.15 * u
+    tail = _plate(P, 2, zc + 0.37, 1, (u <= 0.20 * n) & (x <= le) & (x >= le - chord))
+    w = z - (zc + 0.03 * n)  # height above the fins' roots (inside the fuselage)
+    le, te = 0.26 * n - 0.35 * w, 0.08 * n + 0.15 * w
+    fin_outline = (w >= 0) & (w <= 0.24 * n) & (x <= le) & (x >= te)
+    fins = [_plate(P, 1, c + side * (0.03 * n + 0.3 + math.tan(math.radians(20)) * w), 1, fin_outline)
+            for side in (-1.0, 1.0)]
+    plates = {name: {"mask": m & ~body, "thickness": t, "axis": a}
+              for name, m, t, a in (("wing", wing, 2, 2), ("tail", tail, 1, 2), ("fin left", fins[0], 1, 1), ("fin right", fins[1], 1, 1))}
+    thin = wing | tail | fins[0] | fins[1]
+    return {"name": "plane", "occ": body | thin, "body": body, "thin": thin & ~body, "plates": plates,
+            "what": "ellipsoid fuselage with swept wings 2 voxels thick tilted 12° up, flat tail planes "
+                    "1 voxel thick and two fins 1 voxel thick canted 20°"}
+
+
+def chair(n: int) -> dict:
+    """A seat slab on four square legs with a backrest 2 voxels thick leaning back 12 degrees."""
+    P = voxel_centres(n)
+    lo, hi, top = 0.28 * n, 0.72 * n, 0.47 * n
+    seat = _box(P, (lo, lo, 0.40 * n), (hi, hi, top))
+    leg = max(2, round(0.047 * n))
+    legs = np.zeros_like(seat)
+    for ax in (lo, hi - leg):
+        for ay in (lo, hi - leg):
+            legs |= _box(P, (ax, ay, 0.06 * n), (ax + leg, ay + leg, 0.40 * n))
+    z = P[..., 2]
+    back = _plate(P, 0, lo + 1.3 - math.tan(math.radians(12)) * (z - top), 2,
+                  (z >= top) & (z <= 0.92 * n) & (P[..., 1] >= lo + 1) & (P[..., 1] < hi - 1))
+    body = seat | legs
+    return {"name": "chair", "occ": body | back, "body": body, "thin": back & ~body,
+            "what": f"seat slab on four {leg}x{leg}-voxel legs with a backrest 2 voxels thick leaning back 12°"}
+
+
+SHAPES = {"insect": insect, "nut": nut, "plane": plane, "chair": chair}
+
+
+def shape_objects(n: int = 64, names=None) -> list[dict]:
+    """The procedural objects ``names`` (default all of ``SHAPES``, in that order) on an ``n^3`` grid,
+    each a dict with ``name``, ``what``, ``occ`` (bool), ``labels``, ``grid``, ``occupied`` and its
+    parts (``body``, ``thin`` and builder-specific ones)."""
+    names = list(SHAPES) if names is None else list(names)
+    unknown = [x for x in names if x not in SHAPES]
+    if unknown:
+        raise ValueError(f"unknown object(s) {', '.join(unknown)}; choose from {', '.join(SHAPES)}")
+    out = []
+    for name in names:
+        o = SHAPES[name](n)
+        o.update(labels=labels_of(o["occ"]), grid=object_grid(n), occupied=int(o["occ"].sum()))
+        out.append(o)
     return out
 
 
