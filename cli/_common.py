@@ -60,6 +60,12 @@ class ProgressBar:
         if not self.quiet:
             self.bar.update(self.task, completed=completed, info=info)
 
+    def restart(self, total: int, label: str | None = None) -> None:
+        """Start over at 0 of ``total`` (a new stage of the same job), optionally relabelled."""
+        self.total = total
+        if not self.quiet:
+            self.bar.reset(self.task, total=total, description=label or self.label)
+
     def __exit__(self, *exc) -> bool:
         if not self.quiet:
             self.bar.__exit__(*exc)

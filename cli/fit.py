@@ -25,7 +25,7 @@ def register(app: typer.Typer) -> None:
 def fit_command(
     grid: Annotated[Optional[Path], typer.Argument(help="Grid file, folder of grids or infos pickle; default: built-in scene.")] = None,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output folder (default out/fit/<name>).")] = None,
-    primitives: Annotated[Optional[int], typer.Option("--primitives", "-p", help="Number of primitives P (default 1600).")] = None,
+    primitives: Annotated[Optional[str], typer.Option("--primitives", "-p", help="Number of primitives P (default 1600), or 'auto': the smallest P that reaches IoU 0.99 and mIoU 0.98 (auto.iou, auto.miou in --config), grown from 32 without refitting from scratch.")] = None,
     shape: Annotated[Optional[str], typer.Option(help="superquadric (default), or gaussian (eps fixed to 1).")] = None,
     iters: Annotated[Optional[int], typer.Option(help="Maximum Adam steps (default 200; 0 = evaluate the initialisation only).")] = None,
     loss: Annotated[Optional[str], typer.Option(help="fit (default: penalises false positives) or head (reference).")] = None,
@@ -78,13 +78,20 @@ def fit_command(
     target = out or Path("out") / "fit" / item.name
     if not quiet:
         occ = item.occupancy
-        console.print(f"fitting {cfg.primitives} {cfg.shape}s to {occ.source} "
+        count = "an automatic number of" if cfg.primitives == "auto" else cfg.primitives
+        console.print(f"fitting {count} {cfg.shape}s to {occ.source} "
                       f"({occ.num_occupied} occupied voxels, grid {occ.grid.shape}) on {cfg.device}, {n_threads} threads")
     try:
         with ProgressBar("fit", cfg.optim.iters, quiet) as bar:
-            result, summary = fit_one(item, target, cfg, overwrite=force, save_prediction=save_prediction,
-                                      progress=lambda r: bar.update(r["iteration"], f"loss {r['loss']:.4f}  IoU {r['iou']:.4f}  "
-                                                                                    f"mIoU {r['miou']:.4f}"))
+            stage = [1]
+
+            def show(r: dict) -> None:
+                if r.get("stage", 1) != stage[0]:  # primitives = auto: a new stage with another P
+                    stage[0] = r["stage"]
+                    bar.restart(cfg.auto.stage_iters, f"fit P={r['primitives']}")
+                bar.update(r["iteration"], f"loss {r['loss']:.4f}  IoU {r['iou']:.4f}  mIoU {r['miou']:.4f}")
+
+            result, summary = fit_one(item, target, cfg, overwrite=force, save_prediction=save_prediction, progress=show)
     except (FileExistsError, ValueError, FloatingPointError) as e:
         fail(str(e))
     if not quiet:
@@ -127,8 +134,14 @@ def _dataset(source, out, cfg, shard, force, save_prediction, quiet):
 def _print_table(summary: dict) -> None:
     from rich.table import Table
 
-    t = Table(title=f"{summary['primitives']} {summary['shape']}s, {summary['iterations']} iterations, "
-                    f"{summary['seconds']:.1f} s ({summary['stopped']})")
+    title = (f"{summary['primitives']} {summary['shape']}s, {summary['iterations']} iterations, "
+             f"{summary['seconds']:.1f} s ({summary['stopped']})")
+    auto = summary.get("auto")
+    if auto:
+        seen = ", ".join(f"{s['primitives']}: {s['iou']:.3f}/{s['miou']:.3f}" for s in auto["stages"])
+        title += (f"\nP chosen automatically ({'reached' if auto['reached'] else 'MISSED'} IoU {auto['targets']['iou']}"
+                  f" / mIoU {auto['targets']['miou']}); P: IoU/mIoU seen {seen}")
+    t = Table(title=title)
     t.add_column("class")
     t.add_column("IoU", justify="right")
     for name, v in summary["per_class_iou"].items():

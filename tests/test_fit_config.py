@@ -77,7 +77,7 @@ def test_earlier_flat_names_are_read_with_a_warning_naming_the_new_key(tmp_path)
 
 @pytest.mark.parametrize("settings, message", [
     ({"shape": "blob"}, "shape must be one of"),
-    ({"primitives": 0}, "primitives must be at least 1"),
+    ({"primitives": 0}, "primitives must be a whole number >= 1"),
     ({"optim": {"iters": -1}}, "iters must be >= 0"),
     ({"optim": {"adam_eps": 0.0}}, "adam_eps must be positive"),
     ({"loss": {"kind": "l2"}}, "loss must be one of"),

@@ -137,8 +137,51 @@ class PruneSplitConfig:
             raise ValueError(f"prune_split.fraction must be in [0, 0.5), got {self.fraction}")
 
 
+@dataclass
+class AutoConfig:
+    """``primitives = "auto"`` (:mod:`quadtk.fit.auto`): the smallest P that reaches a quality.
+
+    The fit starts with ``start`` primitives and grows by ``growth`` (new primitives split the
+    worst-fitting ones and cover the missed regions; the others keep their fitted values) until
+    both targets are reached; then ``refine`` bisection steps between the last P that missed and
+    the first that reached, each pruning the least useful primitives of the smallest good fit.
+    No stage starts from scratch.
+
+    Attributes:
+        iou: target IoU (occupied vs empty). 0.99: the driving scenes reach it near P = 1000
+            (0.937 at P = 400, 0.996 at 1600 in bench_fit); past it, doubling P buys < 0.01.
+        miou: target mIoU over the classes present. 0.98: per-class errors of 2 % are below
+            what a network trained on the fit can resolve, and every class must still be there.
+        start: primitives of the first stage.
+        growth: factor between stages (> 1).
+        max_primitives: never more than this; if it misses the targets the fit is returned anyway
+            (``metrics.json``'s ``auto.reached`` says so).
+        stage_iters: iterations of every warm-started stage (the first runs ``optim.iters``).
+        refine: bisection steps after the targets are first reached (0 = keep that P).
+    """
+
+    iou: float = 0.99
+    miou: float = 0.98
+    start: int = 32
+    growth: float = 2.0
+    max_primitives: int = 12800
+    stage_iters: int = 100
+    refine: int = 2
+
+    def __post_init__(self) -> None:
+        if not (0.0 < self.iou <= 1.0 and 0.0 < self.miou <= 1.0):
+            raise ValueError(f"auto targets must be in (0, 1], got iou {self.iou}, miou {self.miou}")
+        if self.start < 1 or self.max_primitives < self.start:
+            raise ValueError(f"auto needs 1 <= start <= max_primitives, got {self.start} and {self.max_primitives}")
+        if not self.growth > 1.0:
+            raise ValueError(f"auto.growth must be > 1, got {self.growth}")
+        if self.stage_iters < 1 or self.refine < 0:
+            raise ValueError(f"auto.stage_iters must be >= 1 and auto.refine >= 0, got {self.stage_iters}, {self.refine}")
+
+
 # group name -> its class; the ranges group is a ParamRanges completed from FIT_RANGES
-_GROUPS = {"optim": OptimConfig, "loss": LossConfig, "prune_split": PruneSplitConfig, "ranges": ParamRanges}
+_GROUPS = {"optim": OptimConfig, "loss": LossConfig, "prune_split": PruneSplitConfig, "ranges": ParamRanges,
+           "auto": AutoConfig}
 # flat names of earlier versions -> (group, name)
 _MOVED = {
     "iters": ("optim", "iters"), "lr": ("optim", "lr"), "adam_eps": ("optim", "adam_eps"),
@@ -161,7 +204,8 @@ class FitConfig:
     """Everything :func:`quadtk.fit.fit` needs to know besides the grid.
 
     Attributes:
-        primitives: number of primitives P (kept constant by pruning-and-splitting).
+        primitives: number of primitives P (kept constant by pruning-and-splitting), or
+            ``"auto"``: the smallest P that reaches the targets of ``auto``.
         shape: ``superquadric`` or ``gaussian`` (eps1 = eps2 = 1, fixed).
         ranges: ranges of the semi-axes (metres) and exponents (:data:`FIT_RANGES`).
         init_eps: initial exponents of superquadrics (boxy shapes fit voxels better).
@@ -169,6 +213,7 @@ class FitConfig:
         optim: Adam, iterations and stopping (:class:`OptimConfig`).
         loss: the loss (:class:`LossConfig`).
         prune_split: prune-and-split (:class:`PruneSplitConfig`).
+        auto: how ``primitives = "auto"`` chooses P (:class:`AutoConfig`).
         eval_every: iterations between IoU/mIoU evaluations for the progress display.
         seed: seeds the initialisation and every random choice.
         device: ``cpu`` or ``cuda``.
@@ -177,7 +222,7 @@ class FitConfig:
     completed from :data:`FIT_RANGES`.
     """
 
-    primitives: int = 1600
+    primitives: int | str = 1600
     shape: str = "superquadric"
     ranges: ParamRanges = FIT_RANGES
     init_eps: float = 0.5
@@ -185,18 +230,22 @@ class FitConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     prune_split: PruneSplitConfig = field(default_factory=PruneSplitConfig)
+    auto: AutoConfig = field(default_factory=AutoConfig)
     eval_every: int = 10
     seed: int = 0
     device: str = "cpu"
 
     def __post_init__(self) -> None:
         self.ranges = _ranges(self.ranges)
-        for name in ("optim", "loss", "prune_split"):
+        for name in ("optim", "loss", "prune_split", "auto"):
             value = getattr(self, name)
             if isinstance(value, dict):
                 setattr(self, name, _GROUPS[name](**value))
-        if self.primitives < 1:
-            raise ValueError(f"primitives must be at least 1, got {self.primitives}")
+        if isinstance(self.primitives, str) and self.primitives.strip().isdigit():
+            self.primitives = int(self.primitives)
+        if self.primitives != "auto" and (isinstance(self.primitives, bool) or not isinstance(self.primitives, int)
+                                          or self.primitives < 1):
+            raise ValueError(f"primitives must be a whole number >= 1 or 'auto', got {self.primitives!r}")
         if self.shape not in SHAPES:
             raise ValueError(f"shape must be one of {', '.join(SHAPES)}, got {self.shape!r}")
         if self.eval_every < 1:

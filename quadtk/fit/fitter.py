@@ -61,6 +61,8 @@ class FitResult:
         prediction: ``(X, Y, Z)`` uint8 predicted labels.
         history: one dict per evaluation (iteration, loss, iou, miou, seconds).
         iterations: Adam steps taken; seconds: wall time of the fit.
+        auto: with ``primitives = "auto"``: the targets, the P chosen, whether it reached them
+            and every stage's P, IoU, mIoU, iterations and seconds (:mod:`quadtk.fit.auto`).
         hull_pairs: primitive-voxel pairs the kernels visit for the final primitives: the voxels
             in the axis-aligned hulls of their support boxes (:func:`_count_hull_pairs`), an
             upper bound on the pairs with a contribution and the measure of a fit's cost.
@@ -74,9 +76,10 @@ class FitResult:
     seconds: float = 0.0
     hull_pairs: int = 0
     stopped: str = "iters"
+    auto: dict | None = None
 
     def summary(self) -> dict:
-        return {
+        out = {
             **self.metrics.to_dict(),
             "primitives": self.superquadrics.num_primitives,
             "iterations": self.iterations,
@@ -84,6 +87,9 @@ class FitResult:
             "hull_pairs": self.hull_pairs,
             "stopped": self.stopped,
         }
+        if self.auto is not None:
+            out["auto"] = self.auto
+        return out
 
 
 class _Model:
@@ -216,6 +222,20 @@ def leave_one_out_worth(sq: Superquadrics, grid: GridSpec, threshold: float, tar
     return worth.cpu()
 
 
+def split_halves(sq: Superquadrics, parents: torch.Tensor, scale_min: float) -> tuple[Superquadrics, Superquadrics]:
+    """The two halves of primitives ``parents`` of scene 0, split along their longest axis: half
+    the extent on that axis (at least ``scale_min``), centres offset by half of it either way."""
+    R = quat_to_matrix(sq.quats[0, parents])  # local -> world
+    s = sq.scales[0, parents].clone()
+    axis = s.argmax(-1)
+    ar = torch.arange(parents.numel())
+    offset = R[ar, :, axis] * (0.5 * s[ar, axis])[:, None]
+    s[ar, axis] = (0.5 * s[ar, axis]).clamp_min(scale_min)
+    first, second = (sq.select(parents).replace(means=(sq.means[0, parents] + sign * offset)[None], scales=s[None])
+                     for sign in (1.0, -1.0))
+    return first, second
+
+
 @torch.no_grad()
 def densify(model: _Model, pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | None,
             gen: torch.Generator) -> dict:
@@ -257,14 +277,7 @@ def densify(model: _Model, pred: torch.Tensor, target: torch.Tensor, valid: torc
     n_split = n // 2
     parents = torch.argsort(err_mass, descending=True)[:n_split]
     # split: the parent keeps one half, a freed slot takes the other
-    R = quat_to_matrix(sq.quats[0, parents])  # local -> world
-    s = sq.scales[0, parents].clone()
-    axis = s.argmax(-1)
-    ar = torch.arange(n_split)
-    offset = R[ar, :, axis] * (0.5 * s[ar, axis])[:, None]
-    s[ar, axis] = (0.5 * s[ar, axis]).clamp_min(model.ranges.scale_min)
-    halves = [sq.select(parents).replace(means=(sq.means[0, parents] + sign * offset)[None], scales=s[None])
-              for sign in (1.0, -1.0)]
+    halves = split_halves(sq, parents, model.ranges.scale_min)
     model.write(parents, halves[0])
     model.write(pruned[:n_split], halves[1])
     # re-seed: cover the missed regions (ground-truth voxels predicted wrong), class by class and
@@ -305,6 +318,10 @@ def fit(
         A :class:`FitResult`.
     """
     cfg = config or FitConfig()
+    if cfg.primitives == "auto":
+        from .auto import fit_auto
+
+        return fit_auto(labels, grid, cfg, valid=valid, init=init, progress=progress)
     device = torch.device(cfg.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError("device cuda requested but no CUDA GPU is available")
