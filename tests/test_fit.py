@@ -188,3 +188,35 @@ def test_fits_in_separate_processes_are_bit_identical():
     assert len(a["steps"]) == 2 and a["steps"][0][1] > 0, a  # the first step pruned and re-seeded
     assert a == b
 
+
+
+def test_a_converged_fit_stops_and_loses_nothing():
+    """Once the primitives are frozen and the labels stop changing, the fit stops; a run of all
+    the iterations is not better."""
+    _, labels = known_scene()
+    base = dict(primitives=8, eval_every=10, seed=1, ranges={"scale_max": 4.0})
+    stopped = fit(labels, GRID, FitConfig(**base, optim={"iters": 600, "patience": 0}))
+    full = fit(labels, GRID, FitConfig(**base, optim={"iters": 600, "patience": 0, "stable_evals": 0}))
+    assert stopped.stopped == "converged" and stopped.iterations < 600
+    assert full.stopped == "iters" and full.iterations == 600
+    assert stopped.metrics.iou >= full.metrics.iou - 2e-3 and stopped.metrics.miou >= full.metrics.miou - 2e-3
+    assert stopped.iterations > int(0.7 * 600), "not before the primitives are frozen (prune_split.until)"
+
+
+def test_a_fit_goes_on_while_its_labels_change():
+    """The stop needs stable_evals consecutive evaluations with (almost) no changed label: every
+    evaluation whose labels still changed is followed by more iterations."""
+    _, labels = known_scene()
+    occupied = int(((labels >= 1) & (labels <= 16)).sum())
+    limit = max(1, int(1e-4 * occupied))
+    # primitives frozen early (after 10 % of the run), while the fit is still moving
+    res = fit(labels, GRID, FitConfig(primitives=8, eval_every=5, seed=1, ranges={"scale_max": 4.0},
+                                      optim={"iters": 400, "patience": 0}, prune_split={"until": 0.1}))
+    rows = [r for r in res.history if "changed" in r and not r.get("final")]
+    assert rows, "evaluations after the primitives froze record how many labels changed"
+    assert any(r["changed"] > limit for r in rows), "the fit should still be changing after the freeze"
+    for r in rows:
+        if r["changed"] > limit:
+            assert r["iteration"] < res.iterations
+    if res.stopped == "converged":
+        assert [r["changed"] <= limit for r in rows[-2:]] == [True, True]

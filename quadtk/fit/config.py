@@ -67,6 +67,12 @@ class OptimConfig:
         patience: stop when the loss has not improved by ``min_improvement`` (relative) for
             this many iterations (0 = run all ``iters``).
         min_improvement: see ``patience``.
+        stable_evals: stop once the set of primitives is frozen (after ``prune_split.until``) and
+            the predicted labels have changed in at most ``stable_fraction`` of the occupied
+            ground-truth voxels (at least 1 voxel) between this many consecutive evaluations
+            (every ``eval_every`` iterations); 0 = never. The fit has converged in what it
+            predicts: more iterations only sharpen probabilities.
+        stable_fraction: see ``stable_evals``.
     """
 
     iters: int = 200
@@ -74,6 +80,8 @@ class OptimConfig:
     adam_eps: float = 1e-6
     patience: int = 60
     min_improvement: float = 1e-3
+    stable_evals: int = 2
+    stable_fraction: float = 1e-4
 
     def __post_init__(self) -> None:
         if isinstance(self.lr, dict):
@@ -82,6 +90,9 @@ class OptimConfig:
             raise ValueError(f"iters must be >= 0 (0 = evaluate the initialisation only), got {self.iters}")
         if not self.adam_eps > 0:
             raise ValueError(f"adam_eps must be positive, got {self.adam_eps}")
+        if self.stable_evals < 0 or not 0 <= self.stable_fraction < 1:
+            raise ValueError(f"optim.stable_evals must be >= 0 and optim.stable_fraction in [0, 1), "
+                             f"got {self.stable_evals} and {self.stable_fraction}")
 
 
 @dataclass

@@ -24,8 +24,11 @@ the loss against the grid's labels, step Adam. Every ``prune_split.every`` itera
    region of a class gets at least one primitive where the slots allow (largest regions first),
    sized and oriented to the region, with the region's class.
 
-Adam's moments are reset for every slot that changed. The run stops at ``optim.iters``, or when
-the loss has not improved by ``optim.min_improvement`` (relative) for ``optim.patience`` iterations.
+Adam's moments are reset for every slot that changed. The run stops at ``optim.iters``; or, once
+the primitives are frozen, when the predicted labels have stopped changing (at most
+``optim.stable_fraction`` of the occupied voxels between ``optim.stable_evals`` consecutive
+evaluations), or when the loss has not improved by ``optim.min_improvement`` (relative) for
+``optim.patience`` iterations.
 """
 
 from __future__ import annotations
@@ -353,6 +356,9 @@ def fit(
     history: list[dict] = []
     best, since_best, stopped = math.inf, 0, "iters"
     densify_stop = int(prune.until * optim.iters)
+    occupied = int(((target >= 1) & (target <= 16) & (valid_t if valid_t is not None else True)).sum())
+    stable_voxels = max(1, int(optim.stable_fraction * occupied))
+    last_pred, stable = None, 0
     it = 0
     for it in range(1, optim.iters + 1):
         out = superquadric_mixture(model.superquadrics(), grid, threshold=cfg.threshold, check=False)
@@ -381,9 +387,17 @@ def fit(
             if do_densify:
                 rec.update(densify(model, pred, target, valid_t, gen))
                 since_best = 0
+            if it > densify_stop and last_pred is not None:
+                changed = int((pred != last_pred).sum())
+                stable = stable + 1 if changed <= stable_voxels else 0
+                rec["changed"] = changed
+            last_pred = None if do_densify else pred
             history.append(rec)
             if progress:
                 progress(rec)
+            if optim.stable_evals and stable >= optim.stable_evals:
+                stopped = "converged"
+                break
         if optim.patience and since_best >= optim.patience and it > densify_stop:
             stopped = "converged"
             break
