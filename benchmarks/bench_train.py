@@ -258,6 +258,7 @@ def report(args, info, states, evals, prior, cmd) -> tuple[list[list[str]], str]
         *("| " + " | ".join(r) + " |" for r in rows),
         "",
         "Learning curves: `docs/train_curves.png`.",
+        *([""] + [f"- {n}" for n in args.note] if args.note else []),
         MARK_END,
     ]
     return rows, "\n".join(lines)
@@ -279,6 +280,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--quick", action="store_true", help="micro network, 4 + 2 frames (smoke test)")
     ap.add_argument("--no-write", action="store_true", help="do not update BENCHMARKS.md or the plot")
     ap.add_argument("--output", type=Path, default=ROOT / "BENCHMARKS.md")
+    ap.add_argument("--note", action="append", default=[], help="a line added to the section (how the run went)")
     args = ap.parse_args(argv)
     names = [v for v in args.variants.split(",") if v]
     for n in names:
