@@ -119,23 +119,23 @@ def lovasz_softmax_batched(probs: torch.Tensor, target: torch.Tensor, classes: l
     sorted together by (class, descending error) and the Jaccard increments are computed
     with segmented cumulative sums.
     """
-    K = len(classes)
+    K, N = len(classes), probs.shape[1]
     cls = torch.tensor(classes, device=probs.device)
-    fg = target[None, :] == cls[:, None]  # (K, N)
-    err = (fg.to(probs.dtype) - probs.index_select(0, cls)).abs()
-    kk, ii = torch.nonzero(err.detach() >= skip_below, as_tuple=True)
-    if kk.numel() == 0:
+    fg = (target[None, :] == cls[:, None]).reshape(-1)  # (K * N,) flat: 1-D gathers are cheap
+    err = (fg.to(probs.dtype).reshape(K, N) - probs.index_select(0, cls)).abs().reshape(-1)
+    lin = torch.nonzero(err.detach() >= skip_below).reshape(-1)
+    if lin.numel() == 0:
         return probs.sum() * 0
-    e = err[kk, ii]
-    key = kk.double() * 2.0 + (1.0 - e.detach().double())
-    order = torch.argsort(key)
-    kk, e, f = kk[order], e[order], fg[kk, ii][order].to(probs.dtype)
+    key = (lin // N).double() * 2.0 + (1.0 - err.detach().index_select(0, lin).double())
+    lin = lin.index_select(0, torch.argsort(key))  # by class, then by descending error
+    kk = lin // N
+    e, f = err.index_select(0, lin), fg.index_select(0, lin).to(probs.dtype)
     counts = torch.bincount(kk, minlength=K)
     start = torch.cumsum(counts, 0) - counts
     cf = torch.cumsum(f, 0)
     cf = cf - (cf[start.clamp_max(cf.numel() - 1)] - f[start.clamp_max(cf.numel() - 1)])[kk]  # within-class
     pos = torch.arange(kk.numel(), device=probs.device) - start[kk] + 1
-    total = fg.sum(1).to(probs.dtype)
+    total = fg.reshape(K, N).sum(1).to(probs.dtype)
     if extra_fg:
         total = total + torch.tensor([extra_fg.get(c, 0.0) for c in classes], dtype=probs.dtype, device=probs.device)
     tk = total[kk]
