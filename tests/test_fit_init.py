@@ -1,5 +1,10 @@
 """The initialisation (quadtk.fit.init): budgets, objects, thin parts and their planes."""
 
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
 import pytest
 import torch
 
@@ -118,27 +123,56 @@ def test_thin_parts_are_cut_into_straight_pieces():
     assert 3 <= pieces(centres(u), 0.5, gen) <= 5  # three bars (k-means cuts at the corners)
 
 
-def test_ransac_planes_run_on_one_open3d_thread(monkeypatch):
-    """Open3D's RANSAC (segment_plane) scores candidate planes in parallel and keeps whichever
-    best one finishes first, so on several threads the same points and seed can give different
-    planes from run to run; the initialisation calls it on one thread and restores the count."""
-    import open3d as o3d
+def test_ransac_finds_the_faces_of_a_shell_the_same_way_every_time():
+    """The planes of a hollow box (facades and a roof, one voxel thick) are its five faces; the
+    seeded sampling gives the same planes on every call (it runs in numpy, on one thread)."""
+    from quadtk.fit.init import _planes, ransac_plane
 
-    from quadtk.fit.init import _planes
-
-    seen = []
-
-    class Recording(o3d.geometry.PointCloud):
-        def segment_plane(self, *args, **kwargs):
-            seen.append(o3d.utility.get_max_threads())
-            return super().segment_plane(*args, **kwargs)
-
-    before = o3d.utility.get_max_threads()
-    monkeypatch.setattr(o3d.geometry, "PointCloud", Recording)
     shell = torch.zeros(12, 10, 6, dtype=torch.bool)
     shell[1:11, 1:9, 0:5] = True
-    shell[2:10, 2:8, 0:4] = False  # facades and a roof, one voxel thick
-    planes = _planes(torch.nonzero(shell).double() * 0.5, 0.5, seed=3)
-    assert seen and set(seen) == {1}
-    assert o3d.utility.get_max_threads() == before
+    shell[2:10, 2:8, 0:4] = False
+    pts = torch.nonzero(shell).double() * 0.5
+    planes = _planes(pts, 0.5, seed=3)
     assert int(planes.max()) + 1 == 5  # the roof and four facades
+    assert torch.equal(planes, _planes(pts, 0.5, seed=3))
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-5, 5, size=(400, 2))
+    noisy = np.c_[xy, 0.3 * xy[:, 0] - 0.1 * xy[:, 1] + 2.0 + rng.normal(0, 0.01, 400)]
+    outliers = rng.uniform(-5, 5, size=(100, 3))
+    normal, offset, inliers = ransac_plane(np.r_[noisy, outliers], 0.1, rng)
+    expect = np.array([0.3, -0.1, -1.0]) / np.linalg.norm([0.3, -0.1, -1.0])
+    assert abs(abs(float(normal @ expect)) - 1.0) < 1e-3
+    assert set(range(400)) <= set(inliers.tolist()) and len(inliers) < 430
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_components_number_as_a_dbscan_in_point_order(seed):
+    """26-connected components, numbered by first point: Open3D's DBSCAN (radius 1.75, one point
+    per cluster) gives the same labels on scattered voxels, long thin chains and a full block."""
+    o3d = pytest.importorskip("open3d")
+    from quadtk.fit.init import components
+
+    g = torch.Generator().manual_seed(seed)
+    vol = torch.rand(30, 24, 8, generator=g) < 0.25
+    vol[0:30, 5, 3] = True  # a long chain
+    vol[3:12, 10:20, 0:4] = True  # a block
+    for x in range(20):  # a diagonal chain: only corner neighbours
+        vol[x, min(x, 23), x % 8] = True
+    pts = torch.nonzero(vol)
+    pts = pts[torch.randperm(pts.shape[0], generator=g)]
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts.double().numpy()))
+    ref = np.asarray(pc.cluster_dbscan(eps=1.75, min_points=1, print_progress=False))
+    assert components(pts).tolist() == ref.tolist()
+
+
+def test_a_fit_does_not_load_open3d(tmp_path):
+    """Open3D is for export and pictures: a fit (initialisation included) runs without it."""
+    code = ("import sys, torch; sys.path.insert(0, %r)\n"
+            "from quadtk import GridSpec\nfrom quadtk.fit import fit, FitConfig\n"
+            "lab = torch.full((16, 16, 8), 17, dtype=torch.uint8); lab[2:6, 2:12, 0:3] = 4; lab[8:14, 1:2, 0:6] = 15\n"
+            "lab[8:14, 1:9, 5:6] = 15\n"
+            "fit(lab, GridSpec((0.0, 0.0, 0.0), 0.5, (16, 16, 8)), FitConfig(primitives=6, optim={'iters': 2}))\n"
+            "print('open3d' in sys.modules)\n") % str(Path(__file__).resolve().parents[1])
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "False"

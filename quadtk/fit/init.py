@@ -29,7 +29,6 @@ cluster's extent.
 from __future__ import annotations
 
 import math
-from contextlib import contextmanager
 
 import torch
 
@@ -138,15 +137,46 @@ def kmeans(points: torch.Tensor, k: int, gen: torch.Generator, iters: int = 10) 
 
 def components(points: torch.Tensor) -> torch.Tensor:
     """Connected-component labels ``(M,)`` (0..K-1) of ``(M, 3)`` integer voxel indices,
-    26-neighbourhood (Open3D's DBSCAN with radius sqrt(3) and one point per cluster)."""
-    import numpy as np
-    import open3d as o3d
+    26-neighbourhood, numbered in the order of each component's first point.
 
-    if points.shape[0] == 0:
+    The edges join each point to its occupied neighbours (13 forward offsets on a padded index
+    volume); labels start as the point indices and every round hooks each edge's two labels to
+    the smaller one, then jumps pointers (a label takes its label's label) until nothing changes,
+    so each point ends with the smallest index of its component. (The numbering is the one of a
+    DBSCAN that visits the points in order, with radius sqrt(3) and one point per cluster.)
+    """
+    M = points.shape[0]
+    if M == 0:
         return torch.zeros(0, dtype=torch.long)
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.double().numpy()))
-    lab = np.asarray(pc.cluster_dbscan(eps=1.75, min_points=1, print_progress=False))
-    return torch.from_numpy(lab.astype(np.int64))
+    p = points.long() - points.long().min(0).values + 1  # one voxel of padding on each side
+    sx, sy, sz = (p.max(0).values + 2).tolist()
+    flat = (p[:, 0] * sy + p[:, 1]) * sz + p[:, 2]
+    index = torch.full((sx * sy * sz,), -1, dtype=torch.long)
+    index[flat] = torch.arange(M)
+    ei, ej = [], []
+    for dx in (0, 1):
+        for dy in (-1, 0, 1) if dx else (0, 1):
+            for dz in (-1, 0, 1) if (dx or dy) else (1,):
+                nb = index[flat + (dx * sy + dy) * sz + dz]
+                keep = nb >= 0
+                ei.append(torch.nonzero(keep).reshape(-1))
+                ej.append(nb[keep])
+    ei, ej = torch.cat(ei), torch.cat(ej)
+    lab = torch.arange(M)
+    while True:
+        low = torch.minimum(lab[ei], lab[ej])
+        new = lab.clone()
+        new.scatter_reduce_(0, lab[ei], low, "amin")  # hook the larger label onto the smaller
+        new.scatter_reduce_(0, lab[ej], low, "amin")
+        while True:  # pointer jumping
+            jumped = new[new]
+            if torch.equal(jumped, new):
+                break
+            new = jumped
+        if torch.equal(new, lab):
+            break
+        lab = new
+    return torch.unique(lab, return_inverse=True)[1]
 
 
 def opening(mask: torch.Tensor) -> torch.Tensor:
@@ -209,25 +239,19 @@ def box_fill(points: torch.Tensor, voxel: float) -> float:
 
 def _planes(points: torch.Tensor, voxel: float, seed: int) -> torch.Tensor:
     """Plane labels ``(M,)`` of a thin object's voxel centres ``(M, 3)``: the largest plane found
-    by RANSAC (Open3D's ``segment_plane``, inliers within half a voxel: one layer of voxels), then
+    by RANSAC (:func:`ransac_plane`, inliers within half a voxel: one layer of voxels), then
     the largest among the rest, and so on while a plane holds at least ``max(8, 5 %)`` of the
     points, at most ``MAX_THIN_PIECES`` planes. A plane parallel to an earlier one whose points
     lie within a voxel of it (on average) is another layer of the same plate and joins it.
     Points left over join the plane of their nearest labelled point. A hollow box (facades and a
-    roof) gives its faces.
-
-    ``seed`` seeds Open3D's generator, and ``segment_plane`` runs on one thread
-    (:func:`_one_thread`): it scores its candidate planes in parallel, keeps whichever best one
-    finishes first and stops once enough are scored, so on several threads the same points and
-    seed give different planes from run to run."""
+    roof) gives its faces. ``seed`` seeds the sampling: the same points give the same planes."""
     import numpy as np
-    import open3d as o3d
 
     M = points.shape[0]
     labels = torch.full((M,), -1, dtype=torch.long)
     if M < 8:
         return torch.zeros(M, dtype=torch.long)
-    o3d.utility.random.seed(seed)
+    rng = np.random.default_rng(seed)
     xyz = points.double().numpy()
     rest = np.arange(M)
     least = max(8, int(0.05 * M))
@@ -235,14 +259,9 @@ def _planes(points: torch.Tensor, voxel: float, seed: int) -> torch.Tensor:
     for _ in range(4 * MAX_THIN_PIECES):
         if rest.size < least or len(found) >= MAX_THIN_PIECES:
             break
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz[rest]))
-        with _one_thread(o3d):
-            plane, inliers = pc.segment_plane(distance_threshold=0.5 * voxel, ransac_n=3, num_iterations=200)
+        normal, offset, inliers = ransac_plane(xyz[rest], 0.5 * voxel, rng)
         if len(inliers) < least:
             break
-        normal = np.asarray(plane[:3], dtype=np.float64)
-        norm = max(float(np.linalg.norm(normal)), 1e-12)
-        normal, offset = normal / norm, float(plane[3]) / norm
         pts = xyz[rest[inliers]]
         j = next((i for i, (n0, d0) in enumerate(found)
                   if abs(float(n0 @ normal)) > 0.9 and float(np.abs(pts @ n0 + d0).mean()) <= 1.05 * voxel), None)
@@ -261,15 +280,40 @@ def _planes(points: torch.Tensor, voxel: float, seed: int) -> torch.Tensor:
     return labels
 
 
-@contextmanager
-def _one_thread(o3d):
-    """Open3D on one thread inside the block; its thread count is restored after."""
-    before = o3d.utility.get_max_threads()
-    o3d.utility.set_max_threads(1)
-    try:
-        yield
-    finally:
-        o3d.utility.set_max_threads(before)
+def ransac_plane(xyz, threshold: float, rng, iterations: int = 200, chunk: int = 1 << 22):
+    """The plane through the most of the points ``xyz`` ``(M, 3)``: ``iterations`` planes through
+    three random points, the one with the most points within ``threshold`` (the first on ties),
+    refitted by least squares to those inliers, whose inliers are returned.
+
+    Returns ``(unit normal (3,), offset d, inlier indices)`` with ``normal . x + d = 0``.
+    """
+    import numpy as np
+
+    M = xyz.shape[0]
+    tri = rng.integers(0, M, size=(iterations, 3))
+    a, b, c = xyz[tri[:, 0]], xyz[tri[:, 1]], xyz[tri[:, 2]]
+    n = np.cross(b - a, c - a)
+    norm = np.linalg.norm(n, axis=1)
+    ok = norm > 1e-9
+    n = n / np.where(ok, norm, 1.0)[:, None]
+    d = -(n * a).sum(1)
+    counts = np.zeros(iterations, dtype=np.int64)
+    step = max(1, chunk // max(M, 1))
+    for i in range(0, iterations, step):
+        dist = np.abs(xyz @ n[i:i + step].T + d[i:i + step])  # (M, k)
+        counts[i:i + step] = (dist < threshold).sum(0)
+    counts[~ok] = -1
+    best = int(np.argmax(counts))
+    if counts[best] < 3:
+        return np.array([0.0, 0.0, 1.0]), 0.0, np.zeros(0, dtype=np.int64)
+    inl = np.nonzero(np.abs(xyz @ n[best] + d[best]) < threshold)[0]
+    centre = xyz[inl].mean(0)
+    normal = np.linalg.svd(xyz[inl] - centre, full_matrices=False)[2][-1]  # least-squares plane
+    offset = -float(normal @ centre)
+    refit = np.nonzero(np.abs(xyz @ normal + offset) < threshold)[0]
+    if refit.size >= inl.size:
+        return normal, offset, refit
+    return n[best], float(d[best]), inl
 
 
 def split_pieces(points: torch.Tensor, voxel: float, gen: torch.Generator) -> torch.Tensor:
