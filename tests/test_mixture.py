@@ -101,6 +101,14 @@ def test_compact_and_dense_outputs_agree(backend):
                          torch.zeros(1, 2), sem_index=torch.zeros(0, dtype=torch.long), sem=torch.zeros(0, 17))
     assert lone.labels().tolist() == [[0, 17]]
     assert torch.equal(lone.labels(), lone.probs.argmax(1))
+    # nothing listed at all (every primitive outside the grid): uniform everywhere, losses work
+    flat = torch.tensor([0, 1])
+    torch.testing.assert_close(lone.probs_at(flat), lone.probs.reshape(18, 2))
+    torch.testing.assert_close(lone.prob_of(flat, torch.tensor([3, 17])), torch.tensor([0.99 / 17, 0.5]))
+    from quadtk.losses import fit_loss, head_loss
+
+    labels = torch.tensor([[4, 17]])
+    assert torch.isfinite(head_loss(lone, labels)) and torch.isfinite(fit_loss(lone, labels))
 
 
 def test_semantics_off_matches(backend):

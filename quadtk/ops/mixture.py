@@ -95,9 +95,12 @@ class MixtureOutput:
             C1 = self._probs.shape[1]
             return self._probs.transpose(0, 1).reshape(C1, -1).index_select(1, flat)
         occ = self.occupancy.reshape(-1).index_select(0, flat)[:, None]
-        slot = self._slots().index_select(0, flat)
-        rows = self.sem.index_select(0, slot.clamp_min(0))
-        rows = torch.where((slot >= 0)[:, None], rows, torch.full_like(rows, 1.0 / self.num_classes))
+        uniform = torch.full((flat.numel(), self.num_classes), 1.0 / self.num_classes, dtype=occ.dtype, device=occ.device)
+        if self.sem.shape[0]:
+            slot = self._slots().index_select(0, flat)
+            rows = torch.where((slot >= 0)[:, None], self.sem.index_select(0, slot.clamp_min(0)), uniform)
+        else:  # no voxel has evidence: every distribution is uniform
+            rows = uniform
         return torch.cat([occ * rows, 1.0 - occ], dim=1).T
 
     def prob_of(self, flat: torch.Tensor, classes: torch.Tensor) -> torch.Tensor:
@@ -108,10 +111,10 @@ class MixtureOutput:
             C1 = self._probs.shape[1]
             return self._probs.transpose(0, 1).reshape(C1, -1)[classes, flat]
         occ = self.occupancy.reshape(-1).index_select(0, flat)
-        slot = self._slots().index_select(0, flat)
-        cls = classes.clamp_max(C - 1)
-        s = self.sem[slot.clamp_min(0), cls]
-        s = torch.where(slot >= 0, s, torch.full_like(s, 1.0 / C))
+        s = torch.full_like(occ, 1.0 / C)
+        if self.sem.shape[0]:
+            slot = self._slots().index_select(0, flat)
+            s = torch.where(slot >= 0, self.sem[slot.clamp_min(0), classes.clamp_max(C - 1)], s)
         return torch.where(classes >= C, 1.0 - occ, occ * s)
 
     def select(self, b: int) -> "MixtureOutput":
