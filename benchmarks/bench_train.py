@@ -307,7 +307,13 @@ def main(argv=None) -> dict:
         if r and r.get("eval"):
             evals[n] = r["eval"]
     info = machine()
-    cmd = command_line("benchmarks.bench_train", argv, info["threads"])
+    args_shown, skip = [], False  # the command without its --note lines (they follow the table)
+    for a in (argv if argv is not None else sys.argv[1:]):
+        if skip or a == "--note":
+            skip = a == "--note"
+            continue
+        args_shown.append(a)
+    cmd = command_line("benchmarks.bench_train", args_shown, info["threads"])
     rows, md = report(args, info, states, evals, prior, cmd)
     for r in rows:
         console.print(" | ".join(r))
