@@ -34,10 +34,15 @@ def occupancy_nll(probs: torch.Tensor, target: torch.Tensor, weights: torch.Tens
         return probs.sum() * 0
     t = target[idx]
     # only the target class's probability enters: gather it first (no (N, C) temporaries)
-    picked = -torch.log(probs[idx, t].clamp(PROB_EPS, 1 - PROB_EPS))
     w = torch.ones(probs.shape[1], dtype=probs.dtype, device=probs.device) if weights is None else weights
-    wt = w[t]
-    return (picked * wt).sum() / wt.sum()
+    return picked_nll(probs[idx, t], t, w)
+
+
+def picked_nll(picked: torch.Tensor, target: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """Class-weighted mean of ``-log(clamp(picked))``: ``picked`` ``(K,)`` the probabilities of the
+    target classes ``target`` ``(K,)``, ``weights`` ``(C,)`` per class."""
+    wt = weights[target]
+    return (-torch.log(picked.clamp(PROB_EPS, 1 - PROB_EPS)) * wt).sum() / wt.sum()
 
 
 def _lovasz_grad(fg_sorted: torch.Tensor, total_fg: torch.Tensor) -> torch.Tensor:
@@ -161,9 +166,7 @@ def head_loss(out, target, mask=None, weights=None) -> torch.Tensor:
         return out.occupancy.sum() * 0
     tv = t[vidx]
     # only the target class's probability enters: no (C + 1, N) tensor is made
-    picked = -torch.log(out.prob_of(vidx, tv).clamp(PROB_EPS, 1 - PROB_EPS))
-    wt = w[tv]
-    nll = (picked * wt).sum() / wt.sum()
+    nll = picked_nll(out.prob_of(vidx, tv), tv, w)
     idx = torch.nonzero(valid & (t != EMPTY)).reshape(-1)
     if idx.numel() == 0:
         return 10.0 * nll

@@ -78,9 +78,7 @@ class MixtureOutput:
     def _slots(self) -> torch.Tensor:
         """``(B * N,)`` row of each voxel in ``sem`` (-1: not listed)."""
         if self._slot is None:
-            slot = torch.full((self.occupancy.numel(),), -1, dtype=torch.long, device=self.occupancy.device)
-            slot[self.sem_index] = torch.arange(self.sem_index.numel(), device=slot.device)
-            self._slot = slot
+            self._slot = reference.slot_map(self.sem_index, self.occupancy.numel())
         return self._slot
 
     def _check_semantics(self) -> None:

@@ -123,6 +123,19 @@ def accumulate(means, rot, log_scales, eps1, eps2, opacity, semantics, plan: Sup
     return log_free.reshape(B, N), weight.reshape(B, N), votes
 
 
+def listed(weight: torch.Tensor) -> torch.Tensor:
+    """``(M,)`` int64 flat indices ``b * N + n`` (increasing) of the voxels whose evidence
+    ``weight`` exceeds ``SEM_EPS``: those with a class distribution of their own."""
+    return torch.nonzero(weight.detach().reshape(-1) > SEM_EPS).reshape(-1)
+
+
+def slot_map(index: torch.Tensor, numel: int, dtype=torch.long) -> torch.Tensor:
+    """``(numel,)`` row of each flat voxel in the listed ``index`` (-1: not listed)."""
+    slot = torch.full((numel,), -1, dtype=dtype, device=index.device)
+    slot[index] = torch.arange(index.numel(), dtype=dtype, device=index.device)
+    return slot
+
+
 def assemble(log_free, weight, votes):
     """Occupancy and class distributions from the per-voxel sums of :func:`accumulate`.
 
@@ -140,9 +153,8 @@ def assemble(log_free, weight, votes):
     if votes is None:
         return occ, None, None
     C = votes.shape[-1]
-    flat_w = weight.reshape(-1)
-    index = torch.nonzero(flat_w.detach() > SEM_EPS).reshape(-1)
-    sem = votes.reshape(-1, C).index_select(0, index) / flat_w.index_select(0, index)[:, None]
+    index = listed(weight)
+    sem = votes.reshape(-1, C).index_select(0, index) / weight.reshape(-1).index_select(0, index)[:, None]
     return occ, index, sem
 
 

@@ -14,8 +14,9 @@ import torch
 from torch.autograd.function import once_differentiable
 
 from . import runtime
-from .constants import Q_CAP, SEM_EPS, T_FLOOR
+from .constants import Q_CAP, T_FLOOR
 from .kernels import GRAD_WIDTH, ZC, build
+from .reference import listed, slot_map
 from .support import SupportPlan, bin_tiles, cutoff_level, segments
 
 _DTYPES = {torch.float32: "f32", torch.float64: "f64"}
@@ -74,11 +75,8 @@ def listed_voxels(weight: torch.Tensor):
     """The voxels with a class distribution of their own (``weight > SEM_EPS``; elsewhere it is
     uniform): ``(M,)`` int64 flat indices ``b * N + n`` in increasing order, and the ``(B, N)``
     int32 map from each voxel to its row (-1: not listed)."""
-    flat = weight.reshape(-1)
-    index = torch.nonzero(flat > SEM_EPS).reshape(-1)
-    slot = torch.full(flat.shape, -1, dtype=torch.int32, device=flat.device)
-    slot[index] = torch.arange(index.numel(), dtype=torch.int32, device=flat.device)
-    return index, slot.reshape(weight.shape)
+    index = listed(weight)
+    return index, slot_map(index, weight.numel(), torch.int32).reshape(weight.shape)
 
 
 class _MixtureFunction(torch.autograd.Function):
