@@ -10,7 +10,8 @@ Variants, all the ``tiny`` preset with the same P, steps and wall budget:
 - ``fit-loss``: superquadrics trained with the fitting loss instead of the head loss.
 
 Each variant trains in its own run folder (``--runs``, default ``out/bench_train``) until
-``--steps`` steps or ``--budget`` minutes of training, whichever comes first; a call may stop
+``--steps`` steps (or only to step ``--stop-step`` of that schedule, so that variants trained on a
+loaded machine still compare at the same step) or ``--budget`` minutes of training, whichever comes first; a call may stop
 earlier (``--max-minutes``) and a later call continues every unfinished variant from its
 checkpoint, so the benchmark can be done in several parts. Training time is summed over the
 parts (``bench_state.json`` in each run folder). A finished variant's figures and curves go to
@@ -97,7 +98,7 @@ def save_result(args, name: str, state: dict, info: dict) -> dict:
     run folders with their checkpoints need not survive for the report)."""
     from quadtk.io.atomic import atomic_path
 
-    r = {"variant": name, "steps": args.steps, "step": state.get("step"), "train_seconds": state["train_seconds"],
+    r = {"variant": name, "steps": args.steps, "stop_step": args.stop_step or None, "step": state.get("step"), "train_seconds": state["train_seconds"],
          "budget_min": args.budget, "eval": state.get("eval"), "curve": curves(args).get(name),
          "machine": info, "date": _dt.datetime.now().strftime("%Y-%m-%d %H:%M"),
          "config": variant_config(name, args).to_dict()}
@@ -114,7 +115,8 @@ def train_variant(name: str, args, deadline: float, log) -> dict:
     run = args.runs / name
     state = _state(run)
     cfg = variant_config(name, args)
-    state["done"] = state.get("step", 0) >= cfg.steps or state["train_seconds"] >= args.budget * 60
+    last = min(cfg.steps, args.stop_step or cfg.steps)  # the step this variant trains to
+    state["done"] = state.get("step", 0) >= last or state["train_seconds"] >= args.budget * 60
     if state["done"]:
         return state
     budget_left = args.budget * 60 - state["train_seconds"]
@@ -129,10 +131,10 @@ def train_variant(name: str, args, deadline: float, log) -> dict:
         if cfg.ckpt_every and info["step"] % cfg.ckpt_every == 0:
             _save_state(run, dict(state, train_seconds=base + time.monotonic() - t0, step=info["step"]))
 
-    res = train(cfg, run, time_limit_s=limit, on_step=keep_time, log=log)
+    res = train(cfg, run, time_limit_s=limit, until_step=last, on_step=keep_time, log=log)
     state["train_seconds"] = base + time.monotonic() - t0
     state["step"] = res.step
-    state["done"] = res.step >= cfg.steps or state["train_seconds"] >= args.budget * 60
+    state["done"] = res.step >= last or state["train_seconds"] >= args.budget * 60
     _save_state(run, state)
     return state
 
@@ -247,8 +249,9 @@ def report(args, info, states, evals, prior, cmd) -> tuple[list[list[str]], str]
         "",
         machine_line(info) + " Synthetic dataset (`quadtk synth` defaults: "
         f"{args.train_frames} train frames seed 0, {args.val_frames_total} held-out val frames seed 1, 224x400 images "
-        f"resized to the preset's 112x200). Every variant: `tiny` preset (P = 600), at most {args.steps} steps and "
-        f"{args.budget:.0f} min of training; scores of the last checkpoint on all held-out frames (SurroundOcc IoU and "
+        f"resized to the preset's 112x200). Every variant: `tiny` preset (P = 600), a {args.steps}-step schedule"
+        + (f" trained to step {args.stop_step}" if args.stop_step else "")
+        + f", at most {args.budget:.0f} min of training; scores of the last checkpoint on all held-out frames (SurroundOcc IoU and "
         "mIoU over classes 1-16); eval s/frame = median inference latency, batch 1, warm.",
         "",
         f"Command: `{cmd}`",
@@ -268,6 +271,9 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated subset of the variants")
     ap.add_argument("--steps", type=int, default=3600, help="steps per variant (default 3600)")
+    ap.add_argument("--stop-step", type=int, default=0,
+                    help="train each variant only to this step of the --steps schedule (0 = all of it); with it, "
+                         "variants compare at the same step whatever the machine's load")
     ap.add_argument("--budget", type=float, default=120.0, help="training minutes per variant (default 120)")
     ap.add_argument("--max-minutes", type=float, default=1e9, help="stop this call after about this many minutes")
     ap.add_argument("--val-every", type=int, default=300, help="steps between validations for the curves")

@@ -21,3 +21,15 @@ def test_bench_train_quick_runs_every_variant_and_resumes(tmp_path):
     again = main(args + ["--steps", "3"])  # more steps: the finished runs continue from their checkpoints
     assert all(r[1] == "3" for r in again["rows"][: len(VARIANTS)])
     assert "bench_train:start" in again["markdown"]
+
+
+def test_bench_train_stop_step_ends_inside_the_schedule(tmp_path):
+    from benchmarks.bench_train import main
+
+    args = ["--quick", "--variants", "gaussian", "--steps", "3", "--stop-step", "2", "--val-every", "1",
+            "--val-frames", "1", "--no-write", "--runs", str(tmp_path / "runs"), "--data", str(tmp_path / "data"),
+            "--results", str(tmp_path / "res")]
+    row = main(args)["rows"][1]
+    assert row[0] == "gaussian" and row[1] == "2" and row[3] == "yes"
+    result = json.loads((tmp_path / "res" / "gaussian.json").read_text())
+    assert result["steps"] == 3 and result["stop_step"] == 2 and result["step"] == 2

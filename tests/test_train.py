@@ -71,6 +71,17 @@ def test_resumed_run_repeats_the_uninterrupted_losses(small_data, tmp_path):
     assert [r["step"] for r in _records(tmp_path / "split") if "loss" in r] == [1, 2, 3, 4, 5]
 
 
+def test_until_step_stops_inside_the_schedule_and_continues_it(small_data, tmp_path):
+    cfg = micro_run(small_data, steps=5, ckpt_every=0, val_every=0)
+    whole = train(cfg, tmp_path / "whole", log=lambda m: None)
+    first = train(cfg, tmp_path / "part", until_step=3, log=lambda m: None)
+    assert first.step == 3
+    again = train(cfg, tmp_path / "part", until_step=3, log=lambda m: None)  # already there: no step
+    assert again.step == 3 and again.losses == []
+    rest = train(cfg, tmp_path / "part", log=lambda m: None)
+    assert first.losses + rest.losses == whole.losses  # the learning rate followed the 5-step schedule
+
+
 def test_sigkill_during_a_checkpoint_write_keeps_the_previous_one(tmp_path):
     path = tmp_path / "last.pt"
     save_checkpoint(path, {"step": 1, "epoch": 0, "position": 1, "config": TrainConfig().to_dict(), "model": {},

@@ -157,8 +157,8 @@ def _prepare_run(run_dir: Path, cfg: TrainConfig, resume, dist: Dist) -> tuple[d
     return ckpt, path
 
 
-def train(cfg: TrainConfig, run_dir, *, resume=None, stop_after: int | None = None, time_limit_s: float | None = None,
-          on_step: Callable[[dict], None] | None = None, log: Callable[[str], None] = print) -> TrainResult:
+def train(cfg: TrainConfig, run_dir, *, resume=None, stop_after: int | None = None, until_step: int | None = None,
+          time_limit_s: float | None = None, on_step: Callable[[dict], None] | None = None, log: Callable[[str], None] = print) -> TrainResult:
     """Train (or continue training) in ``run_dir``.
 
     Args:
@@ -167,6 +167,8 @@ def train(cfg: TrainConfig, run_dir, *, resume=None, stop_after: int | None = No
         resume: None / "auto": continue from the folder's newest checkpoint if it has one;
             a path: continue from that checkpoint; False: refuse a folder that holds a run.
         stop_after: leave after this many steps of this call (a checkpoint is written first).
+        until_step: leave once the run reaches this step of its ``cfg.steps`` schedule (likewise;
+            the schedule is not shortened, unlike a smaller ``cfg.steps``).
         time_limit_s: leave after the first step that ends this many seconds into the call
             (likewise with a checkpoint).
         on_step: called on rank 0 after every step with ``{"step", "steps", "loss", "lr",
@@ -178,13 +180,13 @@ def train(cfg: TrainConfig, run_dir, *, resume=None, stop_after: int | None = No
     t_start = time.perf_counter()
     dist = setup(cfg.device)
     try:
-        return _train(cfg, Path(run_dir), dist, resume, stop_after, time_limit_s, on_step,
+        return _train(cfg, Path(run_dir), dist, resume, stop_after, until_step, time_limit_s, on_step,
                       log if dist.main else (lambda m: None), t_start)
     finally:
         teardown(dist)
 
 
-def _train(cfg, run_dir, dist, resume, stop_after, time_limit_s, on_step, log, t_start) -> TrainResult:
+def _train(cfg, run_dir, dist, resume, stop_after, until_step, time_limit_s, on_step, log, t_start) -> TrainResult:
     from ..data import collate_occupancy
     cfg = resolve_model_config(cfg)
     device = dist.device
@@ -266,12 +268,16 @@ def _train(cfg, run_dir, dist, resume, stop_after, time_limit_s, on_step, log, t
     done_here = 0
     t_log, frames_since = time.perf_counter(), 0
     remaining = cfg.steps - step if not stop_after else min(stop_after, cfg.steps - step)
+    end = cfg.steps if until_step is None else min(cfg.steps, until_step)
+    if until_step is not None:
+        remaining = max(0, min(remaining, until_step - step))
+        stop_after = max(1, remaining)  # leave with a checkpoint when it is reached
     loader = DataLoader(train_set, batch_sampler=list(order.micro_batches(epoch, pos, remaining, cfg.batch_size)),
                         num_workers=cfg.data.workers, collate_fn=collate_occupancy)
     batches = iter(loader)
     n_micro = cfg.optim.accumulate
     try:
-        while step < cfg.steps:
+        while step < end:
             total, layer_terms = 0.0, None
             for m in range(n_micro):
                 batch = next(batches)
