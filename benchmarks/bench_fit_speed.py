@@ -4,7 +4,7 @@
 
 1. **Full-grid fits** of the driving scenes ``generate_scene(seed)`` on the SurroundOcc grid
    (200x200x16; seed 0 is the built-in default scene) with ``--p`` primitives (default 400 and
-   1600), every ``FitConfig`` default: IoU, mIoU, wall-clock ``FitResult.seconds`` (the whole fit:
+   1600), every ``FitConfig`` default: IoU, mIoU, wall-clock seconds of the ``fit()`` call (the whole fit:
    initialisation, iterations, final evaluation), iterations and why it stopped. With
    ``--baseline REV`` the same fits run first with the code of git revision REV (checked out
    in a temporary worktree, same interpreter and libraries), so the two columns come from the
@@ -84,8 +84,10 @@ rows = []
 for seed in task["seeds"]:
     labels = generate_scene(seed, grid)
     for P in task["ps"]:
+        t = time.perf_counter()
         r = fit(labels, grid, FitConfig(primitives=P, optim=opt) if opt else FitConfig(primitives=P))
-        rows.append({"seed": seed, "P": P, "iou": r.metrics.iou, "miou": r.metrics.miou, "seconds": r.seconds,
+        wall = time.perf_counter() - t  # timed here: FitResult.seconds left out the initialisation before 2026-12-15
+        rows.append({"seed": seed, "P": P, "iou": r.metrics.iou, "miou": r.metrics.miou, "seconds": wall,
                      "iterations": r.iterations, "stopped": getattr(r, "stopped", "iters"),
                      "chosen_p": r.superquadrics.num_primitives, "auto": getattr(r, "auto", None)})
         print(json.dumps({"progress": rows[-1]}), file=sys.stderr, flush=True)
@@ -160,16 +162,29 @@ def main(argv=None) -> dict:
            "date": _dt.datetime.now().strftime("%Y-%m-%d %H:%M")}
 
     if args.baseline:
+        # before and after take turns, one scene at a time (each in a fresh process): a machine
+        # whose speed drifts during the run slows both columns alike
         tree = baseline_tree(args.baseline)
         try:
-            log(f"baseline {args.baseline}: fitting in {tree}")
-            res["before"] = run_task(tree, {"kind": "fits", "seeds": seeds, "ps": ps, **small}, log)
-            log(f"  (imported quadtk from {res['before'].get('quadtk', '?')})")
+            log(f"baseline {args.baseline} in {tree}, taking turns with the current code")
+            for seed in seeds:
+                for key, root in (("before", tree), ("after", ROOT)):
+                    part = run_task(root, {"kind": "fits", "seeds": [seed], "ps": ps, **small}, log)
+                    merged = res.setdefault(key, {"rows": []})
+                    if "error" in part:
+                        merged["error"] = part["error"]
+                    merged["rows"] += part.get("rows", [])
+                    merged["quadtk"] = part.get("quadtk", "?")
+            log(f"  (baseline imported quadtk from {res['before'].get('quadtk', '?')})")
         finally:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], capture_output=True)
             shutil.rmtree(tree, ignore_errors=True)
-    log("current code: fitting")
-    res["after"] = run_task(ROOT, {"kind": "fits", "seeds": seeds, "ps": ps, **small}, log)
+        for key in ("before", "after"):
+            if "error" in res[key]:
+                res[key] = {"error": res[key]["error"]}
+    else:
+        log("current code: fitting")
+        res["after"] = run_task(ROOT, {"kind": "fits", "seeds": seeds, "ps": ps, **small}, log)
     if auto_seeds:
         log("current code: primitives = auto")
         res["auto"] = run_task(ROOT, {"kind": "fits", "seeds": auto_seeds, "ps": ["auto"], **small}, log)
@@ -186,7 +201,9 @@ def main(argv=None) -> dict:
             rows += summary_rows(res[key]["rows"], label)
         elif key in res:
             rows.append([label, "—", res[key].get("error", "?"), "", "", "", "", ""])
-    rich_table("full-grid fits", hdr, rows)
+    from rich.console import Console
+
+    Console().print(rich_table("full-grid fits", hdr, rows))
     every_hdr = ["code", "seed", "P", "IoU", "mIoU", "fit s", "iterations", "stopped"]
     every = []
     for key in ("before", "after", "auto"):
@@ -215,9 +232,9 @@ def write_results(args, res, hdr, rows, every_hdr, every, info, argv) -> None:
              machine_line(info), "",
              f"Command: `{command_line('benchmarks.bench_fit_speed', argv, info['threads'])}`", "",
              "Full 200x200x16 grid of `generate_scene(seed)` (seed 0 = the built-in default scene), every `FitConfig` "
-             "default; fit s = `FitResult.seconds` (initialisation, iterations, final evaluation), each code version in a "
+             "default; fit s = wall-clock seconds of the `fit()` call (initialisation, iterations, final evaluation), each code version in a "
              "fresh process after an untimed compile fit. 'before' ran the code of the named revision from a temporary "
-             "worktree, with the same interpreter and libraries, in the same run.", ""]
+             "worktree, with the same interpreter and libraries, in the same run, taking turns with 'after' scene by scene.", ""]
     lines += _md(hdr, rows) + ["", "Every fit:", ""] + _md(every_hdr, every) + [""]
     if "error" not in imp:
         lines.append(f"- `import quadtk`: {imp['import_s']:.2f} s, RSS {imp['import_rss_mb']:.0f} MB "

@@ -101,14 +101,12 @@ def _weights(weights, like):
     return weights
 
 
-def _nll(pa, t, rest_nll, valid, idx, w):
-    """Weighted NLL over every valid voxel. ``pa`` ``(C, M)`` are the probabilities of the active
-    voxels ``idx`` (a subset of ``valid``); the other valid voxels are empty with (almost) no
-    occupancy, and ``rest_nll`` is the sum of their ``-log P_empty`` (a tensor or 0)."""
-    ta = t[idx]
-    pick = pa.gather(0, ta[None])[0]
+def _nll(pick, ta, rest_nll, n_valid, w):
+    """Weighted NLL over every valid voxel. ``pick`` ``(M,)`` are the probabilities of the target
+    classes ``ta`` at the active voxels; the other ``n_valid - M`` valid voxels are empty with
+    (almost) no occupancy, and ``rest_nll`` is the sum of their ``-log P_empty`` (a tensor or 0)."""
     num = (w[ta] * -torch.log(pick.clamp(PROB_EPS, 1 - PROB_EPS))).sum()
-    n_rest = int(valid.sum()) - idx.numel()
+    n_rest = n_valid - ta.numel()
     num = num + w[EMPTY] * rest_nll
     den = w[ta].sum() + w[EMPTY] * n_rest
     return num / den.clamp_min(1e-12), n_rest
@@ -122,7 +120,7 @@ def lovasz_softmax_batched(probs: torch.Tensor, target: torch.Tensor, classes: l
     would add at most that much each); ``extra_fg[c]`` foreground voxels of class c not in
     ``probs`` at all (error ~0) still count in its Jaccard index. All classes' items are
     sorted together by (class, descending error) and the Jaccard increments are computed
-    with segmented cumulative sums.
+    with segmented cumulative sums (:func:`_lovasz_items`).
     """
     K, N = len(classes), probs.shape[1]
     cls = torch.tensor(classes, device=probs.device)
@@ -131,25 +129,42 @@ def lovasz_softmax_batched(probs: torch.Tensor, target: torch.Tensor, classes: l
     lin = torch.nonzero(err.detach() >= skip_below).reshape(-1)
     if lin.numel() == 0:
         return probs.sum() * 0
-    key = (lin // N).double() * 2.0 + (1.0 - err.detach().index_select(0, lin).double())
-    lin = lin.index_select(0, torch.argsort(key))  # by class, then by descending error
-    kk = lin // N
-    e, f = err.index_select(0, lin), fg.index_select(0, lin).to(probs.dtype)
-    counts = torch.bincount(kk, minlength=K)
-    start = torch.cumsum(counts, 0) - counts
-    cf = torch.cumsum(f, 0)
-    cf = cf - (cf[start.clamp_max(cf.numel() - 1)] - f[start.clamp_max(cf.numel() - 1)])[kk]  # within-class
-    pos = torch.arange(kk.numel(), device=probs.device) - start[kk] + 1
     total = fg.reshape(K, N).sum(1).to(probs.dtype)
     if extra_fg:
         total = total + torch.tensor([extra_fg.get(c, 0.0) for c in classes], dtype=probs.dtype, device=probs.device)
+    return _lovasz_items(err.index_select(0, lin), fg.index_select(0, lin).to(probs.dtype), lin // N, total)
+
+
+def _lovasz_items(e: torch.Tensor, f: torch.Tensor, kk: torch.Tensor, total: torch.Tensor) -> torch.Tensor:
+    """The Lovász-softmax of items given as errors ``e`` ``(L,)``, foreground flags ``f``
+    ``(L,)`` and class positions ``kk`` ``(L,)`` in ``0..K-1``, with ``total`` ``(K,)`` foreground
+    voxels per class (items or not); the mean over the classes that have items."""
+    K = total.numel()
+    order = _class_then_error_order(e.detach(), kk)
+    e, f, kk = e.index_select(0, order), f.index_select(0, order), kk.index_select(0, order)
+    counts = torch.bincount(kk, minlength=K)
+    start = torch.cumsum(counts, 0) - counts
+    cf = torch.cumsum(f, 0)
+    first = start.clamp_max(cf.numel() - 1)
+    cf = cf - (cf[first] - f[first])[kk]  # within-class
+    pos = torch.arange(kk.numel(), device=e.device) - start[kk] + 1
     tk = total[kk]
     jac = 1.0 - (tk - cf) / (tk + (pos - cf)).clamp_min(1e-12)
     prev = torch.cat([jac.new_zeros(1), jac[:-1]])
     prev = torch.where(pos == 1, torch.zeros_like(prev), prev)
-    per_class = torch.zeros(K, dtype=probs.dtype, device=probs.device).index_add(0, kk, e * (jac - prev))
-    present = counts > 0
-    return per_class[present].mean()
+    per_class = torch.zeros(K, dtype=e.dtype, device=e.device).index_add(0, kk, e * (jac - prev))
+    return per_class[counts > 0].mean()
+
+
+def _class_then_error_order(e: torch.Tensor, kk: torch.Tensor) -> torch.Tensor:
+    """Permutation sorting items by class ``kk``, then by descending error ``e >= 0``; equal
+    errors stay in item order. In float32 one integer sort does it (the bits of a
+    non-negative float are ordered like the float), several times faster than a float sort."""
+    if e.dtype == torch.float32:
+        bits = e.view(torch.int32).to(torch.int64)
+        return torch.argsort((kk.to(torch.int64) << 32) | (0x7FFFFFFF - bits), stable=True)
+    order = torch.argsort(e, descending=True, stable=True)
+    return order.index_select(0, torch.argsort(kk.index_select(0, order), stable=True))
 
 
 def head_loss(out, target, mask=None, weights=None) -> torch.Tensor:
@@ -175,6 +190,17 @@ def head_loss(out, target, mask=None, weights=None) -> torch.Tensor:
     return 10.0 * nll + lovasz_softmax_batched(out.probs_at(idx), tk, classes)
 
 
+def _sharpening(occ_a: torch.Tensor, log_free_a: torch.Tensor, k: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(ratio, free)`` of :func:`sharpen`: the factor ``p'/p_occ`` of the class probabilities
+    and the sharpened ``P'_empty = 1 - p'``, both ``(M,)``."""
+    if k == 1.0:
+        return torch.ones_like(occ_a), 1.0 - occ_a
+    log_p = torch.log(occ_a.clamp_min(1e-12))
+    z = log_p - log_free_a  # logit(p_occ)
+    log_p2 = -torch.nn.functional.softplus(-k * z)
+    return torch.exp(log_p2 - log_p), 1.0 - torch.exp(log_p2)
+
+
 def sharpen(probs_a: torch.Tensor, occ_a: torch.Tensor, log_free_a: torch.Tensor, k: float) -> torch.Tensor:
     """Sharpen the occupancy of ``(C+1, M)`` probabilities: ``p' = sigmoid(k * logit(p_occ))``.
 
@@ -184,12 +210,8 @@ def sharpen(probs_a: torch.Tensor, occ_a: torch.Tensor, log_free_a: torch.Tensor
     """
     if k == 1.0:
         return probs_a
-    log_p = torch.log(occ_a.clamp_min(1e-12))
-    z = log_p - log_free_a  # logit(p_occ)
-    log_p2 = -torch.nn.functional.softplus(-k * z)
-    p2 = torch.exp(log_p2)
-    ratio = torch.exp(log_p2 - log_p)
-    return torch.cat([probs_a[:-1] * ratio[None], (1.0 - p2)[None]], dim=0)
+    ratio, free = _sharpening(occ_a, log_free_a, k)
+    return torch.cat([probs_a[:-1] * ratio[None], free[None]], dim=0)
 
 
 def fit_loss(out, target, mask=None, weights=None, active_above: float = 1e-3, skip_below: float = 1e-2,
@@ -202,34 +224,89 @@ def fit_loss(out, target, mask=None, weights=None, active_above: float = 1e-3, s
     ``sharpness > 1`` both terms see :func:`sharpen`-ed probabilities.
 
     Only *active* voxels — occupied in the ground truth, or with predicted occupancy of at
-    least ``active_above`` — are gathered; every other valid voxel is empty with (almost) no
-    predicted occupancy: it enters the NLL through ``log_free`` and the Lovász term as
+    least ``active_above`` (from sharpness 2 on: whose sharpened occupancy is at least that of
+    ``active_above`` at sharpness 2, ~1e-6) — are gathered; every other valid voxel is empty
+    with (almost) no predicted occupancy: it enters the NLL through ``log_free`` (below
+    sharpness 2; from 2 on its term is below ~1e-6 and left out) and the Lovász term as
     foreground of ``empty`` with an error below ``active_above``. In the Lovász sort, items
     with an error below ``skip_below`` are left out (each would add less than that).
+
+    The graph holds only what the value depends on: one probability per active voxel for the
+    NLL and one per Lovász item (gathered with ``out.prob_of``); the ``(C+1, M)`` probabilities
+    of the active voxels are made once without gradient, to pick the items.
     """
     t, log_free, occ, valid = _per_voxel(out, target, mask)
     w = torch.ones(NUM_CLASSES, dtype=occ.dtype, device=occ.device) if weights is None else weights
-    active = valid & ((t != EMPTY) | (occ >= active_above))
+    active = valid & ((t != EMPTY) | (occ >= _active_occupancy(active_above, sharpness)))
     idx = torch.nonzero(active).reshape(-1)
-    # inactive (empty, p_occ < active_above) voxels: -log(1 - p') with p' = sigmoid(k logit p).
-    # Unsharpened that is -log_free; from k >= 2 on it is below (active_above / (1 -
-    # active_above))^k ~ 1e-6 per voxel, and left out.
+    # inactive (empty, little occupancy) voxels: -log(1 - p') with p' = sigmoid(k logit p).
+    # Unsharpened that is -log_free, summed exactly; from k >= 2 on p' is below (active_above /
+    # (1 - active_above))^2 ~ 1e-6 per voxel, and they are left out.
     if sharpness < 2.0:
-        z = torch.log(occ.clamp_min(1e-12)) - log_free
-        rest = torch.nn.functional.softplus(sharpness * z) if sharpness != 1.0 else -log_free
-        rest_nll = rest[valid & ~active].sum()
+        if sharpness == 1.0:
+            rest = -log_free
+        else:
+            rest = torch.nn.functional.softplus(sharpness * (torch.log(occ.clamp_min(1e-12)) - log_free))
+        rest_nll = torch.where(valid & ~active, rest, 0.0).sum()
     else:
         rest_nll = 0.0
-    pa = sharpen(out.probs_at(idx), occ[idx], log_free[idx], sharpness)
-    nll, n_rest = _nll(pa, t, rest_nll, valid, idx, w)
+    ta = t.index_select(0, idx)
+    occ_a = occ.index_select(0, idx)
+    ratio, free = _sharpening(occ_a, log_free.index_select(0, idx), sharpness)
+
+    def sharpened(m: torch.Tensor | None, c: torch.Tensor) -> torch.Tensor:  # P'_c at active voxels m (None: all)
+        pick = (lambda v: v) if m is None else (lambda v: v.index_select(0, m))
+        return torch.where(c == EMPTY, pick(free), out.prob_of(pick(idx), c) * pick(ratio))
+
+    nll, n_rest = _nll(sharpened(None, ta), ta, rest_nll, int(valid.sum()), w)
     if idx.numel() == 0:
         return nll
-    ta = t[idx]
     classes = torch.nonzero(torch.bincount(ta, minlength=NUM_CLASSES)).reshape(-1).tolist()
     if EMPTY not in classes and n_rest:
         classes.append(EMPTY)
-    lov = lovasz_softmax_batched(pa, ta, classes, {EMPTY: float(n_rest)}, skip_below)
-    return nll + lov
+    cls = torch.tensor(classes, device=idx.device)
+    with torch.no_grad():  # the Lovász items: (voxel, class) pairs with an error >= skip_below
+        mm, kk = _lovasz_candidates(out.class_rows(idx), occ_a * ratio, free, ta, cls, skip_below)
+    if mm.numel() == 0:
+        return nll + occ.sum() * 0
+    c = cls.index_select(0, kk)
+    f = (ta.index_select(0, mm) == c).to(occ.dtype)
+    e = (f - sharpened(mm, c)).abs()
+    total = torch.bincount(ta, minlength=NUM_CLASSES).index_select(0, cls).to(occ.dtype)
+    total = total + (cls == EMPTY).to(occ.dtype) * float(n_rest)
+    return nll + _lovasz_items(e, f, kk, total)
+
+
+def _active_occupancy(active_above: float, k: float) -> float:
+    """The occupancy from which a ground-truth-empty voxel is active in :func:`fit_loss`:
+    ``active_above`` below sharpness 2; from 2 on, the occupancy whose sharpened value equals
+    that of ``active_above`` at sharpness 2 (odds ``(a / (1 - a))^(2 / k)``), so the voxels
+    left out stay below the same ~1e-6 as k grows while fewer are gathered."""
+    if k < 2.0:
+        return active_above
+    odds = (active_above / (1.0 - active_above)) ** (2.0 / k)
+    return odds / (1.0 + odds)
+
+
+def _lovasz_candidates(rows, scale, free, ta, cls, skip_below):
+    """``(mm, kk)``: the active voxels and class positions (in ``cls``) whose sharpened
+    probability is off the target by at least ``skip_below``. ``rows`` ``(M, C)`` are the class
+    distributions, ``scale`` ``(M,)`` the sharpened occupancy (``P'_c = rows[:, c] * scale``),
+    ``free`` ``(M,)`` ``P'_empty``, ``ta`` ``(M,)`` the targets."""
+    C = rows.shape[1]
+    K, M = cls.numel(), rows.shape[0]
+    pos = torch.full((NUM_CLASSES,), -1, dtype=torch.long, device=cls.device)
+    pos[cls] = torch.arange(K, device=cls.device)
+    occupied = cls < C
+    P = rows.index_select(1, cls[occupied]) * scale[:, None]  # (M, K') the occupied classes
+    if not bool(occupied.all()):  # empty is the last class of cls (classes are sorted, EMPTY = C)
+        P = torch.cat([P, free[:, None]], dim=1)
+    fg_col = pos.index_select(0, ta)  # (M,) the target's column
+    err = P.clone()
+    m = torch.arange(M, device=rows.device)
+    err[m, fg_col] = 1.0 - P[m, fg_col]
+    lin = torch.nonzero((err >= skip_below).reshape(-1)).reshape(-1)
+    return lin // K, lin % K
 
 
 LOSSES = {"fit": fit_loss, "head": head_loss}

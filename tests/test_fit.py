@@ -208,7 +208,7 @@ def test_a_fit_goes_on_while_its_labels_change():
     evaluation whose labels still changed is followed by more iterations."""
     _, labels = known_scene()
     occupied = int(((labels >= 1) & (labels <= 16)).sum())
-    limit = max(1, int(1e-4 * occupied))
+    limit = max(1, int(FitConfig().optim.stable_fraction * occupied))
     # primitives frozen early (after 10 % of the run), while the fit is still moving
     res = fit(labels, GRID, FitConfig(primitives=8, eval_every=5, seed=1, ranges={"scale_max": 4.0},
                                       optim={"iters": 400, "patience": 0}, prune_split={"until": 0.1}))

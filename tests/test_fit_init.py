@@ -176,3 +176,19 @@ def test_a_fit_does_not_load_open3d(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().splitlines()[-1] == "False"
+
+
+def test_opening_on_the_bounding_box_equals_the_whole_grid():
+    from quadtk.fit.init import opening
+
+    gen = torch.Generator().manual_seed(0)
+    for shape, lo, hi in (((20, 18, 9), (3, 4, 1), (12, 15, 7)), ((16, 16, 8), (0, 0, 0), (16, 5, 8))):
+        mask = torch.zeros(shape, dtype=torch.bool)
+        box = tuple(slice(a, b) for a, b in zip(lo, hi))
+        mask[box] = torch.rand(mask[box].shape, generator=gen) < 0.7  # touches the border in the 2nd case
+        mask[lo[0]: lo[0] + 4, lo[1]: lo[1] + 4, lo[2]: lo[2] + 4] = True  # something survives the opening
+        x = mask[None, None].float()
+        eroded = -torch.nn.functional.max_pool3d(-x, 3, stride=1, padding=1)
+        whole = torch.nn.functional.max_pool3d(eroded, 3, stride=1, padding=1)[0, 0] > 0.5
+        assert torch.equal(opening(mask), whole) and whole.any()
+    assert not opening(torch.zeros(4, 4, 4, dtype=torch.bool)).any()

@@ -3,7 +3,8 @@
 import torch
 
 from quadtk import superquadric_mixture
-from quadtk.losses import fit_loss, head_loss, lovasz_softmax, lovasz_softmax_batched
+from quadtk.core.classes import EMPTY, NUM_CLASSES
+from quadtk.losses import PROB_EPS, fit_loss, head_loss, lovasz_softmax, lovasz_softmax_batched, sharpen
 
 from .known_scene import GRID, known_scene
 
@@ -30,3 +31,74 @@ def test_losses_prefer_the_truth():
     # false positives alone (everything inflated, nothing missed) still cost the fit loss
     fat = superquadric_mixture(sq.replace(scales=sq.scales * 1.6), GRID)
     assert fit_loss(fat, target) > 1.5 * fit_loss(good, target)
+
+
+def dense_fit_loss(out, target, mask=None, weights=None, active_above=1e-3, skip_below=1e-2, sharpness=1.0):
+    """fit_loss written plainly on the (C+1, M) probabilities of the active voxels (the
+    specification the gathering implementation must equal)."""
+    t = target.reshape(-1).long()
+    valid = t != 0
+    if mask is not None:
+        valid = valid & mask.reshape(-1)
+    occ, log_free = out.occupancy.reshape(-1), out.log_free.reshape(-1)
+    w = torch.ones(NUM_CLASSES, dtype=occ.dtype) if weights is None else weights
+    # empty voxels are gathered from the occupancy whose sharpened value, from k = 2 on, is the
+    # one active_above has at k = 2
+    a = active_above if sharpness < 2 else 1 / (1 + (1 / active_above - 1) ** (2 / sharpness))
+    active = valid & ((t != EMPTY) | (occ >= a))
+    idx = torch.nonzero(active).reshape(-1)
+    if sharpness < 2.0:
+        z = torch.log(occ.clamp_min(1e-12)) - log_free
+        rest = torch.nn.functional.softplus(sharpness * z) if sharpness != 1.0 else -log_free
+        rest_nll = rest[valid & ~active].sum()
+    else:
+        rest_nll = 0.0
+    pa = sharpen(out.probs_at(idx), occ[idx], log_free[idx], sharpness)
+    ta = t[idx]
+    pick = pa.gather(0, ta[None])[0]
+    n_rest = int(valid.sum()) - idx.numel()
+    num = (w[ta] * -torch.log(pick.clamp(PROB_EPS, 1 - PROB_EPS))).sum() + w[EMPTY] * rest_nll
+    nll = num / (w[ta].sum() + w[EMPTY] * n_rest)
+    classes = torch.unique(ta).tolist()
+    if EMPTY not in classes and n_rest:
+        classes.append(EMPTY)
+    losses = []
+    for c in classes:  # the Lovász extension per class, items below skip_below left out
+        fg = (ta == c).to(pa.dtype)
+        err = (fg - pa[c]).abs()
+        total = fg.sum() + (n_rest if c == EMPTY else 0)
+        sel = err.detach() >= skip_below
+        if not sel.any():
+            continue
+        e, order = torch.sort(err[sel], descending=True, stable=True)
+        fs = fg[sel][order]
+        inter, union = total - fs.cumsum(0), total + (1 - fs).cumsum(0)
+        jac = 1 - inter / union
+        jac = torch.cat([jac[:1], jac[1:] - jac[:-1]])
+        losses.append(torch.dot(e, jac))
+    return nll + (torch.stack(losses).mean() if losses else 0.0)
+
+
+def test_fit_loss_equals_its_plain_definition():
+    from quadtk.ops import MixtureOutput
+
+    sq, labels = known_scene()
+    sq = sq.replace(means=sq.means + 0.2, scales=sq.scales * 1.1).to(torch.float64)
+    target = labels.long()[None]
+    mask = torch.ones_like(target, dtype=torch.bool)
+    mask[..., :2] = False
+    weights = torch.linspace(0.5, 2.0, NUM_CLASSES, dtype=torch.float64)
+    leaves = {k: getattr(sq, k).detach().clone().requires_grad_(True) for k in ("means", "scales", "semantics", "opacity")}
+    for k_sharp, m, w in ((1.0, None, None), (1.5, mask, weights), (4.0, None, weights)):
+        out = superquadric_mixture(sq.replace(**leaves), GRID)
+        dense = MixtureOutput(out.occupancy, out.probs, out.log_free, out.weight)
+        a = fit_loss(out, target, m, weights=w, sharpness=k_sharp)
+        b = dense_fit_loss(out, target, m, weights=w, sharpness=k_sharp)
+        c = fit_loss(dense, target, m, weights=w, sharpness=k_sharp)  # the dense form of the output
+        torch.testing.assert_close(a, b)
+        torch.testing.assert_close(c, b)
+        ga = torch.autograd.grad(a, list(leaves.values()), retain_graph=True)
+        gb = torch.autograd.grad(b, list(leaves.values()), retain_graph=True)
+        for x, y in zip(ga, gb):
+            assert x.abs().max() > 0
+            torch.testing.assert_close(x, y)

@@ -72,7 +72,9 @@ class OptimConfig:
             ground-truth voxels (at least 1 voxel) between this many consecutive evaluations
             (every ``eval_every`` iterations); 0 = never. The fit has converged in what it
             predicts: more iterations only sharpen probabilities.
-        stable_fraction: see ``stable_evals``.
+        stable_fraction: see ``stable_evals``. 3e-4: on the five benchmark scenes at P = 1600
+            the fits stop after 160 iterations where 1e-4 ran 180-200, for at most 0.0003 less
+            IoU (`benchmarks/bench_fit_speed.py`, 2026-12-15).
     """
 
     iters: int = 200
@@ -81,7 +83,7 @@ class OptimConfig:
     patience: int = 60
     min_improvement: float = 1e-3
     stable_evals: int = 2
-    stable_fraction: float = 1e-4
+    stable_fraction: float = 3e-4
 
     def __post_init__(self) -> None:
         if isinstance(self.lr, dict):

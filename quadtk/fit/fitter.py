@@ -63,7 +63,7 @@ class FitResult:
         metrics: IoU / mIoU / per-class IoU of the final prediction.
         prediction: ``(X, Y, Z)`` uint8 predicted labels.
         history: one dict per evaluation (iteration, loss, iou, miou, seconds).
-        iterations: Adam steps taken; seconds: wall time of the fit.
+        iterations: Adam steps taken; seconds: wall time of the fit (initialisation included).
         auto: with ``primitives = "auto"``: the targets, the P chosen, whether it reached them
             and every stage's P, IoU, mIoU, iterations and seconds (:mod:`quadtk.fit.auto`).
         hull_pairs: primitive-voxel pairs the kernels visit for the final primitives: the voxels
@@ -337,6 +337,7 @@ def fit(
     if not ((target >= 1) & (target <= 16)).any():
         raise ValueError("the grid has no occupied voxel (classes 1..16) to fit")
 
+    t0 = time.perf_counter()  # seconds: the whole fit, initialisation included
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed + 1)
     eps0 = 1.0 if cfg.shape == "gaussian" else cfg.init_eps
@@ -352,7 +353,6 @@ def fit(
     target_d = target.to(device)[None]
     valid_d = None if valid_t is None else valid_t.to(device)[None]
 
-    t0 = time.perf_counter()
     history: list[dict] = []
     best, since_best, stopped = math.inf, 0, "iters"
     densify_stop = int(prune.until * optim.iters)

@@ -182,9 +182,19 @@ def components(points: torch.Tensor) -> torch.Tensor:
 def opening(mask: torch.Tensor) -> torch.Tensor:
     """Morphological opening of an ``(X, Y, Z)`` bool volume with a 3x3x3 cube (outside the grid
     counts as occupied, so the border does not erode)."""
-    x = mask[None, None].float()
+    out = torch.zeros_like(mask)
+    idx = torch.nonzero(mask)
+    if idx.numel() == 0:
+        return out
+    # only the bounding box and a margin of 2 matter (a voxel's opening reads voxels within 2);
+    # a margin voxel is empty, so its erosion is empty whatever the padding says
+    lo = (idx.min(0).values - 2).clamp_min(0).tolist()
+    hi = (idx.max(0).values + 3).tolist()
+    box = tuple(slice(a, b) for a, b in zip(lo, hi))
+    x = mask[box][None, None].float()
     eroded = -torch.nn.functional.max_pool3d(-x, 3, stride=1, padding=1)
-    return torch.nn.functional.max_pool3d(eroded, 3, stride=1, padding=1)[0, 0] > 0.5
+    out[box] = torch.nn.functional.max_pool3d(eroded, 3, stride=1, padding=1)[0, 0] > 0.5
+    return out
 
 
 def voxel_objects(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -364,7 +374,8 @@ def cover_pieces(points: torch.Tensor, piece: torch.Tensor, n: int, gen: torch.G
 
 
 def cluster_primitive(points: torch.Tensor, voxel: float, eps1: float, ranges: ParamRanges):
-    """Mean, scales (3,), quaternion (4,) of a primitive covering ``points`` ``(M, 3)``."""
+    """Mean, scales (3,), rotation matrix (3, 3) (a proper rotation: its columns are the local
+    axes) of a primitive covering ``points`` ``(M, 3)``."""
     mean = points.mean(0)
     if points.shape[0] >= 3:
         cov = torch.cov(points.T.double()) + 1e-9 * torch.eye(3, dtype=torch.float64)
@@ -376,7 +387,7 @@ def cluster_primitive(points: torch.Tensor, voxel: float, eps1: float, ranges: P
     half = torch.sqrt(3.0 * evals.clamp_min(0)) + 0.5 * voxel  # half-widths of the cluster's box
     level = (2.0 * math.log(2.0)) ** (eps1 / 2.0)  # q = 0.5 where |t/s| = level on an axis
     scales = (half / level).clamp(ranges.scale_min, ranges.scale_max)
-    return mean, scales, matrix_to_quat(evecs.to(points.dtype))
+    return mean, scales, evecs.to(points.dtype)
 
 
 def initialize(
@@ -438,12 +449,13 @@ def initialize(
                 sel = opts[assign == j]
                 if sel.numel() == 0:
                     continue
-                m, s, q = cluster_primitive(sel, voxel, eps, ranges)
+                m, s, rot = cluster_primitive(sel, voxel, eps, ranges)
                 means.append(m)
                 scales.append(s)
-                quats.append(q)
+                quats.append(rot)
                 classes.append(c)
     n = len(means)
+    quats = list(matrix_to_quat(torch.stack(quats))) if quats else []  # all rotations at once
     if n < num_primitives:  # too few voxels: the rest start small and faint at random voxels
         extra = num_primitives - n
         pool = centres[occ] if occ.any() else centres.reshape(-1, 3)

@@ -112,8 +112,28 @@ class MixtureOutput:
         s = torch.full_like(occ, 1.0 / C)
         if self.sem.shape[0]:
             slot = self._slots().index_select(0, flat)
-            s = torch.where(slot >= 0, self.sem[slot.clamp_min(0), classes.clamp_max(C - 1)], s)
+            lin = slot.clamp_min(0) * C + classes.clamp_max(C - 1)  # one 1-D gather (cheap backward)
+            s = torch.where(slot >= 0, self.sem.reshape(-1).index_select(0, lin), s)
         return torch.where(classes >= C, 1.0 - occ, occ * s)
+
+    def class_rows(self, flat: torch.Tensor) -> torch.Tensor:
+        """``(K, C)`` class distributions (the occupied part's split, rows sum to 1) at the flat
+        voxel indices ``flat``: uniform where a voxel is not listed (or, in the dense form, has
+        no occupancy)."""
+        self._check_semantics()
+        C = self.num_classes
+        if self.sem is None:
+            p = self.probs_at(flat)[:C].T
+            occ = p.sum(1, keepdim=True)
+            return torch.where(occ > 0, p / occ.clamp_min(1e-30), torch.full_like(p, 1.0 / C))
+        if not self.sem.shape[0]:
+            return torch.full((flat.numel(), C), 1.0 / C, dtype=self.sem.dtype, device=self.sem.device)
+        slot = self._slots().index_select(0, flat)
+        rows = self.sem.index_select(0, slot.clamp_min(0))
+        unlisted = torch.nonzero(slot < 0).reshape(-1)
+        if unlisted.numel():
+            rows = rows.index_fill(0, unlisted, 1.0 / C)
+        return rows
 
     def select(self, b: int) -> "MixtureOutput":
         """Scene ``b`` of the batch as a batch of one."""
