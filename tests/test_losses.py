@@ -102,3 +102,21 @@ def test_fit_loss_equals_its_plain_definition():
         for x, y in zip(ga, gb):
             assert x.abs().max() > 0
             torch.testing.assert_close(x, y)
+
+
+def test_float32_items_sort_like_the_float64_ones():
+    """One integer sort (float32) and two stable sorts (float64) give the same order: by class,
+    then by descending error, equal errors in item order."""
+    from quadtk.losses import _class_then_error_order
+
+    gen = torch.Generator().manual_seed(0)
+    e = torch.randint(0, 50, (2000,), generator=gen).float() / 49  # many ties, 0 and 1 included
+    kk = torch.randint(0, 6, (2000,), generator=gen)
+    a = _class_then_error_order(e, kk)
+    b = _class_then_error_order(e.double(), kk)
+    assert torch.equal(a, b)
+    assert torch.all(kk[a][1:] >= kk[a][:-1])
+    same = kk[a][1:] == kk[a][:-1]
+    assert torch.all(e[a][1:][same] <= e[a][:-1][same])
+    tie = same & (e[a][1:] == e[a][:-1])
+    assert torch.all(a[1:][tie] > a[:-1][tie])
