@@ -11,6 +11,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
 from .core.classes import EMPTY, NOISE, NUM_CLASSES, REFERENCE_CLASS_WEIGHTS
@@ -85,14 +87,42 @@ def lovasz_softmax(probs: torch.Tensor, target: torch.Tensor, classes: list[int]
     return torch.stack(losses).mean()
 
 
-def _per_voxel(out, target: torch.Tensor, mask: torch.Tensor | None):
-    """Flat ``(N,)`` labels, log_free, occupancy and valid (not noise, inside ``mask``) voxels;
-    class probabilities come from ``out.probs_at`` / ``out.prob_of`` for the voxels needed."""
-    t = target.reshape(-1).long()
-    valid = t != NOISE
-    if mask is not None:
-        valid = valid & mask.reshape(-1).bool()
-    return t, out.log_free.reshape(-1), out.occupancy.reshape(-1), valid
+@dataclass(frozen=True)
+class LossTarget:
+    """A ground truth prepared once for many loss calls (a fit calls the loss every iteration).
+
+    Attributes:
+        labels: ``(N,)`` int64 flat labels; valid: ``(N,)`` bool, the voxels that count (not
+        noise, inside the mask); occupied: ``(N,)`` bool, valid and not empty; empty: ``(N,)``
+        bool, valid and empty; n_valid: how many voxels count.
+    """
+
+    labels: torch.Tensor
+    valid: torch.Tensor
+    occupied: torch.Tensor
+    empty: torch.Tensor
+    n_valid: int
+
+    @classmethod
+    def of(cls, target, mask: torch.Tensor | None = None) -> "LossTarget":
+        """From ``(B, X, Y, Z)`` labels and an optional bool mask of the same shape; a
+        ``LossTarget`` is returned as it is (``mask`` must then be None)."""
+        if isinstance(target, LossTarget):
+            if mask is not None:
+                raise ValueError("a LossTarget already holds its mask")
+            return target
+        t = target.reshape(-1).long()
+        valid = t != NOISE
+        if mask is not None:
+            valid = valid & mask.reshape(-1).bool()
+        not_empty = t != EMPTY
+        return cls(t, valid, valid & not_empty, valid & ~not_empty, int(valid.sum()))
+
+
+def _per_voxel(out, target, mask: torch.Tensor | None):
+    """The :class:`LossTarget` and flat ``(N,)`` log_free and occupancy; class probabilities
+    come from ``out.probs_at`` / ``out.prob_of`` for the voxels needed."""
+    return LossTarget.of(target, mask), out.log_free.reshape(-1), out.occupancy.reshape(-1)
 
 
 def _weights(weights, like):
@@ -172,9 +202,10 @@ def head_loss(out, target, mask=None, weights=None) -> torch.Tensor:
 
     Args:
         out: a :class:`quadtk.ops.MixtureOutput` with ``probs`` (B, 18, X, Y, Z).
-        target: ``(B, X, Y, Z)`` labels; mask: optional ``(B, X, Y, Z)`` bool.
+        target: ``(B, X, Y, Z)`` labels (or a :class:`LossTarget`); mask: optional ``(B, X, Y, Z)`` bool.
     """
-    t, _, occ, valid = _per_voxel(out, target, mask)
+    tg, _, occ = _per_voxel(out, target, mask)
+    t, valid = tg.labels, tg.valid
     w = _weights(weights, occ)
     vidx = torch.nonzero(valid).reshape(-1)
     if vidx.numel() == 0:
@@ -182,7 +213,7 @@ def head_loss(out, target, mask=None, weights=None) -> torch.Tensor:
     tv = t[vidx]
     # only the target class's probability enters: no (C + 1, N) tensor is made
     nll = picked_nll(out.prob_of(vidx, tv), tv, w)
-    idx = torch.nonzero(valid & (t != EMPTY)).reshape(-1)
+    idx = torch.nonzero(tg.occupied).reshape(-1)
     if idx.numel() == 0:
         return 10.0 * nll
     tk = t[idx]
@@ -235,10 +266,11 @@ def fit_loss(out, target, mask=None, weights=None, active_above: float = 1e-3, s
     NLL and one per Lovász item (gathered with ``out.prob_of``); the ``(C+1, M)`` probabilities
     of the active voxels are made once without gradient, to pick the items.
     """
-    t, log_free, occ, valid = _per_voxel(out, target, mask)
+    tg, log_free, occ = _per_voxel(out, target, mask)
+    t = tg.labels
     w = torch.ones(NUM_CLASSES, dtype=occ.dtype, device=occ.device) if weights is None else weights
-    active = valid & ((t != EMPTY) | (occ >= _active_occupancy(active_above, sharpness)))
-    idx = torch.nonzero(active).reshape(-1)
+    faint = tg.empty & (occ < _active_occupancy(active_above, sharpness))  # the inactive voxels
+    idx = torch.nonzero(tg.valid & ~faint).reshape(-1)
     # inactive (empty, little occupancy) voxels: -log(1 - p') with p' = sigmoid(k logit p).
     # Unsharpened that is -log_free, summed exactly; from k >= 2 on p' is below (active_above /
     # (1 - active_above))^2 ~ 1e-6 per voxel, and they are left out.
@@ -247,7 +279,7 @@ def fit_loss(out, target, mask=None, weights=None, active_above: float = 1e-3, s
             rest = -log_free
         else:
             rest = torch.nn.functional.softplus(sharpness * (torch.log(occ.clamp_min(1e-12)) - log_free))
-        rest_nll = torch.where(valid & ~active, rest, 0.0).sum()
+        rest_nll = torch.where(faint, rest, 0.0).sum()
     else:
         rest_nll = 0.0
     ta = t.index_select(0, idx)
@@ -258,7 +290,7 @@ def fit_loss(out, target, mask=None, weights=None, active_above: float = 1e-3, s
         pick = (lambda v: v) if m is None else (lambda v: v.index_select(0, m))
         return torch.where(c == EMPTY, pick(free), out.prob_of(pick(idx), c) * pick(ratio))
 
-    nll, n_rest = _nll(sharpened(None, ta), ta, rest_nll, int(valid.sum()), w)
+    nll, n_rest = _nll(sharpened(None, ta), ta, rest_nll, tg.n_valid, w)
     if idx.numel() == 0:
         return nll
     classes = torch.nonzero(torch.bincount(ta, minlength=NUM_CLASSES)).reshape(-1).tolist()
@@ -301,11 +333,12 @@ def _lovasz_candidates(rows, scale, free, ta, cls, skip_below):
     P = rows.index_select(1, cls[occupied]) * scale[:, None]  # (M, K') the occupied classes
     if not bool(occupied.all()):  # empty is the last class of cls (classes are sorted, EMPTY = C)
         P = torch.cat([P, free[:, None]], dim=1)
-    fg_col = pos.index_select(0, ta)  # (M,) the target's column
-    err = P.clone()
-    m = torch.arange(M, device=rows.device)
-    err[m, fg_col] = 1.0 - P[m, fg_col]
-    lin = torch.nonzero((err >= skip_below).reshape(-1)).reshape(-1)
+    fg_col = pos.index_select(0, ta)  # (M,) the target's column: its error is 1 - P there
+    flat = torch.arange(M, device=rows.device) * K + fg_col
+    P = P.reshape(-1)
+    picked = P >= skip_below
+    picked.index_copy_(0, flat, (1.0 - P.index_select(0, flat)) >= skip_below)
+    lin = torch.nonzero(picked).reshape(-1)
     return lin // K, lin % K
 
 

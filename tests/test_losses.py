@@ -4,7 +4,7 @@ import torch
 
 from quadtk import superquadric_mixture
 from quadtk.core.classes import EMPTY, NUM_CLASSES
-from quadtk.losses import PROB_EPS, fit_loss, head_loss, lovasz_softmax, lovasz_softmax_batched, sharpen
+from quadtk.losses import PROB_EPS, LossTarget, fit_loss, head_loss, lovasz_softmax, lovasz_softmax_batched, sharpen
 
 from .known_scene import GRID, known_scene
 
@@ -97,6 +97,8 @@ def test_fit_loss_equals_its_plain_definition():
         c = fit_loss(dense, target, m, weights=w, sharpness=k_sharp)  # the dense form of the output
         torch.testing.assert_close(a, b)
         torch.testing.assert_close(c, b)
+        prepared = LossTarget.of(target, m)  # what a fit passes, made once
+        torch.testing.assert_close(fit_loss(out, prepared, weights=w, sharpness=k_sharp), a, rtol=0, atol=0)
         ga = torch.autograd.grad(a, list(leaves.values()), retain_graph=True)
         gb = torch.autograd.grad(b, list(leaves.values()), retain_graph=True)
         for x, y in zip(ga, gb):
@@ -120,3 +122,17 @@ def test_float32_items_sort_like_the_float64_ones():
     assert torch.all(e[a][1:][same] <= e[a][:-1][same])
     tie = same & (e[a][1:] == e[a][:-1])
     assert torch.all(a[1:][tie] > a[:-1][tie])
+
+
+def test_a_prepared_target_holds_its_mask():
+    import pytest
+
+    sq, labels = known_scene()
+    out = superquadric_mixture(sq, GRID)
+    target = labels.long()[None]
+    mask = torch.rand(target.shape, generator=torch.Generator().manual_seed(0)) < 0.5
+    prepared = LossTarget.of(target, mask)
+    assert prepared.n_valid == int((mask & (target != 0)).sum())
+    torch.testing.assert_close(head_loss(out, prepared), head_loss(out, target, mask))
+    with pytest.raises(ValueError, match="already holds its mask"):
+        fit_loss(out, prepared, mask)

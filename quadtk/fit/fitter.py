@@ -43,7 +43,7 @@ import torch
 from ..core.classes import EMPTY
 from ..core.grid import GridSpec
 from ..core.superquadrics import Superquadrics, deactivate, quat_to_matrix
-from ..losses import LOSSES
+from ..losses import LOSSES, LossTarget
 from ..metrics import OccupancyMetrics, occupancy_metrics
 from ..ops import superquadric_mixture
 from .config import FitConfig
@@ -352,6 +352,7 @@ def fit(
     weights = None if weights is None else weights.to(device)
     target_d = target.to(device)[None]
     valid_d = None if valid_t is None else valid_t.to(device)[None]
+    prepared = LossTarget.of(target_d, valid_d)  # once: the loss runs every iteration
 
     history: list[dict] = []
     best, since_best, stopped = math.inf, 0, "iters"
@@ -364,10 +365,9 @@ def fit(
         out = superquadric_mixture(model.superquadrics(), grid, threshold=cfg.threshold, check=False)
         if loss_cfg.kind == "fit":
             ramp = min(1.0, it / max(1.0, loss_cfg.sharpen_until * optim.iters))
-            loss = loss_fn(out, target_d, valid_d, weights=weights,
-                           sharpness=1.0 + (loss_cfg.sharpness - 1.0) * ramp)
+            loss = loss_fn(out, prepared, weights=weights, sharpness=1.0 + (loss_cfg.sharpness - 1.0) * ramp)
         else:
-            loss = loss_fn(out, target_d, valid_d)
+            loss = loss_fn(out, prepared)
         model.opt.zero_grad(set_to_none=True)
         loss.backward()
         model.step()
