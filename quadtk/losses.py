@@ -322,24 +322,27 @@ def _active_occupancy(active_above: float, k: float) -> float:
 
 def _lovasz_candidates(rows, scale, free, ta, cls, skip_below):
     """``(mm, kk)``: the active voxels and class positions (in ``cls``) whose sharpened
-    probability is off the target by at least ``skip_below``. ``rows`` ``(M, C)`` are the class
-    distributions, ``scale`` ``(M,)`` the sharpened occupancy (``P'_c = rows[:, c] * scale``),
-    ``free`` ``(M,)`` ``P'_empty``, ``ta`` ``(M,)`` the targets."""
-    C = rows.shape[1]
-    K, M = cls.numel(), rows.shape[0]
+    probability is off the target by at least ``skip_below``, by class then voxel. ``rows``
+    ``(M, C)`` are the class distributions, ``scale`` ``(M,)`` the sharpened occupancy
+    (``P'_c = rows[:, c] * scale``), ``free`` ``(M,)`` ``P'_empty``, ``ta`` ``(M,)`` the targets."""
+    M, C = rows.shape
     pos = torch.full((NUM_CLASSES,), -1, dtype=torch.long, device=cls.device)
-    pos[cls] = torch.arange(K, device=cls.device)
-    occupied = cls < C
-    P = rows.index_select(1, cls[occupied]) * scale[:, None]  # (M, K') the occupied classes
-    if not bool(occupied.all()):  # empty is the last class of cls (classes are sorted, EMPTY = C)
-        P = torch.cat([P, free[:, None]], dim=1)
-    fg_col = pos.index_select(0, ta)  # (M,) the target's column: its error is 1 - P there
-    flat = torch.arange(M, device=rows.device) * K + fg_col
-    P = P.reshape(-1)
-    picked = P >= skip_below
+    pos[cls] = torch.arange(cls.numel(), device=cls.device)
+    present = pos[:C] >= 0
+    P = (rows * scale[:, None]).reshape(-1)  # (M * C,)
+    picked = (P >= skip_below).reshape(M, C) & present
+    picked = picked.reshape(-1)
+    own = torch.nonzero(ta < C).reshape(-1)  # a voxel's own class: the error is 1 - P there
+    flat = own * C + ta.index_select(0, own)
     picked.index_copy_(0, flat, (1.0 - P.index_select(0, flat)) >= skip_below)
     lin = torch.nonzero(picked).reshape(-1)
-    return lin // K, lin % K
+    mm, kk = lin // C, pos.index_select(0, lin % C)
+    if bool((cls == EMPTY).any()):
+        errs = torch.where(ta == EMPTY, 1.0 - free, free)
+        me = torch.nonzero(errs >= skip_below).reshape(-1)
+        mm = torch.cat([mm, me])
+        kk = torch.cat([kk, pos[EMPTY].expand(me.numel())])
+    return mm, kk
 
 
 LOSSES = {"fit": fit_loss, "head": head_loss}

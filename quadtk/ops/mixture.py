@@ -132,7 +132,7 @@ class MixtureOutput:
         rows = self.sem.index_select(0, slot.clamp_min(0))
         unlisted = torch.nonzero(slot < 0).reshape(-1)
         if unlisted.numel():
-            rows = rows.index_fill(0, unlisted, 1.0 / C)
+            rows.index_fill_(0, unlisted, 1.0 / C)  # rows is a fresh gather
         return rows
 
     def select(self, b: int) -> "MixtureOutput":
