@@ -122,7 +122,7 @@ def kmeans(points: torch.Tensor, k: int, gen: torch.Generator, iters: int = 10) 
         centres[j] = points[i[0]]
         d2 = torch.minimum(d2, ((points - centres[j]) ** 2).sum(-1))
     assign = torch.zeros(M, dtype=torch.long)
-    chunk = max(1, (1 << 24) // max(k, 1))
+    chunk = max(1, (1 << 21) // max(k, 1))  # distance blocks of 2M entries (16 MB in float64)
     for _ in range(iters):
         for s in range(0, M, chunk):
             assign[s : s + chunk] = torch.cdist(points[s : s + chunk], centres).argmin(1)

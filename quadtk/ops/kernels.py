@@ -8,8 +8,10 @@ range cheaply (box, ellipsoid: no logarithm), evaluates the cut occupancy and ac
 ``prod(1 - q)``, ``a q`` and ``a q c`` in thread-local arrays (no memory traffic per pair).
 At the end it writes the finished outputs of its voxels once: ``log_free``, ``weight``,
 ``occupancy = -expm1(log_free)`` and, where the evidence ``weight`` exceeds ``SEM_EPS``, the
-class distribution ``sem = votes / weight`` (elsewhere it is uniform and nothing is written;
-:func:`quadtk.ops.taichi_backend.listed_voxels` gathers the written rows). ``log(1 - q)`` is
+class distribution ``sem = votes / weight`` into the next free row of a compact buffer, with
+the voxel's flat index beside it (elsewhere it is uniform and nothing is written; the wrapper
+sorts the rows by voxel, so the result does not depend on the order threads finish in, and
+only the rows written take memory). ``log(1 - q)`` is
 accumulated as a product, folded into a logarithm whenever it falls below ``1e-30`` (factors are
 at least ``1 - Q_CAP``, so it never underflows): one logarithm per voxel instead of one per pair.
 Columns are disjoint and the order of primitives is fixed: results are deterministic.
@@ -164,7 +166,9 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
         log_free: nd(2),
         weight: nd(2),
         occ: nd(2),
-        sem_out: nd(3),
+        sem_out: nd(2),
+        sem_idx: nd(1, ti.i64),
+        count: nd(1, ti.i32),
         ox: dt, oy: dt, oz: dt, vx: dt, vy: dt, vz: dt,
         X: ti.i32, Y: ti.i32, Z: ti.i32,
         tx: ti.i32, ty: ti.i32, TX: ti.i32, TY: ti.i32, TZ: ti.i32,
@@ -227,8 +231,10 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
                     if ti.static(C > 0):
                         W = wt[k]
                         if W > SEM_EPS:  # elsewhere the distribution is uniform: nothing to store
+                            s = ti.atomic_add(count[0], 1)  # the next free row (any order)
+                            sem_idx[s] = ti.cast(b, ti.i64) * (X * Y * Z) + n
                             for c in ti.static(range(C)):
-                                sem_out[b, n, c] = vt[k, c] / W
+                                sem_out[s, c] = vt[k, c] / W
 
     def make_prep(sem_grad: bool):
         @ti.kernel

@@ -16,7 +16,7 @@ from torch.autograd.function import once_differentiable
 from . import runtime
 from .constants import Q_CAP, T_FLOOR
 from .kernels import GRAD_WIDTH, ZC, build
-from .reference import listed, slot_map
+from .reference import slot_map
 from .support import SupportPlan, bin_tiles, cutoff_level, segments
 
 _DTYPES = {torch.float32: "f32", torch.float64: "f64"}
@@ -71,12 +71,18 @@ def _dummy(**kw):
     return torch.zeros(1, 1, 1, **kw)
 
 
-def listed_voxels(weight: torch.Tensor):
+def listed_voxels(rows: torch.Tensor, flat: torch.Tensor, count: torch.Tensor, shape: tuple[int, int]):
     """The voxels with a class distribution of their own (``weight > SEM_EPS``; elsewhere it is
-    uniform): ``(M,)`` int64 flat indices ``b * N + n`` in increasing order, and the ``(B, N)``
-    int32 map from each voxel to its row (-1: not listed)."""
-    index = listed(weight)
-    return index, slot_map(index, weight.numel(), torch.int32).reshape(weight.shape)
+    uniform), from the forward's compact buffers (``count`` rows of ``rows`` and ``flat``, in the
+    order the threads wrote them): ``(M,)`` int64 flat indices ``b * N + n`` in increasing
+    order, their ``(M, C)`` rows, and the ``(B, N)`` int32 map from each voxel to its row (-1:
+    not listed)."""
+    M = int(count[0])
+    order = torch.argsort(flat[:M])
+    index = flat[:M].index_select(0, order)
+    sem_rows = rows[:M].index_select(0, order)
+    B, N = shape
+    return index, sem_rows, slot_map(index, B * N, torch.int32).reshape(B, N)
 
 
 class _MixtureFunction(torch.autograd.Function):
@@ -106,8 +112,11 @@ class _MixtureFunction(torch.autograd.Function):
         log_free = torch.empty(B, N, **kw)
         weight = torch.empty(B, N, **kw)
         occ = torch.empty(B, N, **kw)
-        # rows are written only where weight > SEM_EPS (gathered below); the rest stays unread
-        sem_grid = torch.empty(B, N, C, **kw) if C else _dummy(**kw)
+        # a row per voxel with weight > SEM_EPS, packed from the start: room for every voxel,
+        # but only the rows written are touched (and take memory)
+        sem_buf = torch.empty(B * N, C, **kw) if C else _dummy(**kw)[0]
+        sem_flat = torch.empty(B * N if C else 1, dtype=torch.int64, device=means.device)
+        count = torch.zeros(1, dtype=torch.int32, device=means.device)
         tiles, start, prims = bin_tiles(plan, tile)
         ranges = plan.ranges
         if not P:  # Taichi wants non-empty arrays; no tile lists anything, so these stay unread
@@ -116,13 +125,12 @@ class _MixtureFunction(torch.autograd.Function):
         else:
             table_k = table
         fwd(
-            table_k, sem, ranges, start, prims, log_free, weight, occ, sem_grid,
+            table_k, sem, ranges, start, prims, log_free, weight, occ, sem_buf, sem_flat, count,
             *_grid_args(plan), X, Y, Z, tile[0], tile[1], *tiles,
             plan.threshold, T_FLOOR, Q_CAP, _level(plan),
         )
         if C:
-            index, slot = listed_voxels(weight)
-            sem_rows = sem_grid.reshape(B * N, C).index_select(0, index)
+            index, sem_rows, slot = listed_voxels(sem_buf, sem_flat, count, (B, N))
         else:
             index = torch.zeros(0, dtype=torch.long, device=means.device)
             slot, sem_rows = None, None
