@@ -221,6 +221,7 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
                                 wt[k] += aq
                                 for c in ti.static(range(C)):
                                     vt[k, c] += aq * cp[c]
+                n_listed = 0
                 for k in range(zt - bz + 1):
                     n = (ix * Y + iy) * Z + bz + k
                     L = lf[k] + ti.log(pr[k])
@@ -228,13 +229,18 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
                     log_free[b, n] = L
                     weight[b, n] = wt[k]
                     occ[b, n] = o
-                    if ti.static(C > 0):
-                        W = wt[k]
-                        if W > SEM_EPS:  # elsewhere the distribution is uniform: nothing to store
-                            s = ti.atomic_add(count[0], 1)  # the next free row (any order)
-                            sem_idx[s] = ti.cast(b, ti.i64) * (X * Y * Z) + n
-                            for c in ti.static(range(C)):
-                                sem_out[s, c] = vt[k, c] / W
+                    if wt[k] > SEM_EPS:
+                        n_listed += 1
+                if ti.static(C > 0):
+                    if n_listed > 0:  # elsewhere the distribution is uniform: nothing to store
+                        s = ti.atomic_add(count[0], n_listed)  # this chunk's rows (chunks in any order)
+                        for k in range(zt - bz + 1):
+                            W = wt[k]
+                            if W > SEM_EPS:
+                                sem_idx[s] = ti.cast(b, ti.i64) * (X * Y * Z) + (ix * Y + iy) * Z + bz + k
+                                for c in ti.static(range(C)):
+                                    sem_out[s, c] = vt[k, c] / W
+                                s += 1
 
     def make_prep(sem_grad: bool):
         @ti.kernel
