@@ -263,8 +263,8 @@ def fit_loss(out, target, mask=None, weights=None, active_above: float = 1e-3, s
     with an error below ``skip_below`` are left out (each would add less than that).
 
     The graph holds only what the value depends on: one probability per active voxel for the
-    NLL and one per Lovász item (gathered with ``out.prob_of``); the ``(C+1, M)`` probabilities
-    of the active voxels are made once without gradient, to pick the items.
+    NLL and one per Lovász item (gathered with ``out.prob_of``); the items are picked without
+    gradient from the active voxels' class rows (``out.class_rows``).
     """
     tg, log_free, occ = _per_voxel(out, target, mask)
     t = tg.labels
@@ -322,7 +322,8 @@ def _active_occupancy(active_above: float, k: float) -> float:
 
 def _lovasz_candidates(rows, scale, free, ta, cls, skip_below):
     """``(mm, kk)``: the active voxels and class positions (in ``cls``) whose sharpened
-    probability is off the target by at least ``skip_below``, by class then voxel. ``rows``
+    probability is off the target by at least ``skip_below`` (within each class in voxel order,
+    which :func:`_lovasz_items` keeps for equal errors). ``rows``
     ``(M, C)`` are the class distributions, ``scale`` ``(M,)`` the sharpened occupancy
     (``P'_c = rows[:, c] * scale``), ``free`` ``(M,)`` ``P'_empty``, ``ta`` ``(M,)`` the targets."""
     M, C = rows.shape
