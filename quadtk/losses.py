@@ -43,8 +43,13 @@ def occupancy_nll(probs: torch.Tensor, target: torch.Tensor, weights: torch.Tens
 def picked_nll(picked: torch.Tensor, target: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """Class-weighted mean of ``-log(clamp(picked))``: ``picked`` ``(K,)`` the probabilities of the
     target classes ``target`` ``(K,)``, ``weights`` ``(C,)`` per class."""
-    wt = weights[target]
-    return (-torch.log(picked.clamp(PROB_EPS, 1 - PROB_EPS)) * wt).sum() / wt.sum()
+    num, den = _weighted_nll_sums(picked, weights[target])
+    return num / den
+
+
+def _weighted_nll_sums(picked: torch.Tensor, wt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``sum(wt * -log(clamp(picked)))`` and ``sum(wt)``."""
+    return (-torch.log(picked.clamp(PROB_EPS, 1 - PROB_EPS)) * wt).sum(), wt.sum()
 
 
 def _lovasz_grad(fg_sorted: torch.Tensor, total_fg: torch.Tensor) -> torch.Tensor:
@@ -135,10 +140,10 @@ def _nll(pick, ta, rest_nll, n_valid, w):
     """Weighted NLL over every valid voxel. ``pick`` ``(M,)`` are the probabilities of the target
     classes ``ta`` at the active voxels; the other ``n_valid - M`` valid voxels are empty with
     (almost) no occupancy, and ``rest_nll`` is the sum of their ``-log P_empty`` (a tensor or 0)."""
-    num = (w[ta] * -torch.log(pick.clamp(PROB_EPS, 1 - PROB_EPS))).sum()
+    num, den = _weighted_nll_sums(pick, w[ta])
     n_rest = n_valid - ta.numel()
     num = num + w[EMPTY] * rest_nll
-    den = w[ta].sum() + w[EMPTY] * n_rest
+    den = den + w[EMPTY] * n_rest
     return num / den.clamp_min(1e-12), n_rest
 
 

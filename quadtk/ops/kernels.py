@@ -229,8 +229,9 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
                     log_free[b, n] = L
                     weight[b, n] = wt[k]
                     occ[b, n] = o
-                    if wt[k] > SEM_EPS:
-                        n_listed += 1
+                    if ti.static(C > 0):
+                        if wt[k] > SEM_EPS:
+                            n_listed += 1
                 if ti.static(C > 0):
                     if n_listed > 0:  # elsewhere the distribution is uniform: nothing to store
                         s = ti.atomic_add(count[0], n_listed)  # this chunk's rows (chunks in any order)

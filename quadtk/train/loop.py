@@ -265,13 +265,13 @@ def _train(cfg, run_dir, dist, resume, stop_after, until_step, time_limit_s, on_
 
     losses, final = [], None
     model.train()
-    done_here = 0
     t_log, frames_since = time.perf_counter(), 0
-    remaining = cfg.steps - step if not stop_after else min(stop_after, cfg.steps - step)
-    end = cfg.steps if until_step is None else min(cfg.steps, until_step)
+    end = cfg.steps  # the step this call leaves at (with a checkpoint)
+    if stop_after:
+        end = min(end, step + stop_after)
     if until_step is not None:
-        remaining = max(0, min(remaining, until_step - step))
-        stop_after = max(1, remaining)  # leave with a checkpoint when it is reached
+        end = min(end, max(step, until_step))
+    remaining = end - step
     loader = DataLoader(train_set, batch_sampler=list(order.micro_batches(epoch, pos, remaining, cfg.batch_size)),
                         num_workers=cfg.data.workers, collate_fn=collate_occupancy)
     batches = iter(loader)
@@ -298,7 +298,6 @@ def _train(cfg, run_dir, dist, resume, stop_after, until_step, time_limit_s, on_
             sched.step()
             opt.zero_grad(set_to_none=True)
             step += 1
-            done_here += 1
             epoch, pos = order.advance(epoch, pos)
             if dist.enabled:
                 t = torch.tensor([total], dtype=torch.float64, device=device)
@@ -317,7 +316,7 @@ def _train(cfg, run_dir, dist, resume, stop_after, until_step, time_limit_s, on_
                 writer.write(rec, {"train/loss": total, "train/lr": lr, "train/frames_per_s": rec["frames_per_s"]})
                 t_log, frames_since = time.perf_counter(), 0
             last_step = step == cfg.steps
-            leaving = bool(stop_after and done_here >= stop_after)
+            leaving = step == end
             if time_limit_s is not None:
                 flag = torch.tensor([float(time.perf_counter() - t_start >= time_limit_s)], device=device)
                 if dist.enabled:  # every rank leaves at the same step
