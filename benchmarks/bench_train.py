@@ -136,6 +136,9 @@ def train_variant(name: str, args, deadline: float, log) -> dict:
     state["step"] = res.step
     state["done"] = res.step >= last or state["train_seconds"] >= args.budget * 60
     _save_state(run, state)
+    if res.stopped_by_signal:  # SIGTERM: leave the benchmark, not just this variant
+        log(f"{name}: stopped by SIGTERM at step {res.step}; the same command continues")
+        raise SystemExit(143)
     return state
 
 

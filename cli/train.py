@@ -96,6 +96,8 @@ def train_command(
         fail(e)
     except KeyboardInterrupt:
         fail(f"interrupted; continue with: quadtk train --out {run_dir}", code=130)
+    if result.stopped_by_signal:
+        fail(f"stopped by SIGTERM at step {result.step}; continue with: quadtk train --out {run_dir}", code=143)
     best = result.best
     if result.final is not None:
         console.print(f"step {result.step}: val IoU {result.final['iou']:.4f}, mIoU {result.final['miou']:.4f}"

@@ -104,6 +104,31 @@ def test_sigkill_during_a_checkpoint_write_keeps_the_previous_one(tmp_path):
     assert load_checkpoint(path)["step"] == 1  # the old checkpoint, whole
 
 
+def test_sigterm_finishes_the_step_writes_a_checkpoint_and_the_run_continues(small_data, tmp_path):
+    cfg = micro_run(small_data, steps=500, batch_size=1, val_every=0, ckpt_every=0)
+    cfg.save(tmp_path / "train.json")
+    run = tmp_path / "run"
+    env = dict(os.environ, QUADTK_THREADS="1", OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "quadtk_cli", "train", "--config", str(tmp_path / "train.json"), "--out", str(run), "--quiet"]
+    proc = subprocess.Popen(cmd, cwd=str(ROOT), env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and proc.poll() is None:
+        if (run / "metrics.jsonl").exists() and len(_records(run)) >= 2:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 143, err[-2000:]
+    assert err.strip().splitlines()[-1].startswith("error: stopped by SIGTERM at step ")
+    n = int(err.strip().splitlines()[-1].split("at step ")[1].split(";")[0])
+    assert 2 <= n < 500
+    assert load_checkpoint(run / "checkpoints" / "last.pt")["step"] == n
+    assert [r["step"] for r in _records(run)] == list(range(1, n + 1))  # the step in progress was finished
+    res = train(cfg, run, until_step=n + 2, log=lambda m: None)  # continues at step n + 1
+    assert res.step == n + 2 and len(res.losses) == 2
+    assert [r["step"] for r in _records(run)] == list(range(1, n + 3))
+
+
 def test_two_process_torchrun_on_cpu_keeps_ranks_in_sync(small_data, tmp_path):
     cfg = micro_run(small_data, steps=2, batch_size=1, val_every=0, ckpt_every=0)
     cfg.save(tmp_path / "train.json")

@@ -15,6 +15,10 @@ schedule, every random generator and the data position are restored, so the loss
 continued run equal those of an uninterrupted one (single process; tested). Steps after the
 checkpoint that were logged before a crash are dropped from ``metrics.jsonl`` and redone.
 Under ``torchrun`` every rank runs this function; rank 0 alone writes.
+
+SIGTERM (what ``kill``, batch schedulers and ``torchrun`` send to stop a job) asks the run to
+leave at the end of the step in progress, with a checkpoint; every rank leaves at the same
+step. Ctrl-C (SIGINT) writes a checkpoint of the last finished step and re-raises.
 """
 
 from __future__ import annotations
@@ -22,6 +26,8 @@ from __future__ import annotations
 import json
 import math
 import shutil
+import signal
+import threading
 import time
 from contextlib import nullcontext
 from dataclasses import dataclass, replace
@@ -56,6 +62,31 @@ class TrainResult:
     final: dict | None
     ranks_in_sync: bool
     seconds: float
+    stopped_by_signal: bool = False  # left early on SIGTERM (a checkpoint of ``step`` was written)
+
+
+class _StopRequest:
+    """Between :meth:`install` and :meth:`restore` (on the main thread), SIGTERM sets
+    :attr:`received` instead of ending the process, so the loop can finish its step and write a
+    checkpoint."""
+
+    def __init__(self):
+        self.received = False
+        self._previous = None
+
+    @classmethod
+    def install(cls) -> "_StopRequest":
+        req = cls()
+        if threading.current_thread() is threading.main_thread():
+            req._previous = signal.signal(signal.SIGTERM, req._on_signal)
+        return req
+
+    def _on_signal(self, signum, frame) -> None:
+        self.received = True
+
+    def restore(self) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGTERM, self._previous)
 
 
 def lr_lambda(cfg: TrainConfig) -> Callable[[int], float]:
@@ -276,6 +307,8 @@ def _train(cfg, run_dir, dist, resume, stop_after, until_step, time_limit_s, on_
                         num_workers=cfg.data.workers, collate_fn=collate_occupancy)
     batches = iter(loader)
     n_micro = cfg.optim.accumulate
+    signalled = False
+    stop = _StopRequest.install()
     try:
         while step < end:
             total, layer_terms = 0.0, None
@@ -317,11 +350,13 @@ def _train(cfg, run_dir, dist, resume, stop_after, until_step, time_limit_s, on_
                 t_log, frames_since = time.perf_counter(), 0
             last_step = step == cfg.steps
             leaving = step == end
-            if time_limit_s is not None:
-                flag = torch.tensor([float(time.perf_counter() - t_start >= time_limit_s)], device=device)
-                if dist.enabled:  # every rank leaves at the same step
-                    torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
-                leaving = leaving or bool(flag.item())
+            flags = [float(stop.received), float(time_limit_s is not None and time.perf_counter() - t_start >= time_limit_s)]
+            if dist.enabled:  # every rank leaves at the same step
+                flag = torch.tensor(flags, device=device)
+                torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
+                flags = flag.tolist()
+            signalled = bool(flags[0]) and step < end
+            leaving = leaving or signalled or bool(flags[1])
             if (cfg.val_every and step % cfg.val_every == 0) or last_step:
                 final = validate()
             if (cfg.ckpt_every and step % cfg.ckpt_every == 0) or last_step or leaving:
@@ -333,10 +368,13 @@ def _train(cfg, run_dir, dist, resume, stop_after, until_step, time_limit_s, on_
         log(f"interrupted: checkpoint at step {step} written; continue with the same command")
         raise
     finally:
+        stop.restore()
         writer.close()
         del batches, loader  # stops the workers
     in_sync = ranks_agree(parameter_checksum(model), dist)
-    result = TrainResult(run_dir, step, losses, best, final, in_sync, time.perf_counter() - t_start)
+    if signalled:
+        log(f"stopped by SIGTERM: checkpoint at step {step} written; continue with the same command")
+    result = TrainResult(run_dir, step, losses, best, final, in_sync, time.perf_counter() - t_start, signalled)
     if dist.main:
         summary = {"step": step, "steps": cfg.steps, "best": best, "final": final, "ranks_in_sync": in_sync,
                    "world_size": dist.world_size, "seconds": result.seconds}
