@@ -121,7 +121,7 @@ def test_leave_one_out_worth_matches_removing_each_primitive():
 
 @pytest.mark.parametrize("kind", ["faded", "collapsed"])
 def test_prune_and_split_reuses_useless_primitives(kind):
-    from quadtk.fit.fitter import RESEED_OPACITY, densify
+    from quadtk.fit.fitter import RESEED_OPACITY, densify, leave_one_out_worth
 
     grid, target, model = _densify_case()
     with torch.no_grad():
@@ -131,17 +131,23 @@ def test_prune_and_split_reuses_useless_primitives(kind):
             model.params["log_scales"][:, [0, 1]] = math.log(0.1)
             model.params["means"][:, [0, 1]] = torch.tensor([[3.0, 3.0, 3.0], [6.0, 6.0, 2.0]])
     before = {k: v.detach().clone() for k, v in model.params.items()}
+    # useless: the two made useless here (worth 0, or opacity faded) and any initial primitive
+    # that does more harm than good (worth < 0; on some CPUs one of the block's four is worth -3)
+    worth = leave_one_out_worth(model.superquadrics().detach(), grid, model.cfg.threshold, target, None)
+    useless = {0, 1} | {i for i in range(8) if float(worth[i]) < 0}
     pred = torch.full_like(target, 17)  # nothing predicted: every ground-truth voxel is missed
     rec = densify(model, pred, target, None, torch.Generator().manual_seed(0))
     assert rec == {"pruned": 2, "split": 1, "reseeded": 1}
     after = model.superquadrics()
     changed = {i for i in range(8) if not torch.equal(model.params["means"][0, i], before["means"][0, i])}
-    assert {0, 1} <= changed and len(changed) == 3  # the two freed slots and the split parent
+    assert len(changed) == 3 and changed & {0, 1}  # two freed slots (a made-useless one among them) and the split parent
+    freed = sorted(changed & useless) if len(changed & useless) == 2 else sorted(changed & {0, 1})
+    assert len(freed) == 2
     assert model.params["means"].shape[1] == 8  # P is kept
-    op = after.opacity[0, [0, 1]].detach()
+    op = after.opacity[0, freed].detach()
     assert torch.isclose(op, torch.tensor(RESEED_OPACITY)).sum() == 1  # one slot re-seeded ...
     cls = after.semantics[0].argmax(-1)
-    assert set(cls[[0, 1]].tolist()) <= {4, 10}  # ... both with a class of the missed voxels
+    assert set(cls[freed].tolist()) <= {4, 10}  # ... both with a class of the missed voxels
 
 
 # A fit in a fresh process: a hollow building (its faces are found by RANSAC), a car, a cone and a

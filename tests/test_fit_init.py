@@ -1,5 +1,6 @@
 """The initialisation (quadtk.fit.init): budgets, objects, thin parts and their planes."""
 
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -121,6 +122,53 @@ def test_thin_parts_are_cut_into_straight_pieces():
     gen = torch.Generator().manual_seed(0)
     assert pieces(centres(plate), 0.5, gen) == 1
     assert 3 <= pieces(centres(u), 0.5, gen) <= 5  # three bars (k-means cuts at the corners)
+
+
+def _line(a, b) -> torch.Tensor:
+    """Voxels of a digital line one voxel thick from voxel ``a`` to voxel ``b``."""
+    a, b = torch.tensor(a, dtype=torch.float64), torch.tensor(b, dtype=torch.float64)
+    m = int((b - a).abs().max())
+    return torch.floor(a + (b - a) * (torch.arange(m + 1, dtype=torch.float64)[:, None] / m) + 0.5).long()
+
+
+def test_bars_one_voxel_thick_are_straight_pieces_cut_at_their_bends():
+    from quadtk.fit.init import THIN_FILL, _bar_pieces, box_fill, is_straight_piece, pieces
+
+    gen = torch.Generator().manual_seed(0)
+    line = (_line((0, 0, 0), (30, 17, 9)).double() + 0.5) * 0.5  # diagonal: fills a quarter of any box
+    assert box_fill(line, 0.5) < THIN_FILL and is_straight_piece(line, 0.5)
+    assert pieces(line, 0.5, gen) == 1
+    first, second = _line((0, 0, 0), (20, 12, 6)), _line((20, 12, 6), (34, 4, 16))[1:]
+    bent = (torch.cat([first, second]).double() + 0.5) * 0.5  # a leg with its knee
+    assert not is_straight_piece(bent, 0.5)
+    labels = _bar_pieces(bent, 0.5, 8)
+    assert labels is not None and int(labels.max()) == 1
+    own = labels[: len(first) - 1]  # every voxel but the knee lies in the segment it belongs to
+    assert own.unique().numel() == 1 and (labels[len(first):] != own[0]).all()
+    assert pieces(bent, 0.5, gen) == 2
+    ring = torch.tensor([[8 + 6 * math.cos(t), 8 + 6 * math.sin(t), 0.0] for t in torch.linspace(0, 6.0, 40).tolist()])
+    assert _bar_pieces((torch.floor(ring) + 0.5) * 0.5, 0.5, 2) is None  # a ring is no bar of two pieces
+
+
+def test_a_leg_one_voxel_thick_is_an_object_of_its_own():
+    from quadtk.fit.init import THIN_BAR_VOXELS, voxel_objects
+
+    n = 64
+    ijk = torch.stack(torch.meshgrid(*[torch.arange(n)] * 3, indexing="ij"), dim=-1).double() + 0.5
+    body = ((ijk - torch.tensor([12.0, 32.0, 32.0])) / torch.tensor([7.0, 6.0, 6.0])).pow(2).sum(-1) <= 1
+    occ = body.clone()
+    leg = torch.cat([_line((16, 32, 32), (36, 46, 42)), _line((36, 46, 42), (58, 54, 28))[1:]])
+    stub = _line((8, 32, 32), (2, 22, 42))  # a short one: under THIN_BAR_VOXELS outside the body
+    for v in (leg, stub):
+        occ[tuple(v.T)] = True
+    objects, is_thin = voxel_objects(occ)
+    idx = torch.nonzero(occ)
+    outside = ~body[tuple(idx.T)]
+    on_leg = outside & (idx[:, 0] >= 16)
+    assert int(on_leg.sum()) >= THIN_BAR_VOXELS > int((outside & ~on_leg).sum())
+    assert int(objects.max()) + 1 == 2 and is_thin.tolist().count(True) == 1
+    assert objects[on_leg].unique().numel() == 1 and is_thin[objects[on_leg][0]]
+    assert (objects[outside & ~on_leg] == objects[~outside][0]).all()  # the stub stays with the body
 
 
 def test_ransac_finds_the_faces_of_a_shell_the_same_way_every_time():

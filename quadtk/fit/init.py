@@ -4,13 +4,15 @@
    DBSCAN on voxel indices): the objects of the class — every cone, every pedestrian. Thin
    parts of a thicker object (what a morphological opening with a 3x3x3 cube removes: anything
    under 3 voxels thick, such as a handle, a fin or a tree trunk under its crown) of at least
-   ``THIN_PART_VOXELS`` voxels become objects of their own; k-means over the whole object
-   would never spend a primitive on them. A component that is thin through and through (a
-   hollow building as LiDAR ground truth has it: one-voxel facades and a roof, empty inside; a
-   wall; a plate) of that size is a thin object too. A thin object needs as many primitives as
-   it has straight pieces (:func:`split_pieces`: its planes by RANSAC, each cut by k-means until
-   every piece fills its box; a hollow building gets its faces, a U-shaped handle of three bars
-   four pieces), and its primitives start on those pieces (:func:`cover_pieces`), as slabs:
+   ``THIN_PART_VOXELS`` voxels become objects of their own, and so do bars one voxel thick,
+   straight or bent once, of at least ``THIN_BAR_VOXELS`` (an insect's leg, a pole); k-means
+   over the whole object would never spend a primitive on them. A component that is thin
+   through and through (a hollow building as LiDAR ground truth has it: one-voxel facades and a
+   roof, empty inside; a wall; a plate) of that size is a thin object too. A thin object needs
+   as many primitives as it has straight pieces (:func:`split_pieces`: its planes by RANSAC,
+   each a bar cut at its bends or else cut by k-means until every piece fills its box; a
+   hollow building gets its faces, a U-shaped handle of three bars four pieces, a leg two),
+   and its primitives start on those pieces (:func:`cover_pieces`), as slabs:
    k-means over a shell cuts it into corner chunks whose primitives fill the empty inside.
 2. Primitives are shared out among the classes present in proportion to ``count^0.75`` (small
    classes get relatively more), with at least one per component where the budget allows
@@ -35,8 +37,11 @@ import torch
 from ..core.classes import NUM_SEMANTIC
 
 THIN_PART_VOXELS = 64  # thin parts at least this large are objects of their own
+THIN_BAR_VOXELS = 32  # ... and so are bars one voxel thick with at most BAR_PIECES pieces this large
 THIN_FILL = 0.45  # ... split into pieces that each fill at least this much of their box
 MAX_THIN_PIECES = 8
+BAR_PIECES = 2  # a straight bar, or one bent once (a leg at its knee)
+LINE_RADIUS = 1.0  # voxels: a digital line's centres lie within ~0.71 of its axis, a junction voxel within 1
 from ..core.grid import GridSpec
 from ..core.superquadrics import ParamRanges, Superquadrics, matrix_to_quat
 
@@ -203,7 +208,8 @@ def voxel_objects(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     split off as an object of its own.
 
     Returns:
-        ``(M,)`` object labels 0..K-1 and ``(K,)`` bool, which objects are split-off thin parts.
+        ``(M,)`` object labels 0..K-1 and ``(K,)`` bool, which objects are thin: split-off parts
+        and components thin through and through.
     """
     idx = torch.nonzero(mask)
     comp = components(idx)
@@ -219,16 +225,29 @@ def voxel_objects(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     if not thin.any() or thin.all():
         return comp, whole
     sub = components(idx[thin])
-    big = torch.bincount(sub)[sub] >= THIN_PART_VOXELS
+    size = torch.bincount(sub)
+    big = size >= THIN_PART_VOXELS
+    # smaller bars count too (a leg, an antenna, a pole: one voxel thick, straight or bent once):
+    # k-means over the whole object would not give them a primitive, and one thin primitive per
+    # straight piece covers them
+    bar = torch.zeros_like(big)
+    points = idx[thin].double()
+    for j in torch.nonzero(~big & (size >= THIN_BAR_VOXELS)).reshape(-1).tolist():
+        bar[j] = _bar_pieces(points[sub == j], 1.0, BAR_PIECES) is not None
     # a thin part is split off only if its component also has thick voxels
-    split = big & thick_comp[comp[thin]]
+    has_thick = thick_comp[comp[thin]]
+    split = (big | bar)[sub] & has_thick
     if not split.any():
         return comp, none
     out = comp.clone()
     k = none.numel()
     out[torch.nonzero(thin).reshape(-1)[split]] = k + torch.unique(sub[split], return_inverse=True)[1]
     is_thin = torch.arange(int(out.max()) + 1) >= k
-    is_thin[:k] = whole
+    # components thin through and through are thin objects here only where a part of at least
+    # THIN_PART_VOXELS was split off as well (the rule before bars counted; making them thin
+    # objects in every class costs the default scene's manmade IoU 0.9999 -> 0.9955 at P = 1600)
+    if bool((big[sub] & has_thick).any()):
+        is_thin[:k] = whole
     used, out = torch.unique(out, return_inverse=True)
     return out, is_thin[used]
 
@@ -245,6 +264,24 @@ def box_fill(points: torch.Tensor, voxel: float) -> float:
         extent = proj.max(0).values - proj.min(0).values + voxel
         fills.append(float(points.shape[0] * voxel**3 / extent.prod()))
     return max(fills)
+
+
+def is_straight_piece(points: torch.Tensor, voxel: float) -> bool:
+    """Whether voxel centres ``(M, 3)`` make one straight piece for a primitive: they fill at
+    least ``THIN_FILL`` of their box (:func:`box_fill`), or they are a bar one voxel thick — every
+    centre within ``LINE_RADIUS`` voxels of their principal axis, one voxel per voxel of length. (A one-voxel line that runs
+    diagonally fills only about a quarter of any box around it, yet one thin primitive covers it.)"""
+    if box_fill(points, voxel) >= THIN_FILL:
+        return True
+    if points.shape[0] < 3:
+        return True
+    p = points.double() - points.double().mean(0)
+    axis = torch.linalg.eigh(p.T @ p)[1][:, -1]
+    along = p @ axis
+    off = p - along[:, None] * axis
+    # one voxel per step along the axis (a strip two voxels wide has two): a line, not a ribbon
+    one_per_step = points.shape[0] <= float(along.max() - along.min()) / voxel + 2
+    return one_per_step and bool(off.norm(dim=1).max() <= LINE_RADIUS * voxel * (1 + 1e-9))
 
 
 def _planes(points: torch.Tensor, voxel: float, seed: int) -> torch.Tensor:
@@ -328,8 +365,8 @@ def ransac_plane(xyz, threshold: float, rng, iterations: int = 200, chunk: int =
 
 def split_pieces(points: torch.Tensor, voxel: float, gen: torch.Generator) -> torch.Tensor:
     """Piece labels ``(M,)`` of a thin object (a thin part, a facade shell, a plate): its planes
-    (:func:`_planes`), each cut into the fewest k-means clusters that each fill at least
-    ``THIN_FILL`` of their box (a flat U of three bars is one plane and three to five pieces: k-means
+    (:func:`_planes`), each a bent bar cut at its bends (:func:`_bar_pieces`) or else cut into the fewest k-means clusters that each fill at least
+    ``THIN_FILL`` of their box or are a straight bar (:func:`is_straight_piece`; a flat U of three bars is one plane and three to five pieces: k-means
     cuts at the corners), at most ``MAX_THIN_PIECES`` pieces in all (the largest planes first).
     One primitive per piece is the object's minimum, and the pieces are where its primitives
     start (:func:`initialize`)."""
@@ -342,14 +379,56 @@ def split_pieces(points: torch.Tensor, voxel: float, gen: torch.Generator) -> to
         sel = torch.nonzero(planes == j).reshape(-1)
         pts = points[sel]
         room = max(1, MAX_THIN_PIECES - n - (len(order) - rank - 1))  # leave one for each plane to come
+        assign = _bar_pieces(pts, voxel, room)
+        if assign is not None:  # a bent bar: cut at its bends
+            out[sel] = n + assign
+            n = int(out.max()) + 1
+            continue
         assign = torch.zeros(sel.numel(), dtype=torch.long)
         for k in range(2, min(room, sel.numel() - 1) + 1):
-            if all(box_fill(pts[assign == i], voxel) >= THIN_FILL for i in range(k - 1)):
+            if all(is_straight_piece(pts[assign == i], voxel) for i in range(k - 1)):
                 break
             assign = kmeans(pts, k, gen)
         out[sel] = n + torch.unique(assign, return_inverse=True)[1]
         n = int(out.max()) + 1
     return out
+
+
+def _segment_distance(points: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Distances ``(M,)`` of ``points`` to the segment from ``a`` to ``b``."""
+    d = b - a
+    t = ((points - a) @ d / (d @ d).clamp_min(1e-12)).clamp(0.0, 1.0)
+    return (points - a - t[:, None] * d).norm(dim=1)
+
+
+def _bar_pieces(points: torch.Tensor, voxel: float, room: int) -> torch.Tensor | None:
+    """Piece labels ``(M,)`` of a bar one voxel thick with bends (a leg, a bent pipe): straight
+    pieces (:func:`is_straight_piece`) cut where the bar is farthest from the chord between
+    its ends, recursively, at most ``room`` pieces; None when ``points`` are no such bar (k-means
+    cuts them instead)."""
+    labels = torch.zeros(points.shape[0], dtype=torch.long)
+    todo = [0]
+    while todo:
+        j = todo.pop()
+        idx = torch.nonzero(labels == j).reshape(-1)
+        pts = points[idx].double()
+        if is_straight_piece(pts, voxel):
+            continue
+        if int(labels.max()) + 2 > room or pts.shape[0] < 4:
+            return None
+        a = pts[(pts - pts.mean(0)).norm(dim=1).argmax()]  # the ends: the farthest pair, roughly
+        b = pts[(pts - a).norm(dim=1).argmax()]
+        knee = pts[_segment_distance(pts, a, b).argmax()]
+        da, db = _segment_distance(pts, a, knee), _segment_distance(pts, knee, b)
+        if float(torch.minimum(da, db).max()) > LINE_RADIUS * voxel * (1 + 1e-9):  # not a polyline
+            return None
+        second = db < da
+        if bool(second.all()) or not bool(second.any()):
+            return None
+        new = int(labels.max()) + 1
+        labels[idx[second]] = new
+        todo += [j, new]
+    return labels
 
 
 def pieces(points: torch.Tensor, voxel: float, gen: torch.Generator) -> int:
