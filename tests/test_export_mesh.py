@@ -58,7 +58,12 @@ def test_superquadric_mesh_is_closed_manifold(eps1, eps2):
     om = m.to_open3d()
     assert om.is_edge_manifold(allow_boundary_edges=False)
     assert om.is_vertex_manifold()
-    assert om.is_watertight()
+    # watertight = closed manifold (above) without self-intersections. Open3D's intersection test
+    # flags coplanar triangles of one flat face (eps = 2: the faces of an octahedron) that touch
+    # within rounding, on some CPUs and not on others; a fold or a crossing is never coplanar
+    for a, b in np.asarray(om.get_self_intersecting_triangles()).reshape(-1, 2):
+        na, nb = (np.cross(t[1] - t[0], t[2] - t[0]) for t in (m.vertices[m.triangles[a]], m.vertices[m.triangles[b]]))
+        assert float(na @ nb) / (np.linalg.norm(na) * np.linalg.norm(nb)) > 1 - 1e-9, (eps1, eps2, a, b)
     assert m.signed_volume() > 0  # outward orientation
 
 
