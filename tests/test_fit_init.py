@@ -161,14 +161,19 @@ def test_a_leg_one_voxel_thick_is_an_object_of_its_own():
     stub = _line((8, 32, 32), (2, 22, 42))  # a short one: under THIN_BAR_VOXELS outside the body
     for v in (leg, stub):
         occ[tuple(v.T)] = True
+    fin = torch.zeros_like(occ)
+    fin[9:15, 32:34, 37:41] = True  # a fin two voxels thick on top, 40 voxels outside the body: no bar
+    occ |= fin
     objects, is_thin = voxel_objects(occ)
     idx = torch.nonzero(occ)
     outside = ~body[tuple(idx.T)]
     on_leg = outside & (idx[:, 0] >= 16)
-    assert int(on_leg.sum()) >= THIN_BAR_VOXELS > int((outside & ~on_leg).sum())
+    on_fin = outside & fin[tuple(idx.T)]
+    assert int(on_leg.sum()) >= THIN_BAR_VOXELS and int(on_fin.sum()) >= THIN_BAR_VOXELS
+    assert int((outside & ~on_leg & ~on_fin).sum()) < THIN_BAR_VOXELS
     assert int(objects.max()) + 1 == 2 and is_thin.tolist().count(True) == 1
     assert objects[on_leg].unique().numel() == 1 and is_thin[objects[on_leg][0]]
-    assert (objects[outside & ~on_leg] == objects[~outside][0]).all()  # the stub stays with the body
+    assert (objects[outside & ~on_leg] == objects[~outside][0]).all()  # the stub and the fin stay with the body
 
 
 def test_ransac_finds_the_faces_of_a_shell_the_same_way_every_time():

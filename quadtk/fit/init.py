@@ -268,18 +268,22 @@ def box_fill(points: torch.Tensor, voxel: float) -> float:
 
 def is_straight_piece(points: torch.Tensor, voxel: float) -> bool:
     """Whether voxel centres ``(M, 3)`` make one straight piece for a primitive: they fill at
-    least ``THIN_FILL`` of their box (:func:`box_fill`), or they are a bar one voxel thick — every
-    centre within ``LINE_RADIUS`` voxels of their principal axis, one voxel per voxel of length. (A one-voxel line that runs
-    diagonally fills only about a quarter of any box around it, yet one thin primitive covers it.)"""
-    if box_fill(points, voxel) >= THIN_FILL:
-        return True
+    least ``THIN_FILL`` of their box (:func:`box_fill`) or are a straight line one voxel thick
+    (:func:`is_line`; a one-voxel line that runs diagonally fills only about a quarter of any box
+    around it, yet one thin primitive covers it)."""
+    return box_fill(points, voxel) >= THIN_FILL or is_line(points, voxel)
+
+
+def is_line(points: torch.Tensor, voxel: float) -> bool:
+    """Whether voxel centres ``(M, 3)`` are a straight line one voxel thick: every centre within
+    ``LINE_RADIUS`` voxels of their principal axis, and one voxel per voxel of length (a strip
+    two voxels wide has two)."""
     if points.shape[0] < 3:
         return True
     p = points.double() - points.double().mean(0)
     axis = torch.linalg.eigh(p.T @ p)[1][:, -1]
     along = p @ axis
     off = p - along[:, None] * axis
-    # one voxel per step along the axis (a strip two voxels wide has two): a line, not a ribbon
     one_per_step = points.shape[0] <= float(along.max() - along.min()) / voxel + 2
     return one_per_step and bool(off.norm(dim=1).max() <= LINE_RADIUS * voxel * (1 + 1e-9))
 
@@ -402,8 +406,8 @@ def _segment_distance(points: torch.Tensor, a: torch.Tensor, b: torch.Tensor) ->
 
 
 def _bar_pieces(points: torch.Tensor, voxel: float, room: int) -> torch.Tensor | None:
-    """Piece labels ``(M,)`` of a bar one voxel thick with bends (a leg, a bent pipe): straight
-    pieces (:func:`is_straight_piece`) cut where the bar is farthest from the chord between
+    """Piece labels ``(M,)`` of a bar one voxel thick, straight or with bends (a leg, a bent
+    pipe): straight lines (:func:`is_line`) cut where the bar is farthest from the chord between
     its ends, recursively, at most ``room`` pieces; None when ``points`` are no such bar (k-means
     cuts them instead)."""
     labels = torch.zeros(points.shape[0], dtype=torch.long)
@@ -412,7 +416,7 @@ def _bar_pieces(points: torch.Tensor, voxel: float, room: int) -> torch.Tensor |
         j = todo.pop()
         idx = torch.nonzero(labels == j).reshape(-1)
         pts = points[idx].double()
-        if is_straight_piece(pts, voxel):
+        if is_line(pts, voxel):
             continue
         if int(labels.max()) + 2 > room or pts.shape[0] < 4:
             return None
