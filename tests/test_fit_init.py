@@ -125,10 +125,10 @@ def test_thin_parts_are_cut_into_straight_pieces():
 
 
 def _line(a, b) -> torch.Tensor:
-    """Voxels of a digital line one voxel thick from voxel ``a`` to voxel ``b``."""
-    a, b = torch.tensor(a, dtype=torch.float64), torch.tensor(b, dtype=torch.float64)
-    m = int((b - a).abs().max())
-    return torch.floor(a + (b - a) * (torch.arange(m + 1, dtype=torch.float64)[:, None] / m) + 0.5).long()
+    """Voxels of a digital line one voxel thick from voxel ``a`` to voxel ``b`` (the benchmark objects' limbs)."""
+    from benchmarks._objects import digital_line
+
+    return torch.from_numpy(digital_line(a, b))
 
 
 def test_bars_one_voxel_thick_are_straight_pieces_cut_at_their_bends():

@@ -369,9 +369,10 @@ def ransac_plane(xyz, threshold: float, rng, iterations: int = 200, chunk: int =
 
 def split_pieces(points: torch.Tensor, voxel: float, gen: torch.Generator) -> torch.Tensor:
     """Piece labels ``(M,)`` of a thin object (a thin part, a facade shell, a plate): its planes
-    (:func:`_planes`), each a bent bar cut at its bends (:func:`_bar_pieces`) or else cut into the fewest k-means clusters that each fill at least
-    ``THIN_FILL`` of their box or are a straight bar (:func:`is_straight_piece`; a flat U of three bars is one plane and three to five pieces: k-means
-    cuts at the corners), at most ``MAX_THIN_PIECES`` pieces in all (the largest planes first).
+    (:func:`_planes`), each a one-voxel bar cut at its bends (:func:`_bar_pieces`) or else cut
+    into the fewest k-means clusters that are each straight (:func:`is_straight_piece`; a flat U
+    of three bars is one plane and three to five pieces: k-means cuts at the corners), at most
+    ``MAX_THIN_PIECES`` pieces in all (the largest planes first).
     One primitive per piece is the object's minimum, and the pieces are where its primitives
     start (:func:`initialize`)."""
     seed = int(torch.randint(2**31 - 1, (1,), generator=gen))
