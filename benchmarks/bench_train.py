@@ -16,10 +16,13 @@ earlier (``--max-minutes``) and a later call continues every unfinished variant 
 checkpoint, so the benchmark can be done in several parts. Training time is summed over the
 parts (``bench_state.json`` in each run folder). A finished variant's figures and curves go to
 ``--results`` (``benchmarks/results/bench_train/<variant>.json``, small and kept in git), so the
-report does not need the run folders and a later run trains only the variants without a result. Finished variants are evaluated on every
+report does not need the run folders and a later run trains only the variants without a result
+at its target step (a variant stopped at an earlier ``--stop-step`` is shown as unfinished, at its
+step, and trains on from its run folder when named again). Finished variants are evaluated on every
 held-out validation frame (``quadtk.train.evaluate``: SurroundOcc IoU, mIoU, latency), and
 the **voxel prior** (each voxel's most frequent training label; no images) is scored on the
-same frames. The table goes between ``<!-- bench_train:start -->`` and
+same frames. Below the table, the periodic validations (``--val-every`` steps, the first
+``--val-frames`` held-out frames) of every variant side by side. The table goes between ``<!-- bench_train:start -->`` and
 ``<!-- bench_train:end -->`` of BENCHMARKS.md, the learning curves to ``docs/train_curves.png``.
 """
 
@@ -85,12 +88,25 @@ def _save_state(run: Path, state: dict) -> None:
 
 
 def _result(args, name: str) -> dict | None:
-    """The committed result of a finished variant (``--results``), if it matches ``--steps``."""
+    """The committed result of a variant (``--results``), if it matches ``--steps``; it may stop
+    short of this call's target (:func:`_reached`)."""
     p = args.results / f"{name}.json"
     if not p.exists():
         return None
     r = json.loads(p.read_text())
     return r if r.get("steps") == args.steps else None
+
+
+def _target(args) -> int:
+    """The step every variant trains to: ``--stop-step`` of the ``--steps`` schedule."""
+    return min(args.steps, args.stop_step or args.steps)
+
+
+def _reached(args, r: dict) -> bool:
+    """A result (or run state) is finished for this call: at the target step, or out of budget.
+    A result that stopped earlier (a shorter ``--stop-step``) is shown as it is and trains on
+    from its run folder when its variant is named again."""
+    return r.get("step", 0) >= _target(args) or r.get("train_seconds", 0.0) >= args.budget * 60
 
 
 def save_result(args, name: str, state: dict, info: dict) -> dict:
@@ -115,8 +131,8 @@ def train_variant(name: str, args, deadline: float, log) -> dict:
     run = args.runs / name
     state = _state(run)
     cfg = variant_config(name, args)
-    last = min(cfg.steps, args.stop_step or cfg.steps)  # the step this variant trains to
-    state["done"] = state.get("step", 0) >= last or state["train_seconds"] >= args.budget * 60
+    last = _target(args)
+    state["done"] = _reached(args, state)
     if state["done"]:
         return state
     budget_left = args.budget * 60 - state["train_seconds"]
@@ -134,7 +150,7 @@ def train_variant(name: str, args, deadline: float, log) -> dict:
     res = train(cfg, run, time_limit_s=limit, until_step=last, on_step=keep_time, log=log)
     state["train_seconds"] = base + time.monotonic() - t0
     state["step"] = res.step
-    state["done"] = res.step >= last or state["train_seconds"] >= args.budget * 60
+    state["done"] = _reached(args, state)
     _save_state(run, state)
     if res.stopped_by_signal:  # SIGTERM: leave the benchmark, not just this variant
         log(f"{name}: stopped by SIGTERM at step {res.step}; the same command continues")
@@ -182,25 +198,31 @@ def prior_baseline(args, log) -> dict:
 
 
 def curves(args) -> dict:
-    """Per variant: ``{"loss": [(step, loss)], "val": [(step, miou, iou)]}`` from metrics.jsonl."""
+    """Per variant: ``{"loss": [(step, loss)], "val": [(step, miou, iou)]}``, from its committed
+    result or its run folder's metrics.jsonl, whichever reaches the later step."""
     out = {}
     for name in VARIANTS:
         r = _result(args, name) if (args.results / f"{name}.json").exists() else None
-        if r and r.get("curve"):
-            out[name] = r["curve"]
-            continue
-        p = args.runs / name / "metrics.jsonl"
-        if not p.exists():
-            continue
-        loss, val = [], []
-        for line in p.read_text().splitlines():
-            r = json.loads(line)
-            if "loss" in r:
-                loss.append((r["step"], r["loss"]))
-            if "val" in r:
-                val.append((r["step"], r["val"]["miou"], r["val"]["iou"]))
-        out[name] = {"loss": loss, "val": val}
+        kept, run = (r or {}).get("curve"), run_curve(args.runs / name)
+        best = max((c for c in (kept, run) if c and c["loss"]), key=lambda c: c["loss"][-1][0], default=kept or run)
+        if best is not None:
+            out[name] = best
     return out
+
+
+def run_curve(run: Path) -> dict | None:
+    """A run folder's curves from its metrics.jsonl (None without one)."""
+    p = run / "metrics.jsonl"
+    if not p.exists():
+        return None
+    loss, val = [], []
+    for line in p.read_text().splitlines():
+        r = json.loads(line)
+        if "loss" in r:
+            loss.append((r["step"], r["loss"]))
+        if "val" in r:
+            val.append((r["step"], r["val"]["miou"], r["val"]["iou"]))
+    return {"loss": loss, "val": val}
 
 
 def plot(curve: dict, prior: dict | None, path: Path) -> None:
@@ -236,7 +258,21 @@ def _f(x, nd=4):
     return "—" if x is None else f"{x:.{nd}f}"
 
 
-def report(args, info, states, evals, prior, cmd) -> tuple[list[list[str]], str]:
+def val_table(curve: dict) -> list[str]:
+    """The periodic validations side by side: one row per step, ``mIoU / IoU`` per variant (the
+    same held-out frames at the same steps, so variants that stopped at different steps still
+    compare where they overlap)."""
+    names = [n for n in VARIANTS if curve.get(n, {}).get("val")]
+    if not names:
+        return []
+    at = {n: {s: (m, i) for s, m, i in curve[n]["val"]} for n in names}
+    steps = sorted({s for n in names for s in at[n]})
+    cell = lambda v: "—" if v is None else f"{v[0]:.3f} / {v[1]:.3f}"  # noqa: E731
+    return ["| step | " + " | ".join(names) + " |", "|" + "---|" * (len(names) + 1),
+            *(f"| {s} | " + " | ".join(cell(at[n].get(s)) for n in names) + " |" for s in steps)]
+
+
+def report(args, info, states, evals, prior, cmd, curve: dict | None = None) -> tuple[list[list[str]], str]:
     rows = []
     for name in VARIANTS:
         st, ev = states.get(name, {}), evals.get(name)
@@ -264,6 +300,8 @@ def report(args, info, states, evals, prior, cmd) -> tuple[list[list[str]], str]
         *("| " + " | ".join(r) + " |" for r in rows),
         "",
         "Learning curves: `docs/train_curves.png`.",
+        *(["", f"Validation during training (mIoU / IoU on the first {args.val_frames or args.val_frames_total} "
+               "held-out frames, every variant at the same steps):", "", *vt] if (vt := val_table(curve or {})) else []),
         *([""] + [f"- {n}" for n in args.note] if args.note else []),
         MARK_END,
     ]
@@ -302,7 +340,8 @@ def main(argv=None) -> dict:
     log = lambda m: console.print(f"[dim]{m}[/dim]")  # noqa: E731
     deadline = time.monotonic() + args.max_minutes * 60
     for name in names:
-        if _result(args, name) is not None:
+        r = _result(args, name)
+        if r is not None and _reached(args, r):
             continue
         state = train_variant(name, args, deadline, log)
         if state["done"]:
@@ -312,7 +351,8 @@ def main(argv=None) -> dict:
     states, evals = {}, {}
     for n in VARIANTS:  # every variant's standing: its committed result, else its run folder
         r = _result(args, n)
-        states[n] = ({"step": r["step"], "train_seconds": r["train_seconds"], "done": True} if r else _state(args.runs / n))
+        states[n] = ({"step": r["step"], "train_seconds": r["train_seconds"], "done": _reached(args, r)}
+                     if r else _state(args.runs / n))
         if r and r.get("eval"):
             evals[n] = r["eval"]
     info = machine()
@@ -323,7 +363,7 @@ def main(argv=None) -> dict:
             continue
         args_shown.append(a)
     cmd = command_line("benchmarks.bench_train", args_shown, info["threads"])
-    rows, md = report(args, info, states, evals, prior, cmd)
+    rows, md = report(args, info, states, evals, prior, cmd, curves(args))
     for r in rows:
         console.print(" | ".join(r))
     if not args.no_write:

@@ -33,3 +33,19 @@ def test_bench_train_stop_step_ends_inside_the_schedule(tmp_path):
     assert row[0] == "gaussian" and row[1] == "2" and row[3] == "yes"
     result = json.loads((tmp_path / "res" / "gaussian.json").read_text())
     assert result["steps"] == 3 and result["stop_step"] == 2 and result["step"] == 2
+
+
+def test_bench_train_a_shorter_result_is_shown_unfinished_and_trains_on(tmp_path):
+    from benchmarks.bench_train import main
+
+    common = ["--quick", "--steps", "3", "--val-every", "1", "--val-frames", "1", "--no-write",
+              "--runs", str(tmp_path / "runs"), "--data", str(tmp_path / "data"), "--results", str(tmp_path / "res")]
+    main(common + ["--variants", "gaussian", "--stop-step", "1"])
+    shown = main(common + ["--variants", "", "--stop-step", "3"])  # the report alone: nothing trains
+    row = shown["rows"][1]
+    assert row[0] == "gaussian" and row[1] == "1" and row[3] == "no" and row[5] != "—"
+    assert "| step | gaussian |" in shown["markdown"] and "| 1 | " in shown["markdown"]
+    on = main(common + ["--variants", "gaussian", "--stop-step", "3"])["rows"][1]  # continues from step 1
+    assert on[1] == "3" and on[3] == "yes"
+    result = json.loads((tmp_path / "res" / "gaussian.json").read_text())
+    assert result["step"] == 3 and [s for s, _, _ in result["curve"]["val"]] == [1, 2, 3]
