@@ -202,8 +202,7 @@ def curves(args) -> dict:
     result or its run folder's metrics.jsonl, whichever reaches the later step."""
     out = {}
     for name in VARIANTS:
-        r = _result(args, name) if (args.results / f"{name}.json").exists() else None
-        kept, run = (r or {}).get("curve"), run_curve(args.runs / name)
+        kept, run = (_result(args, name) or {}).get("curve"), run_curve(args.runs / name)
         best = max((c for c in (kept, run) if c and c["loss"]), key=lambda c: c["loss"][-1][0], default=kept or run)
         if best is not None:
             out[name] = best
@@ -363,11 +362,12 @@ def main(argv=None) -> dict:
             continue
         args_shown.append(a)
     cmd = command_line("benchmarks.bench_train", args_shown, info["threads"])
-    rows, md = report(args, info, states, evals, prior, cmd, curves(args))
+    curve = curves(args)  # read once: the table and the plot show the same curves
+    rows, md = report(args, info, states, evals, prior, cmd, curve)
     for r in rows:
         console.print(" | ".join(r))
     if not args.no_write:
-        plot(curves(args), prior, ROOT / "docs" / "train_curves.png")
+        plot(curve, prior, ROOT / "docs" / "train_curves.png")
         write_section(args.output, "bench_train", md)
         console.print(f"wrote {args.output} and docs/train_curves.png")
     return {"rows": rows, "markdown": md, "states": states, "evals": evals, "prior": prior}
