@@ -224,7 +224,12 @@ def run_curve(run: Path) -> dict | None:
     return {"loss": loss, "val": val}
 
 
-def plot(curve: dict, prior: dict | None, path: Path) -> None:
+def plot(curve: dict, prior: dict | None, path: Path, val_frames: int = 0, all_frames: int = 0) -> None:
+    """Training loss and periodic validation mIoU of every variant; the prior's mIoU as a line.
+
+    ``val_frames`` / ``all_frames``: frames of the periodic validations and of the final scores
+    (the prior is scored on all of them), for the labels.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -233,14 +238,14 @@ def plot(curve: dict, prior: dict | None, path: Path) -> None:
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
     for name, c in curve.items():
         if c["loss"]:
-            a.plot(*zip(*c["loss"]), label=name, lw=1)
+            a.plot(*zip(*c["loss"]), label=name + (" (its own loss)" if name == "fit-loss" else ""), lw=1)
         if c["val"]:
             steps, miou, _ = zip(*c["val"])
             b.plot(steps, miou, marker="o", ms=3, label=name)
     if prior:
-        b.axhline(prior["miou"], color="grey", ls="--", lw=1, label="voxel prior")
+        b.axhline(prior["miou"], color="grey", ls="--", lw=1, label="voxel prior" + (f" ({all_frames} frames)" if all_frames else ""))
     a.set(xlabel="step", ylabel="training loss", yscale="log", title="training loss (10-step records)")
-    b.set(xlabel="step", ylabel="val mIoU", title="validation mIoU (held-out frames)")
+    b.set(xlabel="step", ylabel="val mIoU", title="validation mIoU (" + (f"first {val_frames} " if val_frames else "") + "held-out frames)")
     for ax in (a, b):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
@@ -367,7 +372,7 @@ def main(argv=None) -> dict:
     for r in rows:
         console.print(" | ".join(r))
     if not args.no_write:
-        plot(curve, prior, ROOT / "docs" / "train_curves.png")
+        plot(curve, prior, ROOT / "docs" / "train_curves.png", args.val_frames, args.val_frames_total)
         write_section(args.output, "bench_train", md)
         console.print(f"wrote {args.output} and docs/train_curves.png")
     return {"rows": rows, "markdown": md, "states": states, "evals": evals, "prior": prior}
