@@ -115,7 +115,7 @@ def save_result(args, name: str, state: dict, info: dict) -> dict:
     from quadtk.io.atomic import atomic_path
 
     r = {"variant": name, "steps": args.steps, "stop_step": args.stop_step or None, "step": state.get("step"), "train_seconds": state["train_seconds"],
-         "budget_min": args.budget, "eval": state.get("eval"), "curve": curves(args).get(name),
+         "budget_min": args.budget, "eval": state.get("eval"), "curve": variant_curve(args, name),
          "machine": info, "date": _dt.datetime.now().strftime("%Y-%m-%d %H:%M"),
          "config": variant_config(name, args).to_dict()}
     args.results.mkdir(parents=True, exist_ok=True)
@@ -198,15 +198,23 @@ def prior_baseline(args, log) -> dict:
 
 
 def curves(args) -> dict:
-    """Per variant: ``{"loss": [(step, loss)], "val": [(step, miou, iou)]}``, from its committed
-    result or its run folder's metrics.jsonl, whichever reaches the later step."""
-    out = {}
-    for name in VARIANTS:
-        kept, run = (_result(args, name) or {}).get("curve"), run_curve(args.runs / name)
-        best = max((c for c in (kept, run) if c and c["loss"]), key=lambda c: c["loss"][-1][0], default=kept or run)
-        if best is not None:
-            out[name] = best
-    return out
+    """Per variant with a curve: ``{"loss": [(step, loss)], "val": [(step, miou, iou)]}``."""
+    return {name: c for name in VARIANTS if (c := variant_curve(args, name)) is not None}
+
+
+def variant_curve(args, name: str) -> dict | None:
+    """A variant's curve from its committed result or its run folder's metrics.jsonl, whichever
+    reaches the later step."""
+    kept, run = (_result(args, name) or {}).get("curve"), run_curve(args.runs / name)
+    return max((c for c in (kept, run) if c and c["loss"]), key=lambda c: c["loss"][-1][0], default=kept or run)
+
+
+def _other_loss(name: str) -> bool:
+    """Whether a variant trains with another loss than the default (its loss values are then on
+    another scale)."""
+    from quadtk.model.config import HeadConfig
+
+    return VARIANTS[name].get("head", {}).get("loss", HeadConfig.loss) != HeadConfig.loss
 
 
 def run_curve(run: Path) -> dict | None:
@@ -238,7 +246,7 @@ def plot(curve: dict, prior: dict | None, path: Path, val_frames: int = 0, all_f
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
     for name, c in curve.items():
         if c["loss"]:
-            a.plot(*zip(*c["loss"]), label=name + (" (its own loss)" if name == "fit-loss" else ""), lw=1)
+            a.plot(*zip(*c["loss"]), label=name + (" (its own loss)" if _other_loss(name) else ""), lw=1)
         if c["val"]:
             steps, miou, _ = zip(*c["val"])
             b.plot(steps, miou, marker="o", ms=3, label=name)
