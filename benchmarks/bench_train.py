@@ -47,6 +47,8 @@ VARIANTS = {
     "gaussian": {"shape": "gaussian"},
     "no-prune-split": {"prune_split": {"k": 0}},
     "fit-loss": {"head": {"loss": "fit"}},
+    "rays": {"ray_head": {"enabled": True}},
+    "rays-placed": {"ray_head": {"enabled": True}, "anchors": {"num": 168, "placed": [6, 12]}},
 }
 QUICK_MODEL = {"image_size": [48, 96], "dim": 16, "ffn_dim": 32, "blocks": 1, "neck": {"channels": 16},
                "anchors": {"num": 40}, "attention": {"groups": 2}, "prune_split": {"k": 6, "extra_blocks": 1},

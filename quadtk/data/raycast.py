@@ -143,6 +143,91 @@ def _kernel():
         h ^= h >> ti.u32(16)
         return ti.cast(h & ti.u32(0xFFFFFF), f32) / 16777216.0
 
+    @ti.func
+    def walk(labels: ti.template(), o, d, lo, hi, vs, visible: ti.template(), mark: ti.template()):
+        """3D DDA of the ray ``o + t d`` through the grid: ``(hit, label, entry axis, t, ix, iy, iz)``
+        of the first non-empty voxel; with ``mark``, ``visible`` gets 1 in every voxel visited up to
+        and including it."""
+        X = labels.shape[0]
+        Y = labels.shape[1]
+        Z = labels.shape[2]
+        max_steps = X + Y + Z + _STEP_SLACK
+        vx = vs[0]
+        vy = vs[1]
+        vz = vs[2]
+        # clip the ray to the grid box (slab test)
+        t0 = 0.0
+        t1 = 1e30
+        enter = -1
+        for a in ti.static(range(3)):
+            if ti.abs(d[a]) > 1e-12:
+                ta = (lo[a] - o[a]) / d[a]
+                tb = (hi[a] - o[a]) / d[a]
+                tn = ti.min(ta, tb)
+                if tn > t0:
+                    t0 = tn
+                    enter = a
+                t1 = ti.min(t1, ti.max(ta, tb))
+            elif o[a] < lo[a] or o[a] >= hi[a]:
+                t1 = -1.0
+        hit = 0
+        lab = 0
+        axis = enter
+        t = t0
+        ix = 0
+        iy = 0
+        iz = 0
+        if t0 < t1:
+            p = (o + t0 * d - lo) / vs
+            ix = ti.min(ti.max(ti.cast(ti.floor(p[0]), ti.i32), 0), X - 1)
+            iy = ti.min(ti.max(ti.cast(ti.floor(p[1]), ti.i32), 0), Y - 1)
+            iz = ti.min(ti.max(ti.cast(ti.floor(p[2]), ti.i32), 0), Z - 1)
+            stx = 1 if d[0] > 0 else -1
+            sty = 1 if d[1] > 0 else -1
+            stz = 1 if d[2] > 0 else -1
+            big = 1e30
+            tmx = big
+            tmy = big
+            tmz = big
+            tdx = big
+            tdy = big
+            tdz = big
+            if ti.abs(d[0]) > 1e-12:
+                tmx = (lo[0] + (ix + (1 if d[0] > 0 else 0)) * vx - o[0]) / d[0]
+                tdx = vx / ti.abs(d[0])
+            if ti.abs(d[1]) > 1e-12:
+                tmy = (lo[1] + (iy + (1 if d[1] > 0 else 0)) * vy - o[1]) / d[1]
+                tdy = vy / ti.abs(d[1])
+            if ti.abs(d[2]) > 1e-12:
+                tmz = (lo[2] + (iz + (1 if d[2] > 0 else 0)) * vz - o[2]) / d[2]
+                tdz = vz / ti.abs(d[2])
+            for _ in range(max_steps):
+                if ti.static(mark):
+                    visible[ix, iy, iz] = ti.u8(1)
+                lv = ti.cast(labels[ix, iy, iz], ti.i32)
+                if lv != EMPTY:
+                    hit = 1
+                    lab = lv
+                    break
+                if tmx <= tmy and tmx <= tmz:
+                    t = tmx
+                    ix += stx
+                    tmx += tdx
+                    axis = 0
+                elif tmy <= tmz:
+                    t = tmy
+                    iy += sty
+                    tmy += tdy
+                    axis = 1
+                else:
+                    t = tmz
+                    iz += stz
+                    tmz += tdz
+                    axis = 2
+                if ix < 0 or ix >= X or iy < 0 or iy >= Y or iz < 0 or iz >= Z or t > t1:
+                    break
+        return hit, lab, axis, t, ix, iy, iz
+
     @ti.kernel
     def cast(
         labels: ti.types.ndarray(dtype=ti.u8, ndim=3),
@@ -166,7 +251,6 @@ def _kernel():
         X = labels.shape[0]
         Y = labels.shape[1]
         Z = labels.shape[2]
-        max_steps = X + Y + Z + _STEP_SLACK
         lo = ti.Vector([ox, oy, oz])
         vs = ti.Vector([vx, vy, vz])
         hi = lo + vs * ti.Vector([X, Y, Z])
@@ -183,75 +267,7 @@ def _kernel():
                 cams[n, 9] * u + cams[n, 10] * v + cams[n, 11],
             ])
             dn = d.norm()
-            # clip the ray to the grid box (slab test)
-            t0 = 0.0
-            t1 = 1e30
-            enter = -1
-            for a in ti.static(range(3)):
-                if ti.abs(d[a]) > 1e-12:
-                    ta = (lo[a] - o[a]) / d[a]
-                    tb = (hi[a] - o[a]) / d[a]
-                    tn = ti.min(ta, tb)
-                    if tn > t0:
-                        t0 = tn
-                        enter = a
-                    t1 = ti.min(t1, ti.max(ta, tb))
-                elif o[a] < lo[a] or o[a] >= hi[a]:
-                    t1 = -1.0
-            hit = 0
-            lab = 0
-            axis = enter
-            t = t0
-            ix = 0
-            iy = 0
-            iz = 0
-            if t0 < t1:
-                p = (o + t0 * d - lo) / vs
-                ix = ti.min(ti.max(ti.cast(ti.floor(p[0]), ti.i32), 0), X - 1)
-                iy = ti.min(ti.max(ti.cast(ti.floor(p[1]), ti.i32), 0), Y - 1)
-                iz = ti.min(ti.max(ti.cast(ti.floor(p[2]), ti.i32), 0), Z - 1)
-                stx = 1 if d[0] > 0 else -1
-                sty = 1 if d[1] > 0 else -1
-                stz = 1 if d[2] > 0 else -1
-                big = 1e30
-                tmx = big
-                tmy = big
-                tmz = big
-                tdx = big
-                tdy = big
-                tdz = big
-                if ti.abs(d[0]) > 1e-12:
-                    tmx = (lo[0] + (ix + (1 if d[0] > 0 else 0)) * vx - o[0]) / d[0]
-                    tdx = vx / ti.abs(d[0])
-                if ti.abs(d[1]) > 1e-12:
-                    tmy = (lo[1] + (iy + (1 if d[1] > 0 else 0)) * vy - o[1]) / d[1]
-                    tdy = vy / ti.abs(d[1])
-                if ti.abs(d[2]) > 1e-12:
-                    tmz = (lo[2] + (iz + (1 if d[2] > 0 else 0)) * vz - o[2]) / d[2]
-                    tdz = vz / ti.abs(d[2])
-                for _ in range(max_steps):
-                    lv = ti.cast(labels[ix, iy, iz], ti.i32)
-                    if lv != EMPTY:
-                        hit = 1
-                        lab = lv
-                        break
-                    if tmx <= tmy and tmx <= tmz:
-                        t = tmx
-                        ix += stx
-                        tmx += tdx
-                        axis = 0
-                    elif tmy <= tmz:
-                        t = tmy
-                        iy += sty
-                        tmy += tdy
-                        axis = 1
-                    else:
-                        t = tmz
-                        iz += stz
-                        tmz += tdz
-                        axis = 2
-                    if ix < 0 or ix >= X or iy < 0 or iy >= Y or iz < 0 or iz >= Z or t > t1:
-                        break
+            hit, lab, axis, t, ix, iy, iz = walk(labels, o, d, lo, hi, vs, classes, False)
             col = ti.Vector([0.0, 0.0, 0.0])
             if hit == 1:
                 nrm = ti.Vector([0.0, 0.0, 1.0])  # a ray starting inside a voxel: lit from above
@@ -289,7 +305,27 @@ def _kernel():
             for c in ti.static(range(3)):
                 image[n, i, j, c] = ti.cast(ti.min(ti.max(col[c] * 255.0 + 0.5, 0.0), 255.0), ti.u8)
 
-    return cast
+    @ti.kernel
+    def trace(
+        labels: ti.types.ndarray(dtype=ti.u8, ndim=3),
+        rays: ti.types.ndarray(dtype=f32, ndim=2),
+        classes: ti.types.ndarray(dtype=ti.i16, ndim=1),
+        depth: ti.types.ndarray(dtype=f32, ndim=1),
+        visible: ti.types.ndarray(dtype=ti.u8, ndim=3),
+        ox: f32, oy: f32, oz: f32, vx: f32, vy: f32, vz: f32,
+        mark: ti.template(),
+    ):
+        lo = ti.Vector([ox, oy, oz])
+        vs = ti.Vector([vx, vy, vz])
+        hi = lo + vs * ti.Vector([labels.shape[0], labels.shape[1], labels.shape[2]])
+        for r in range(rays.shape[0]):
+            o = ti.Vector([rays[r, 0], rays[r, 1], rays[r, 2]])
+            d = ti.Vector([rays[r, 3], rays[r, 4], rays[r, 5]])
+            hit, lab, axis, t, ix, iy, iz = walk(labels, o, d, lo, hi, vs, visible, mark)
+            classes[r] = ti.cast(lab if hit == 1 else -1, ti.i16)
+            depth[r] = t if hit == 1 else -1.0
+
+    return cast, trace
 
 
 def camera_table(cameras: Sequence[Camera]) -> np.ndarray:
@@ -362,7 +398,7 @@ def raycast(
     gh = default_ground_height(grid) if ground_height is None else float(ground_height)
 
     ensure("cpu")
-    kernel = _kernel()
+    kernel = _kernel()[0]
     lab = np.ascontiguousarray(labels, dtype=np.uint8)
     n = len(cameras)
     image = np.zeros((n, H, W, 3), dtype=np.uint8)
@@ -381,5 +417,64 @@ def raycast(
     return RenderResult(image, classes, depth, tuple(c.name for c in cameras))
 
 
-__all__ = ["DEFAULT_TEXTURE", "NOISE_COLOUR", "RenderResult", "RenderStyle", "camera_table",
-           "default_ground_height", "raycast"]
+def trace_rays(labels: np.ndarray, grid: GridSpec, origins: np.ndarray, dirs: np.ndarray,
+               visibility: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """First hits of arbitrary rays ``origins + t dirs`` through ``labels``, with the same exact
+    DDA as :func:`raycast`.
+
+    Args:
+        labels: integer ``(X, Y, Z)`` labels 0..17 on ``grid``.
+        origins, dirs: ``(R, 3)`` ray origins and directions in the grid's frame (``t`` is in
+            units of ``dirs``: with directions scaled to a unit optical-axis component, the depth).
+        visibility: also return the voxels some ray visits up to and including its first hit.
+    Returns:
+        ``classes int16 (R,)`` (-1: no hit), ``depth float32 (R,)`` (the ``t`` where the ray
+        enters the hit voxel; ``inf`` for no hit) and ``visible bool (X, Y, Z)`` or None.
+    """
+    from ..ops.runtime import ensure
+
+    labels = np.asarray(labels)
+    if labels.shape != tuple(grid.shape):
+        raise ValueError(f"labels have shape {labels.shape}, the grid {grid.shape}")
+    rays = np.ascontiguousarray(np.concatenate([np.asarray(origins, np.float32).reshape(-1, 3),
+                                                np.asarray(dirs, np.float32).reshape(-1, 3)], 1))
+    ensure("cpu")
+    trace = _kernel()[1]
+    R = rays.shape[0]
+    classes = np.zeros(R, dtype=np.int16)
+    depth = np.zeros(R, dtype=np.float32)
+    visible = np.zeros(labels.shape if visibility else (1, 1, 1), dtype=np.uint8)
+    if R:
+        trace(np.ascontiguousarray(labels, dtype=np.uint8), rays, classes, depth, visible, *grid.origin,
+              *grid.voxel_size, visibility)
+    depth[classes < 0] = math.inf
+    return classes, depth, (visible.astype(bool) if visibility else None)
+
+
+def camera_visibility(labels, grid: GridSpec, lidar2img, image_hw: tuple[int, int],
+                      ray_hw: tuple[int, int] | None = None) -> np.ndarray:
+    """``bool (B, X, Y, Z)``: voxels some camera ray reaches at or before its first hit
+    (:func:`quadtk.core.rays.visibility_mask`, traced with the exact DDA of :func:`trace_rays`).
+
+    Args:
+        labels: ``(B, X, Y, Z)`` labels (array or tensor) on ``grid``.
+        lidar2img: ``(B, N, 4, 4)`` for images of ``image_hw``; ray_hw: rays per camera (default
+            one per pixel).
+    """
+    import torch
+
+    from ..core.rays import ray_grid
+
+    lab = np.asarray(labels.cpu() if isinstance(labels, torch.Tensor) else labels)
+    L = torch.as_tensor(np.asarray(lidar2img.cpu() if isinstance(lidar2img, torch.Tensor) else lidar2img))
+    centres, dirs = ray_grid(L, image_hw, ray_hw or tuple(image_hw))
+    out = np.zeros(lab.shape, dtype=bool)
+    for b in range(lab.shape[0]):
+        o = centres[b][:, None, None, :].expand_as(dirs[b]).reshape(-1, 3).numpy()
+        _, _, vis = trace_rays(lab[b], grid, o, dirs[b].reshape(-1, 3).numpy(), visibility=True)
+        out[b] = vis
+    return out
+
+
+__all__ = ["DEFAULT_TEXTURE", "NOISE_COLOUR", "RenderResult", "RenderStyle", "camera_table", "camera_visibility",
+           "default_ground_height", "raycast", "trace_rays"]

@@ -28,6 +28,7 @@ RESNET_DEPTHS = (18, 34, 50, 101)
 SPARSE_IMPLS = ("auto", "torch", "spconv")
 PRUNE_CRITERIA = ("volume", "opacity_volume")
 ANCHOR_INITS = ("uniform", "file")
+DEPTH_SPACINGS = ("uniform", "increasing")
 
 
 @dataclass(frozen=True)
@@ -89,6 +90,12 @@ class AnchorConfig:
         eps: initial exponents eps1 = eps2 (uniform init).
         opacity: initial opacity (uniform init).
         seed: seeds the positions and semantics of the uniform init.
+        placed: ``(h, w)`` rays per camera from which anchors are **placed per frame** at the
+            depth the ray head predicts (:class:`RayHeadConfig`; needs ``ray_head.enabled``):
+            ``N x h x w`` anchors on top of the ``num`` learned ones, their instance features
+            taken from the image features at the ray and their classes from the ray head's
+            class prediction. ``(0, 0)``: none (the reference's anchors only).
+        placed_scale: initial semi-axes of the placed anchors, metres.
     """
 
     num: int = 1600
@@ -98,8 +105,13 @@ class AnchorConfig:
     eps: float = 1.05
     opacity: float = 0.5
     seed: int = 0
+    placed: tuple[int, int] = (0, 0)
+    placed_scale: float = 1.0
 
     def __post_init__(self) -> None:
+        require(len(self.placed) == 2 and min(self.placed) >= 0 and (min(self.placed) > 0 or max(self.placed) == 0),
+                f"anchors.placed must be (h, w) rays per camera, both >= 1, or (0, 0) for none; got {self.placed}")
+        require(self.placed_scale > 0, f"anchors.placed_scale must be positive, got {self.placed_scale}")
         require(self.init in ANCHOR_INITS, f"anchors.init must be one of {ANCHOR_INITS}, got {self.init!r}")
         require(self.init != "file" or self.file, "anchors.init = 'file' needs anchors.file")
         require(self.num >= 1 or (self.init == "file" and self.num == 0), f"anchors.num must be >= 1, got {self.num}")
@@ -179,6 +191,42 @@ class PruneSplitConfig:
 
 
 @dataclass(frozen=True)
+class RayHeadConfig:
+    """Dense supervision in the image plane: per camera pixel, the depth and class of the first
+    occupied ground-truth voxel along its ray (:mod:`quadtk.data.rays`), predicted from one
+    pyramid level by a light convolutional head (:mod:`quadtk.model.rays`).
+
+    Attributes:
+        enabled: build the head and add its losses to the training loss.
+        level: the pyramid level it reads (0 = the finest); its pixels are the rays.
+        bins: depth bins between ``depth_min`` and ``depth_max`` (plus one "no hit" bin).
+        depth_min, depth_max: the depth range in metres (along the optical axis).
+        spacing: ``increasing`` (bins widen linearly with depth) or ``uniform``.
+        depth_weight, class_weight: weights of the depth cross-entropy (bins + no hit) and of the
+            first-hit class cross-entropy (rays that hit, noise ignored).
+        step: marching step of the targets, metres.
+    """
+
+    enabled: bool = False
+    level: int = 0
+    bins: int = 32
+    depth_min: float = 1.0
+    depth_max: float = 60.0
+    spacing: str = "increasing"
+    depth_weight: float = 1.0
+    class_weight: float = 1.0
+    step: float = 0.25
+
+    def __post_init__(self) -> None:
+        require(self.level >= 0, f"ray_head.level must be >= 0, got {self.level}")
+        require(self.bins >= 1, f"ray_head.bins must be >= 1, got {self.bins}")
+        require(0 <= self.depth_min < self.depth_max, f"ray_head needs 0 <= depth_min < depth_max, got {self.depth_min}, {self.depth_max}")
+        require(self.spacing in DEPTH_SPACINGS, f"ray_head.spacing must be one of {DEPTH_SPACINGS}, got {self.spacing!r}")
+        require(self.depth_weight >= 0 and self.class_weight >= 0, "ray_head weights must be >= 0")
+        require(self.step > 0, f"ray_head.step must be positive, got {self.step}")
+
+
+@dataclass(frozen=True)
 class HeadConfig:
     """The decoder: the mixture op on a voxel grid, and the training loss.
 
@@ -230,12 +278,17 @@ class ModelConfig:
     sparse_conv: SparseConvConfig = field(default_factory=SparseConvConfig)
     prune_split: PruneSplitConfig = field(default_factory=PruneSplitConfig)
     head: HeadConfig = field(default_factory=HeadConfig)
+    ray_head: RayHeadConfig = field(default_factory=RayHeadConfig)
 
     def __post_init__(self) -> None:
         require(self.shape in SHAPES, f"shape must be one of {SHAPES}, got {self.shape!r}")
         require(len(self.image_size) == 2 and min(self.image_size) >= 32, f"image_size must be (H, W) >= 32, got {self.image_size}")
         require(self.dim >= 1 and self.ffn_dim >= 1 and self.blocks >= 1, "dim, ffn_dim and blocks must be >= 1")
         require(self.dim % self.attention.groups == 0, f"dim {self.dim} must be divisible by attention.groups {self.attention.groups}")
+        require(self.ray_head.level < self.neck.levels,
+                f"ray_head.level {self.ray_head.level} must be below the neck's {self.neck.levels} levels")
+        require(max(self.anchors.placed) == 0 or self.ray_head.enabled,
+                "anchors.placed needs ray_head.enabled (the placed anchors sit at its predicted depths)")
         require(self.head.supervise_last <= self.num_blocks,
                f"head.supervise_last ({self.head.supervise_last}) exceeds the {self.num_blocks} blocks")
 
@@ -335,5 +388,5 @@ def from_overrides(d: dict, base: ModelConfig | None = None) -> ModelConfig:
 
 __all__ = [
     "AnchorConfig", "AttentionConfig", "BackboneConfig", "HeadConfig", "ModelConfig", "NeckConfig",
-    "PRESETS", "PruneSplitConfig", "SparseConvConfig", "from_overrides", "preset",
+    "PRESETS", "PruneSplitConfig", "RayHeadConfig", "SparseConvConfig", "from_overrides", "preset",
 ]

@@ -38,6 +38,7 @@ from .blocks import EncoderBlock
 from .config import ModelConfig
 from .head import OccupancyHead
 from .prune_split import prune_and_split
+from .rays import PlacedAnchors, RayHead, RayPrediction, ray_loss
 
 
 @dataclass
@@ -48,11 +49,15 @@ class ModelOutput:
         layers: every block's superquadrics ``(B, P)``, in order (the last is the prediction).
         prune_split: ``(source, side)`` of the pruning-and-splitting step (``(B, P)`` each), or None.
         timings: seconds spent in ``backbone`` (trunk + neck) and ``encoder`` when timing was asked for.
+        rays: the ray head's prediction (``ray_head.enabled``), else None.
+        lidar2img: the projections the output was computed for (the ray loss marches them).
     """
 
     layers: list[Superquadrics]
     prune_split: tuple[torch.Tensor, torch.Tensor] | None = None
     timings: dict[str, float] = field(default_factory=dict)
+    rays: RayPrediction | None = None
+    lidar2img: torch.Tensor | None = None
 
     @property
     def final(self) -> Superquadrics:
@@ -83,6 +88,9 @@ class QuadricFormer(nn.Module):
         self.anchors = Anchors(anchor_cfg, cfg.head.grid, cfg.head.ranges, cfg.dim, cfg.shape == "gaussian", num_classes)
         self.blocks = nn.ModuleList(EncoderBlock(cfg, num_classes, cams) for _ in range(cfg.num_blocks))
         self.head = OccupancyHead(cfg.head)
+        self.ray_head = RayHead(cfg.dim, cfg.ray_head, num_classes) if cfg.ray_head.enabled else None
+        self.placed = (PlacedAnchors(cfg.dim, cfg.anchors, cfg.ray_head, cfg.head.grid, cfg.shape == "gaussian")
+                       if max(cfg.anchors.placed) > 0 else None)
         self.weights_report = None
         if pretrained and cfg.backbone.weights:
             self.weights_report = load_backbone_weights(self.backbone, cfg.backbone.weights)
@@ -90,7 +98,8 @@ class QuadricFormer(nn.Module):
     # -- parts ------------------------------------------------------------------------------
     @property
     def num_primitives(self) -> int:
-        return self.anchors.num
+        """P: the learned anchors plus those placed per frame on camera rays."""
+        return self.anchors.num + (self.placed.count(self.cams) if self.placed is not None else 0)
 
     def image_features(self, images: torch.Tensor) -> list[torch.Tensor]:
         """``(B, N, 3, H, W)`` → L maps ``(B, N, D, h_l, w_l)``."""
@@ -115,6 +124,14 @@ class QuadricFormer(nn.Module):
         t1 = time.perf_counter()
         hw = tuple(images.shape[-2:])
         sq, x = self.anchors(images.shape[0])
+        rays = None
+        if self.ray_head is not None:
+            level = maps[self.cfg.ray_head.level]
+            rays = self.ray_head(level, hw)
+            if self.placed is not None:
+                placed_sq, placed_x = self.placed(rays, level, lidar2img)
+                sq = Superquadrics(**{k: torch.cat([v, placed_sq.tensors()[k].to(v.dtype)], 1) for k, v in sq.tensors().items()})
+                x = torch.cat([x, placed_x], 1)
         layers, plan = [], None
         for i, block in enumerate(self.blocks):
             if i == self.cfg.blocks and self.cfg.prune_split.k > 0:
@@ -122,18 +139,25 @@ class QuadricFormer(nn.Module):
             sq, x = block(sq, x, maps, lidar2img, hw)
             layers.append(sq)
         timings = {"backbone": t1 - t0, "encoder": time.perf_counter() - t1} if timed else {}
-        return ModelOutput(layers=layers, prune_split=plan, timings=timings)
+        return ModelOutput(layers=layers, prune_split=plan, timings=timings, rays=rays, lidar2img=lidar2img)
 
     def supervised(self, out: ModelOutput) -> list[Superquadrics]:
         return out.layers[-self.cfg.head.supervise_last:]
 
     def loss(self, out: ModelOutput, labels: torch.Tensor, mask: torch.Tensor | None = None) -> dict:
-        """``{"loss": total, "layers": [per supervised block], "occupancy": last MixtureOutput}``."""
+        """``{"loss": total, "layers": [per supervised block], "occupancy": last MixtureOutput,
+        "rays": {"depth", "class"} or None}``; the total adds the ray head's weighted terms."""
         terms, occ = [], None
         for sq in self.supervised(out):
             occ = self.head(sq)
             terms.append(self.head.loss(occ, labels, mask))
-        return {"loss": torch.stack(terms).sum(), "layers": [t.detach() for t in terms], "occupancy": occ}
+        total, rays = torch.stack(terms).sum(), None
+        if out.rays is not None:
+            c = self.cfg.ray_head
+            r = ray_loss(out.rays, labels, self.cfg.head.grid, out.lidar2img, c)
+            total = total + c.depth_weight * r["depth"] + c.class_weight * r["class"]
+            rays = {k: v.detach() for k, v in r.items()}
+        return {"loss": total, "layers": [t.detach() for t in terms], "occupancy": occ, "rays": rays}
 
     @torch.no_grad()
     def predict(self, images: torch.Tensor, lidar2img: torch.Tensor) -> tuple[Superquadrics, MixtureOutput]:

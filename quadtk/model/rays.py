@@ -1,0 +1,145 @@
+"""The ray head (depth and class per image ray) and the anchors it places per frame.
+
+**Ray head** (:class:`RayHead`, settings :class:`~quadtk.model.config.RayHeadConfig`): on one
+pyramid level, a 3x3 convolution, ReLU and a 1x1 convolution predict for every feature pixel —
+one camera ray through the pixel's centre — a distribution over ``K`` depth bins plus a "no hit"
+bin (:class:`quadtk.core.rays.DepthBins`) and the class (0..16) of the first occupied voxel.
+Its targets come from the ground-truth grid itself (:func:`quadtk.core.rays.first_hits`, marched
+from the same ``lidar2img`` the network sees), so the trunk gets a dense, per-pixel signal from the
+first step without LiDAR or extra labels; :func:`ray_loss` scores it (cross-entropy on the bins;
+cross-entropy on the class where the ray hit something that is not noise).
+
+**Placed anchors** (:func:`placed_anchors`, ``anchors.placed = (h, w)``): for ``h x w`` rays per
+camera (cell centres of the image, as :func:`quadtk.core.rays.ray_grid`), the head's outputs and
+the image features are sampled bilinearly at the ray, and one superquadric is put on the ray at
+the centre of its most likely depth bin (the farthest bin's end where "no hit" is most likely),
+clamped into the grid, with the predicted class distribution, semi-axes ``placed_scale``,
+identity rotation and the anchors' exponents and opacity. Its instance feature is a linear map
+of the image feature at the ray. The placement itself carries no gradient (the depth head learns
+from its own loss, as GaussianFormer-2's lifter does); the features do, into the trunk.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from ..core.classes import NOISE, NUM_SEMANTIC
+from ..core.grid import GridSpec
+from ..core.rays import DepthBins, first_hits, ray_grid
+from ..core.superquadrics import Superquadrics
+from .config import AnchorConfig, RayHeadConfig
+
+
+def depth_bins(cfg: RayHeadConfig) -> DepthBins:
+    return DepthBins(cfg.bins, cfg.depth_min, cfg.depth_max, cfg.spacing)
+
+
+@dataclass
+class RayPrediction:
+    """What the ray head predicts for ``(h, w)`` rays per camera.
+
+    Attributes:
+        depth: ``(B, N, K + 1, h, w)`` logits over the depth bins and "no hit" (last).
+        classes: ``(B, N, C, h, w)`` logits of the first hit's class.
+        image_hw: ``(H, W)`` of the images the rays go through.
+    """
+
+    depth: torch.Tensor
+    classes: torch.Tensor
+    image_hw: tuple[int, int]
+
+
+class RayHead(nn.Module):
+    """``(B, N, D, h, w)`` features of one level → :class:`RayPrediction` (module docstring)."""
+
+    def __init__(self, dim: int, cfg: RayHeadConfig, num_classes: int = NUM_SEMANTIC):
+        super().__init__()
+        self.cfg, self.num_classes = cfg, num_classes
+        self.net = nn.Sequential(nn.Conv2d(dim, dim, 3, padding=1), nn.ReLU(inplace=True),
+                                 nn.Conv2d(dim, cfg.bins + 1 + num_classes, 1))
+
+    def forward(self, fmap: torch.Tensor, image_hw: tuple[int, int]) -> RayPrediction:
+        B, N = fmap.shape[:2]
+        out = self.net(fmap.flatten(0, 1)).unflatten(0, (B, N))
+        k = self.cfg.bins + 1
+        return RayPrediction(out[:, :, :k], out[:, :, k:], tuple(image_hw))
+
+
+def ray_loss(pred: RayPrediction, labels: torch.Tensor, grid: GridSpec, lidar2img: torch.Tensor,
+             cfg: RayHeadConfig) -> dict[str, torch.Tensor]:
+    """``{"depth", "class"}`` losses of the ray head against the first hits in ``labels``.
+
+    Args:
+        pred: the head's output for the images of ``lidar2img (B, N, 4, 4)``.
+        labels: ``(B, X, Y, Z)`` ground truth on ``grid``.
+    """
+    h, w = pred.depth.shape[-2:]
+    with torch.no_grad():
+        hits = first_hits(labels, grid, lidar2img, pred.image_hw, (h, w), step=cfg.step)
+        target_bin = depth_bins(cfg).index(hits.depth)  # (B, N, h, w), K = no hit
+    depth = F.cross_entropy(pred.depth.flatten(0, 1).float(), target_bin.flatten(0, 1))
+    cls_target = torch.where(hits.hit & (hits.classes != NOISE), hits.classes, torch.full_like(hits.classes, -100))
+    if (cls_target >= 0).any():
+        cls = F.cross_entropy(pred.classes.flatten(0, 1).float(), cls_target.flatten(0, 1), ignore_index=-100)
+    else:
+        cls = pred.classes.sum() * 0.0
+    return {"depth": depth, "class": cls}
+
+
+def _sample(maps: torch.Tensor, ray_hw: tuple[int, int]) -> torch.Tensor:
+    """Bilinear samples ``(B, N, C, h, w)`` of ``(B, N, C, h_l, w_l)`` maps at the centres of an
+    ``(h, w)`` grid of image cells (``align_corners=False`` keeps centres on centres)."""
+    B, N, C = maps.shape[:3]
+    h, w = ray_hw
+    ys = (torch.arange(h, device=maps.device, dtype=maps.dtype) + 0.5) / h * 2 - 1
+    xs = (torch.arange(w, device=maps.device, dtype=maps.dtype) + 0.5) / w * 2 - 1
+    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+    g = torch.stack([gx, gy], -1).expand(B * N, h, w, 2)
+    return F.grid_sample(maps.flatten(0, 1), g, mode="bilinear", padding_mode="border",
+                         align_corners=False).unflatten(0, (B, N))
+
+
+class PlacedAnchors(nn.Module):
+    """Anchors placed per frame on camera rays at the predicted depths (module docstring)."""
+
+    def __init__(self, dim: int, anchors: AnchorConfig, ray_cfg: RayHeadConfig, grid: GridSpec, gaussian: bool):
+        super().__init__()
+        self.cfg, self.grid, self.gaussian = anchors, grid, gaussian
+        self.bins = depth_bins(ray_cfg)
+        self.feature = nn.Linear(dim, dim)
+
+    def count(self, cams: int) -> int:
+        return cams * self.cfg.placed[0] * self.cfg.placed[1]
+
+    def forward(self, pred: RayPrediction, fmap: torch.Tensor, lidar2img: torch.Tensor) -> tuple[Superquadrics, torch.Tensor]:
+        """``(Superquadrics (B, M), features (B, M, D))`` with ``M = N h w``, from the ray head's
+        prediction and the ``(B, N, D, h_l, w_l)`` features it was made from."""
+        B, N = lidar2img.shape[:2]
+        hw = tuple(self.cfg.placed)
+        with torch.no_grad():
+            depth_p = torch.softmax(_sample(pred.depth.float(), hw), dim=2)  # (B, N, K + 1, h, w)
+            cls_p = torch.softmax(_sample(pred.classes.float(), hw), dim=2)  # (B, N, C, h, w)
+            centres = torch.cat([self.bins.centres(depth_p.device), self.bins.edges(depth_p.device)[-1:]])
+            depth = centres[depth_p.argmax(2)]  # (B, N, h, w)
+            origin, dirs = ray_grid(lidar2img, pred.image_hw, hw)
+            means = origin[:, :, None, None, :] + depth[..., None] * dirs  # (B, N, h, w, 3)
+            lo = torch.tensor(self.grid.origin, device=means.device)
+            hi = torch.tensor(self.grid.upper, device=means.device)
+            means = torch.maximum(torch.minimum(means, hi - 1e-3), lo + 1e-3).reshape(B, -1, 3)
+            sem = cls_p.permute(0, 1, 3, 4, 2).reshape(B, means.shape[1], -1)
+        feats = _sample(fmap, hw).permute(0, 1, 3, 4, 2).reshape(B, means.shape[1], -1)
+        M, dt = means.shape[1], fmap.dtype
+        ones = torch.ones(B, M, dtype=dt, device=means.device)
+        quats = torch.zeros(B, M, 4, dtype=dt, device=means.device)
+        quats[..., 0] = 1
+        eps = 1.0 if self.gaussian else self.cfg.eps
+        sq = Superquadrics(means=means.to(dt), scales=torch.full((B, M, 3), self.cfg.placed_scale, dtype=dt, device=means.device),
+                           quats=quats, eps1=ones * eps, eps2=ones * eps, opacity=ones * self.cfg.opacity, semantics=sem.to(dt))
+        return sq, self.feature(feats)
+
+
+__all__ = ["PlacedAnchors", "RayHead", "RayPrediction", "depth_bins", "ray_loss"]

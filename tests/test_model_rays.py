@@ -1,0 +1,88 @@
+"""The ray head and the anchors it places: settings, placement on the rays, gradients, overfitting."""
+
+import torch
+
+from quadtk.core.rays import ray_grid
+from quadtk.model import ModelConfig, QuadricFormer
+from quadtk.model.rays import depth_bins
+from tests.test_model_quadricformer import GRID, H, W, micro, random_labels, rig_inputs
+
+RAYS = {"enabled": True, "bins": 12, "depth_max": 30.0}
+
+
+def rays_model(placed=(3, 4), num=20, **over):
+    return QuadricFormer(micro(ray_head=RAYS, anchors={"num": num, "scale": 1.0, "placed": list(placed)}, **over))
+
+
+def test_ray_options_round_trip_through_settings_files(tmp_path):
+    cfg = micro(ray_head={**RAYS, "spacing": "uniform", "depth_weight": 0.5}, anchors={"num": 8, "placed": [2, 3],
+                                                                                         "placed_scale": 0.7})
+    for name in ("m.json", "m.toml"):
+        cfg.save(tmp_path / name)
+        back = ModelConfig.from_file(tmp_path / name)
+        assert back == cfg and back.anchors.placed == (2, 3) and back.ray_head.spacing == "uniform"
+
+
+def test_placed_anchors_need_the_ray_head():
+    import pytest
+
+    with pytest.raises(ValueError, match="needs ray_head.enabled"):
+        micro(anchors={"num": 8, "placed": [2, 3]})
+
+
+def test_placed_anchors_lie_on_their_rays_at_the_predicted_depth():
+    torch.manual_seed(0)
+    model = rays_model(placed=(3, 4)).eval()
+    assert model.num_primitives == 20 + 6 * 3 * 4
+    bins = depth_bins(model.cfg.ray_head)
+    j = 2  # make the head predict bin j everywhere
+    last = model.ray_head.net[-1]
+    torch.nn.init.zeros_(last.weight)
+    with torch.no_grad():
+        last.bias.zero_()
+        last.bias[j] = 10.0
+    images, l2i = rig_inputs(1)
+    out = model(images, l2i)
+    rays = out.rays
+    assert rays.depth.shape[2] == model.cfg.ray_head.bins + 1
+    sq, _ = model.placed(rays, model.image_features(images)[0], l2i)
+    c, d = ray_grid(l2i, (H, W), (3, 4))
+    want = (c[:, :, None, None] + float(bins.centres()[j]) * d).reshape(1, -1, 3)
+    lo, hi = torch.tensor(GRID.origin), torch.tensor(GRID.upper)
+    inside = ((want > lo + 1e-3) & (want < hi - 1e-3)).all(-1)
+    assert inside.sum() >= 6  # some rays' points at that depth are inside the small grid
+    torch.testing.assert_close(sq.means[inside], want[inside], atol=1e-4, rtol=0)
+    assert ((sq.means >= lo) & (sq.means <= hi)).all()  # the others are clamped into it
+    torch.testing.assert_close(sq.semantics.sum(-1), torch.ones(1, 72))
+
+
+def test_ray_losses_reach_the_trunk_and_a_micro_run_overfits_one_frame():
+    torch.manual_seed(0)
+    model = rays_model()
+    images, l2i = rig_inputs(1)
+    labels = random_labels(1)
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
+    first = None
+    for step in range(30):
+        out = model(images, l2i)
+        L = model.loss(out, labels)
+        opt.zero_grad()
+        L["loss"].backward()
+        if step == 0:
+            first = {k: float(v) for k, v in L["rays"].items()} | {"loss": float(L["loss"].detach())}
+            assert model.backbone.conv1.weight.grad.abs().sum() > 0
+            assert model.placed.feature.weight.grad.abs().sum() > 0
+            assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+        opt.step()
+    last = {k: float(v) for k, v in L["rays"].items()} | {"loss": float(L["loss"].detach())}
+    assert last["depth"] < 0.6 * first["depth"] and last["class"] < 0.6 * first["class"]
+    assert last["loss"] < 0.6 * first["loss"]
+
+
+def test_state_dict_round_trip_with_the_ray_head():
+    torch.manual_seed(0)
+    a = rays_model().eval()
+    b = rays_model().eval()
+    b.load_state_dict(a.state_dict())
+    images, l2i = rig_inputs(1)
+    torch.testing.assert_close(a(images, l2i).final.means, b(images, l2i).final.means)

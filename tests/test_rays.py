@@ -1,0 +1,128 @@
+"""Camera rays through hand-made grids: first-hit depth and class, visibility, depth bins; the ray
+head's targets and the anchors it places."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from quadtk import GridSpec
+from quadtk.core.rays import DepthBins, first_hits, ray_grid, visibility_mask
+from quadtk.data.cameras import Camera
+
+GRID = GridSpec((0.0, -8.0, -2.0), 0.5, (40, 32, 8))  # x 0..20, y -8..8, z -2..2 m
+H, W = 24, 32
+
+
+def forward_camera(x0=0.25) -> torch.Tensor:
+    """``(1, 1, 4, 4)``: a camera at (x0, 0, 0) looking along +x (image x = -y, image y = -z)."""
+    rot = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # camera axes -> LiDAR
+    K = np.array([[20.0, 0.0, W / 2], [0.0, 20.0, H / 2], [0.0, 0.0, 1.0]])
+    cam = Camera("front", K, rot, np.array([x0, 0.0, 0.0]), H, W)
+    return torch.from_numpy(cam.lidar2img).float()[None, None]
+
+
+def wall_grid(x_index=20, label=15, z_top=6):
+    """Empty grid with a wall of ``label`` filling the plane ``i = x_index`` below ``k = z_top``."""
+    lab = torch.full((1, *GRID.shape), 17, dtype=torch.long)
+    lab[0, x_index, :, :z_top] = label
+    return lab
+
+
+def test_rays_start_at_the_camera_and_reach_depth_along_the_axis():
+    L = forward_camera(0.25)
+    c, d = ray_grid(L, (H, W), (H, W))
+    torch.testing.assert_close(c[0, 0], torch.tensor([0.25, 0.0, 0.0]))
+    # every ray advances one metre along the optical axis (+x) per unit of depth
+    torch.testing.assert_close(d[..., 0], torch.ones_like(d[..., 0]))
+    # the point at depth 5 of each ray projects back to its pixel centre at depth 5
+    p = c[:, :, None, None] + 5.0 * d
+    hom = torch.cat([p, torch.ones_like(p[..., :1])], -1)
+    img = torch.einsum("ij,hwj->hwi", L[0, 0], hom[0, 0])
+    torch.testing.assert_close(img[..., 2], torch.full((H, W), 5.0))
+    u = img[..., 0] / img[..., 2]
+    torch.testing.assert_close(u[0], torch.arange(W, dtype=torch.float32) + 0.5, atol=1e-4, rtol=0)
+
+
+def test_a_wall_at_a_known_depth_gives_that_depth_and_class_where_it_is_seen():
+    lab = wall_grid(x_index=20, label=15, z_top=6)  # wall face at x = 10 m, top at z = 1 m
+    hits = first_hits(lab, GRID, forward_camera(0.25), (H, W), (H, W), step=0.1)
+    face = 10.0 - 0.25  # depth of the wall's face from the camera
+    c, d = ray_grid(forward_camera(0.25), (H, W), (H, W))
+    at_wall = (c[:, :, None, None] + face * d)[0, 0]  # (H, W, 3): where each ray meets the face's plane
+    z_at_wall = at_wall[..., 2]
+    inside = (at_wall[..., 1].abs() < 8.0 - 0.05) & (z_at_wall > -2.0 + 0.05)
+    sees = inside & (z_at_wall < 1.0 - 0.05)  # rays reaching the face below the wall's top
+    assert sees.any() and (~sees).any()
+    got = hits.depth[0, 0]
+    assert (hits.classes[0, 0][sees] == 15).all()
+    assert ((got[sees] - face).abs() <= 0.1 + 1e-4).all()
+    # rays above the wall leave the grid without a hit: marked, depth inf
+    over = z_at_wall > 1.0 + 0.6
+    assert over.any()
+    assert (hits.classes[0, 0][over] == -1).all() and torch.isinf(got[over]).all()
+    assert not hits.hit[0, 0][over].any()
+
+
+def _torch_visibility(lab, L):
+    return visibility_mask(lab, GRID, L, (H, W), step=0.1)
+
+
+def _taichi_visibility(lab, L):
+    from quadtk.data.raycast import camera_visibility
+
+    return torch.from_numpy(camera_visibility(lab, GRID, L, (H, W)))
+
+
+@pytest.mark.parametrize("impl", [_torch_visibility, _taichi_visibility], ids=["torch", "taichi"])
+def test_a_box_behind_a_wall_is_not_visible_and_one_in_front_is(impl):
+    lab = wall_grid(x_index=20, label=15, z_top=8)  # a wall of the grid's full height
+    lab[0, 30:34, 14:18, 0:4] = 4  # a car behind the wall
+    lab[0, 8:12, 14:18, 0:4] = 1  # a barrier in front of it
+    vis = impl(lab, forward_camera(0.25))[0]
+    assert not vis[30:34, 14:18, 0:4].any()  # hidden behind the wall
+    assert not vis[21:].any()  # nothing behind the wall is seen
+    assert vis[8, 15:17, 1:3].all()  # the barrier's front face
+    assert not vis[11, 15:17, 1:3].any()  # its back, behind its front
+    assert vis[20, 4:28, 1:7].any()  # the wall where the barrier does not hide it
+    assert vis[2:8, 16, 3].all()  # the empty air between the camera and the barrier
+
+
+def test_depth_bins_cover_the_range_and_mark_misses():
+    b = DepthBins(8, 1.0, 41.0, "increasing")
+    e = b.edges()
+    assert e[0] == 1.0 and math.isclose(float(e[-1]), 41.0, rel_tol=1e-6)
+    widths = e[1:] - e[:-1]
+    assert (widths[1:] > widths[:-1]).all()  # finer near the camera
+    d = torch.tensor([0.5, 1.0, float(e[3]) + 1e-3, 40.9, 41.5, math.inf])
+    assert b.index(d).tolist() == [0, 0, 3, 7, 8, 8]
+    u = DepthBins(4, 0.0, 8.0, "uniform")
+    assert u.index(torch.tensor([1.9, 2.1, 7.99])).tolist() == [0, 1, 3]
+    with pytest.raises(ValueError, match="min < max"):
+        DepthBins(4, 5.0, 1.0)
+
+
+def test_rays_check_their_inputs():
+    with pytest.raises(ValueError, match="labels must be"):
+        first_hits(torch.zeros(1, 3, 3, 3, dtype=torch.long), GRID, forward_camera(), (H, W), (2, 2))
+    with pytest.raises(ValueError, match="lidar2img must be"):
+        first_hits(wall_grid(), GRID, torch.eye(4)[None], (H, W), (2, 2))
+
+
+def test_the_exact_tracer_and_the_marcher_agree_on_first_hits():
+    from quadtk.data.raycast import trace_rays
+
+    lab = wall_grid(x_index=20, label=15, z_top=6)
+    lab[0, 8:12, 10:16, 0:5] = 4
+    L = forward_camera(0.25)
+    hits = first_hits(lab, GRID, L, (H, W), (H, W), step=0.05)
+    c, d = ray_grid(L, (H, W), (H, W))
+    cls, depth, vis = trace_rays(lab[0].numpy(), GRID, c[0].expand(H * W, 3).numpy(), d[0].reshape(-1, 3).numpy())
+    assert vis is None
+    same = torch.from_numpy(cls.astype(np.int64)) == hits.classes.reshape(-1)
+    assert same.float().mean() > 0.97  # rays that only clip a voxel's corner may differ
+    both = torch.isfinite(torch.from_numpy(depth)) & same & hits.hit.reshape(-1)
+    # the tracer's depth is where the ray enters the voxel; the marcher's first sample is at most one step later
+    diff = hits.depth.reshape(-1)[both] - torch.from_numpy(depth)[both]
+    assert (diff >= -1e-4).all() and (diff <= 0.05 + 1e-4).all()
