@@ -162,21 +162,23 @@ def train_variant(name: str, args, deadline: float, log) -> dict:
 
 def evaluate_variant(name: str, args, log) -> dict:
     """Score the variant's last checkpoint on every validation frame (cached in bench_state.json)."""
-    from quadtk.train import evaluate, model_predictor
+    from quadtk.train import evaluate, mean_colour, model_predictor
     from quadtk.train.data import open_dataset, resolve_splits
     from quadtk.train.predict import load_model
 
     run = args.runs / name
     state = _state(run)
     ckpt_path = run / "checkpoints" / "last.pt"
-    if "eval" in state and state["eval"].get("step") == state.get("step"):
+    if "eval" in state and state["eval"].get("step") == state.get("step") and "miou_mean_colour" in state["eval"]:
         return state["eval"]
     model, cfg, ckpt = load_model(ckpt_path)
     _, val = resolve_splits(cfg.data, cfg.model.head.grid, log=log)
     ds = open_dataset(val, cfg.data, cfg.model.image_size)
     log(f"{name}: evaluating step {ckpt['step']} on {len(ds)} frames")
-    res = evaluate(model_predictor(model, "cpu"), ds)
-    state["eval"] = {"step": ckpt["step"], **res.to_dict()}
+    res = evaluate(model_predictor(model, "cpu"), ds, visible=True)
+    flat = evaluate(mean_colour(model_predictor(model, "cpu")), ds)
+    state["eval"] = {"step": ckpt["step"], **res.to_dict(), "miou_mean_colour": flat.metrics.miou,
+                     "iou_mean_colour": flat.metrics.iou}
     _save_state(run, state)
     return state["eval"]
 
@@ -187,12 +189,12 @@ def prior_baseline(args, log) -> dict:
 
     cfg = variant_config("superquadric", args)
     path = args.results / "prior.json"
-    if path.exists():
-        return json.loads(path.read_text())
+    if path.exists() and "visible" in (kept := json.loads(path.read_text())):
+        return kept
     train_infos, val_infos = resolve_splits(cfg.data, cfg.model.head.grid, log=log)
     log("voxel prior: counting the training labels")
     prior = VoxelPrior.fit(open_dataset(train_infos, cfg.data, cfg.model.image_size))
-    res = evaluate(prior, open_dataset(val_infos, cfg.data, cfg.model.image_size))
+    res = evaluate(prior, open_dataset(val_infos, cfg.data, cfg.model.image_size), visible=True)
     out = res.to_dict()
     args.results.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=2) + "\n")
@@ -286,15 +288,29 @@ def val_table(curve: dict) -> list[str]:
             *(f"| {s} | " + " | ".join(cell(at[n].get(s)) for n in names) + " |" for s in steps)]
 
 
+#: Classes shown in their own columns of the table.
+SHOWN_CLASSES = ("car", "pedestrian", "manmade", "vegetation")
+
+
+def _scores(ev: dict | None) -> list[str]:
+    """IoU, mIoU, the shown classes, the visible-voxel IoU / mIoU and the mean-colour mIoU of an eval."""
+    ev = ev or {}
+    per, vis = ev.get("per_class_iou") or {}, ev.get("visible") or {}
+    return [_f(ev.get("iou")), _f(ev.get("miou")), *(_f(per.get(c), 3) for c in SHOWN_CLASSES),
+            _f(vis.get("iou")), _f(vis.get("miou")), _f(ev.get("miou_mean_colour"))]
+
+
 def report(args, info, states, evals, prior, cmd, curve: dict | None = None) -> tuple[list[list[str]], str]:
     rows = []
     for name in VARIANTS:
         st, ev = states.get(name, {}), evals.get(name)
-        rows.append([name, str(st.get("step", 0)), f"{st.get('train_seconds', 0) / 60:.1f}", "yes" if st.get("done") else "no",
-                     _f(ev and ev["iou"]), _f(ev and ev["miou"]), _f(ev and ev["latency_s"], 3)])
+        per_step = st.get("train_seconds", 0) / st["step"] if st.get("step") else None
+        rows.append([name, str(st.get("step", 0)), f"{st.get('train_seconds', 0) / 60:.1f}", _f(per_step, 2),
+                     "yes" if st.get("done") else "no", *_scores(ev), _f(ev and ev["latency_s"], 3)])
     if prior:
-        rows.append(["voxel prior (no images)", "—", "—", "—", _f(prior["iou"]), _f(prior["miou"]), "—"])
-    headers = ["variant", "steps", "train min", "finished", "val IoU", "val mIoU", "eval s/frame"]
+        rows.append(["voxel prior (no images)", "—", "—", "—", "—", *_scores(prior)[:-1], "—", "—"])
+    headers = ["variant", "steps", "train min", "s/step", "finished", "IoU", "mIoU", *SHOWN_CLASSES,
+               "visible IoU", "visible mIoU", "mIoU, mean-colour images", "eval s/frame"]
     date = _dt.datetime.now().strftime("%Y-%m-%d %H:%M")
     lines = [
         MARK_START,

@@ -13,7 +13,8 @@ from ._common import ProgressBar, console, fail
 HELP = (
     "Evaluate a checkpoint: SurroundOcc IoU (occupied vs empty) and mIoU over classes 1-16, a per-class "
     "table, inference latency (median over frames, batch 1, warm) and peak memory. The Occ3D camera mask "
-    "restricts the metric when the data has one. Writes the figures as JSON."
+    "restricts the metric when the data has one. The same figures over the camera-visible voxels (reached by "
+    "some camera ray at or before its first occupied voxel) follow, unless --no-visible. Writes the figures as JSON."
 )
 
 
@@ -29,6 +30,8 @@ def eval_command(
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="JSON file (default: RUN/eval/<split>-step<N>.json).")] = None,
     device: Annotated[str, typer.Option(help="auto (default), cpu or cuda.")] = "auto",
     threads: Annotated[Optional[int], typer.Option(help="CPU threads (default QUADTK_THREADS or all cores).")] = None,
+    visible: Annotated[bool, typer.Option("--visible/--no-visible",
+                                          help="Also score the camera-visible voxels (ray-traced per frame).")] = True,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar or table.")] = False,
 ) -> None:
     from quadtk.io.atomic import atomic_path
@@ -48,7 +51,7 @@ def eval_command(
     infos = data if data is not None else resolve_splits(cfg.data, cfg.model.head.grid, log=console.print)[split == "val"]
     dataset = open_dataset(Path(infos), cfg.data, cfg.model.image_size)
     with ProgressBar("eval", len(dataset) if not frames else min(frames, len(dataset)), quiet) as bar:
-        res = evaluate(model_predictor(model, dev), dataset, frames=frames, device=dev,
+        res = evaluate(model_predictor(model, dev), dataset, frames=frames, device=dev, visible=visible,
                        progress=lambda done, total: bar.update(done))
     report = {"checkpoint": str(checkpoint), "step": ckpt["step"], "data": str(infos), "device": dev, **res.to_dict()}
     target = out or _default_out(Path(checkpoint), "val" if data is None and split == "val" else Path(infos).stem, ckpt["step"])
@@ -57,7 +60,8 @@ def eval_command(
         tmp.write_text(json.dumps(report, indent=2) + "\n")
     if not quiet:
         _table(report)
-    console.print(f"IoU {res.metrics.iou:.4f}  mIoU {res.metrics.miou:.4f}  latency {res.latency_s:.3f} s/frame  "
+    seen = "" if res.visible is None else f"  visible: IoU {res.visible.iou:.4f} mIoU {res.visible.miou:.4f}"
+    console.print(f"IoU {res.metrics.iou:.4f}  mIoU {res.metrics.miou:.4f}{seen}  latency {res.latency_s:.3f} s/frame  "
                   f"peak memory {res.peak_memory_mb:.0f} MB  ({res.frames} frames) -> {target}")
 
 
@@ -70,11 +74,15 @@ def _table(report: dict) -> None:
     from rich.table import Table
 
     t = Table(title=f"{report['data']} — step {report['step']}, {report['frames']} frames")
+    vis = report.get("visible")
     t.add_column("class")
-    t.add_column("IoU", justify="right")
+    t.add_column("IoU (all voxels)", justify="right")
+    if vis:
+        t.add_column(f"IoU (visible, {vis['share']:.1%})", justify="right")
+    cell = lambda v: "—" if v is None else f"{v:.4f}"  # noqa: E731
     for name, v in report["per_class_iou"].items():
-        t.add_row(name, "—" if v is None else f"{v:.4f}")
+        t.add_row(name, cell(v), *([cell(vis["per_class_iou"][name])] if vis else []))
     t.add_section()
-    t.add_row("[b]IoU (occupied)[/b]", f"[b]{report['iou']:.4f}[/b]")
-    t.add_row("[b]mIoU (classes 1-16)[/b]", f"[b]{report['miou']:.4f}[/b]")
+    t.add_row("[b]IoU (occupied)[/b]", f"[b]{report['iou']:.4f}[/b]", *([f"[b]{vis['iou']:.4f}[/b]"] if vis else []))
+    t.add_row("[b]mIoU (classes 1-16)[/b]", f"[b]{report['miou']:.4f}[/b]", *([f"[b]{vis['miou']:.4f}[/b]"] if vis else []))
     console.print(t)

@@ -12,9 +12,11 @@ def test_bench_train_quick_runs_every_variant_and_resumes(tmp_path):
     names = [r[0] for r in res["rows"]]
     assert names[: len(VARIANTS)] == list(VARIANTS) and names[-1].startswith("voxel prior")
     for row in res["rows"][: len(VARIANTS)]:
-        assert row[1] == "2" and row[3] == "yes" and row[4] != "—" and row[5] != "—"
+        assert row[1] == "2" and row[4] == "yes" and row[5] != "—" and row[6] != "—"
+        assert row[11] != "—" and row[13] != "—"  # visible mIoU, mIoU with mean-colour images
     state = json.loads((tmp_path / "runs" / "gaussian" / "bench_state.json").read_text())
     assert state["done"] and state["eval"]["frames"] == 2
+    assert 0 <= state["eval"]["miou_mean_colour"] <= 1 and 0 < state["eval"]["visible"]["share"] < 1
     result = json.loads((tmp_path / "res" / "gaussian.json").read_text())
     assert result["steps"] == 2 and result["eval"]["frames"] == 2 and result["curve"]["val"]
     assert (tmp_path / "res" / "prior.json").exists()
@@ -30,7 +32,7 @@ def test_bench_train_stop_step_ends_inside_the_schedule(tmp_path):
             "--val-frames", "1", "--no-write", "--runs", str(tmp_path / "runs"), "--data", str(tmp_path / "data"),
             "--results", str(tmp_path / "res")]
     row = main(args)["rows"][1]
-    assert row[0] == "gaussian" and row[1] == "2" and row[3] == "yes"
+    assert row[0] == "gaussian" and row[1] == "2" and row[4] == "yes"
     result = json.loads((tmp_path / "res" / "gaussian.json").read_text())
     assert result["steps"] == 3 and result["stop_step"] == 2 and result["step"] == 2
 
@@ -43,9 +45,9 @@ def test_bench_train_a_shorter_result_is_shown_unfinished_and_trains_on(tmp_path
     main(common + ["--variants", "gaussian", "--stop-step", "1"])
     shown = main(common + ["--variants", "", "--stop-step", "3"])  # the report alone: nothing trains
     row = shown["rows"][1]
-    assert row[0] == "gaussian" and row[1] == "1" and row[3] == "no" and row[5] != "—"
+    assert row[0] == "gaussian" and row[1] == "1" and row[4] == "no" and row[6] != "—"
     assert "| step | gaussian |" in shown["markdown"] and "| 1 | " in shown["markdown"]
     on = main(common + ["--variants", "gaussian", "--stop-step", "3"])["rows"][1]  # continues from step 1
-    assert on[1] == "3" and on[3] == "yes"
+    assert on[1] == "3" and on[4] == "yes"
     result = json.loads((tmp_path / "res" / "gaussian.json").read_text())
     assert result["step"] == 3 and [s for s, _, _ in result["curve"]["val"]] == [1, 2, 3]

@@ -16,10 +16,10 @@ docs/design.md §11.
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .config import DataConfig, OptimConfig, TrainConfig
 from .distributed import Dist, select_device, setup
-from .evaluate import EvalResult, VoxelPrior, evaluate, model_predictor
+from .evaluate import EvalResult, VoxelPrior, evaluate, mean_colour, model_predictor
 from .loop import RunError, TrainResult, train
 
 __all__ = [
     "CheckpointError", "DataConfig", "Dist", "EvalResult", "OptimConfig", "RunError", "TrainConfig", "TrainResult",
-    "VoxelPrior", "evaluate", "load_checkpoint", "model_predictor", "save_checkpoint", "select_device", "setup", "train",
+    "VoxelPrior", "evaluate", "load_checkpoint", "mean_colour", "model_predictor", "save_checkpoint", "select_device", "setup", "train",
 ]

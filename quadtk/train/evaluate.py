@@ -7,6 +7,16 @@ has one) and times each prediction; under torchrun each rank takes every ``world
 and the matrices are summed over the ranks. The latency is the median over the frames after
 the first (warm), the model's forward and the mixture head, without data loading.
 
+With ``visible=True`` the metrics are computed a second time over the voxels the cameras see
+(:func:`quadtk.data.raycast.camera_visibility`: a voxel some camera ray reaches at or before its
+first occupied voxel, traced through the frame's ground truth with the frame's ``lidar2img``, one
+ray per pixel of the images the predictor gets), inside the dataset's own mask if it has one.
+The all-voxel figures follow the SurroundOcc convention (comparable with the paper); the visible
+ones leave out what no camera could show, where a prior that ignores the images scores for free.
+
+:func:`mean_colour` wraps a predictor so that every image is replaced by its mean colour: the
+drop from the normal score is what the images' content carries.
+
 :class:`VoxelPrior` is the baseline that sees no image: every voxel gets the label it has most
 often in the training ground truth.
 """
@@ -35,10 +45,15 @@ class EvalResult:
     latency_s: float | None = None
     peak_memory_mb: float | None = None
     latencies: list[float] = field(default_factory=list)
+    visible: OccupancyMetrics | None = None  # the metrics over camera-visible voxels (``visible=True``)
+    visible_share: float | None = None  # share of the scored voxels that are visible
 
     def to_dict(self) -> dict:
-        return {**self.metrics.to_dict(), "frames": self.frames, "latency_s": self.latency_s,
-                "peak_memory_mb": self.peak_memory_mb}
+        d = {**self.metrics.to_dict(), "frames": self.frames, "latency_s": self.latency_s,
+             "peak_memory_mb": self.peak_memory_mb}
+        if self.visible is not None:
+            d["visible"] = {**self.visible.to_dict(), "share": self.visible_share}
+        return d
 
 
 def peak_memory_mb(device: str) -> float:
@@ -61,14 +76,36 @@ def model_predictor(model, device: str) -> Callable[[dict], torch.Tensor]:
     return predict
 
 
+def mean_colour(predict: Callable[[dict], torch.Tensor]) -> Callable[[dict], torch.Tensor]:
+    """``predict`` on the batch with every image replaced by its mean colour (module docstring)."""
+
+    def flat(batch: dict) -> torch.Tensor:
+        images = batch["images"]
+        return predict({**batch, "images": images.mean(dim=(-2, -1), keepdim=True).expand_as(images).contiguous()})
+
+    return flat
+
+
+def _visible(batch: dict, dataset, frame: int) -> torch.Tensor:
+    """``(B, X, Y, Z)`` camera visibility of a batch's frames (module docstring)."""
+    from ..data.raycast import camera_visibility
+
+    grid = getattr(dataset, "grid", None) or dataset.ground_truth(frame).grid
+    vis = torch.from_numpy(camera_visibility(batch["labels"], grid, batch["lidar2img"], tuple(batch["images"].shape[-2:])))
+    return vis if batch["mask"] is None else vis & batch["mask"].bool()
+
+
 def evaluate(predict: Callable[[dict], torch.Tensor], dataset, *, dist: Dist = Dist(), frames: int = 0,
-             device: str = "cpu", progress: Callable[[int, int], None] | None = None) -> EvalResult:
-    """Score ``predict`` on ``dataset`` (module docstring); ``frames > 0`` takes the first N only."""
+             device: str = "cpu", progress: Callable[[int, int], None] | None = None, visible: bool = False) -> EvalResult:
+    """Score ``predict`` on ``dataset`` (module docstring); ``frames > 0`` takes the first N only;
+    ``visible``: also score the camera-visible voxels."""
     from ..data import collate_occupancy
 
     n = len(dataset) if frames <= 0 else min(frames, len(dataset))
     mine = list(range(dist.rank, n, dist.world_size))
     cm = torch.zeros(NUM_CLASSES, NUM_CLASSES, dtype=torch.int64)
+    cm_vis = torch.zeros_like(cm) if visible else None
+    seen = total = 0
     times = []
     for k, i in enumerate(mine):
         batch = collate_occupancy([dataset[i]])
@@ -83,11 +120,24 @@ def evaluate(predict: Callable[[dict], torch.Tensor], dataset, *, dist: Dist = D
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t0)
         cm += confusion_matrix(pred.cpu(), batch["labels"], batch["mask"])
+        if cm_vis is not None:
+            vis = _visible(batch, dataset, i)
+            cm_vis += confusion_matrix(pred.cpu(), batch["labels"], vis)
+            seen += int(vis.sum())
+            total += int(batch["labels"].numel() if batch["mask"] is None else batch["mask"].sum())
         if progress:
             progress(k + 1, len(mine))
-    cm = all_reduce_sum(cm.to("cuda") if dist.enabled and device == "cuda" else cm, dist).cpu()
+    on_gpu = dist.enabled and device == "cuda"
+    cm = all_reduce_sum(cm.to("cuda") if on_gpu else cm, dist).cpu()
+    vis_metrics = share = None
+    if cm_vis is not None:
+        counts = torch.tensor([seen, total], dtype=torch.int64)
+        cm_vis = all_reduce_sum(cm_vis.to("cuda") if on_gpu else cm_vis, dist).cpu()
+        counts = all_reduce_sum(counts.to("cuda") if on_gpu else counts, dist).cpu()
+        vis_metrics, share = OccupancyMetrics(cm_vis), float(counts[0]) / max(1, int(counts[1]))
     warm = times[1:] if len(times) > 1 else times
-    return EvalResult(OccupancyMetrics(cm), n, statistics.median(warm) if warm else None, peak_memory_mb(device), times)
+    return EvalResult(OccupancyMetrics(cm), n, statistics.median(warm) if warm else None, peak_memory_mb(device), times,
+                      vis_metrics, share)
 
 
 class VoxelPrior:
