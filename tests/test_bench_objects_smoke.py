@@ -10,7 +10,7 @@ import pytest
 
 from benchmarks import bench_objects
 from benchmarks._objects import dilate, shape_objects
-from quadtk.export.mesh import superquadric_volume
+from quadtk.core import superquadric_volume
 
 
 def test_bench_objects_quick_without_mps(tmp_path):

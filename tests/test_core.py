@@ -1,10 +1,13 @@
-"""Grid spec, class table and superquadric container."""
+"""Grid spec, class table and superquadric container, its volume and its split along the longest axis."""
+
+import math
 
 import numpy as np
 import pytest
 import torch
 
 from quadtk import CLASS_NAMES, PALETTE, GridSpec, ParamRanges, Superquadrics, activate, deactivate
+from quadtk.core import grid_bounds, split_longest_axis, superquadric_volume
 from quadtk.core.classes import class_index
 from quadtk.core.random import random_superquadrics
 from quadtk.core.superquadrics import matrix_to_quat, matrix_to_quat_np, quat_to_matrix, quat_to_matrix_np, world_to_local
@@ -101,3 +104,47 @@ def test_param_ranges_validate():
         ParamRanges(scale_min=1.0, scale_max=0.5)
     with pytest.raises(ValueError, match="eps range"):
         ParamRanges(eps_min=0.0)
+
+
+def test_grid_bounds_follow_the_tensor():
+    g = GridSpec((-2.0, 0.0, 1.0), 0.5, (4, 6, 2))
+    lo, hi = grid_bounds(g, torch.zeros(1, dtype=torch.float64))
+    assert lo.dtype == hi.dtype == torch.float64
+    assert lo.tolist() == [-2.0, 0.0, 1.0] and hi.tolist() == [0.0, 3.0, 2.0]
+
+
+def test_volume_special_cases_for_tensors_and_numbers():
+    # eps = 1: ellipsoid 4/3 pi abc; eps1 = eps2 -> 0: box 8abc; eps = 2: octahedron 4/3 abc
+    s = torch.tensor([[1.0, 2.0, 3.0]])
+    one, tiny = torch.ones(1), torch.full((1,), 1e-3)
+    torch.testing.assert_close(superquadric_volume(s, one, one), torch.tensor([4 / 3 * math.pi * 6]))
+    torch.testing.assert_close(superquadric_volume(s, tiny, tiny), torch.tensor([8.0 * 6]), rtol=1e-2, atol=0)
+    assert superquadric_volume((1, 2, 3), 1.0, 1.0) == pytest.approx(4 / 3 * math.pi * 6, rel=1e-12)
+    assert superquadric_volume((1, 2, 3), 1e-3, 1e-3) == pytest.approx(8 * 6, rel=1e-2)
+    assert superquadric_volume((1, 2, 3), 2.0, 2.0) == pytest.approx(4 / 3 * 6, rel=1e-12)
+    # numbers are evaluated in float64, like float64 tensors; a tensor with plain exponents takes its dtype
+    v = superquadric_volume(np.array([[1.0, 2.0, 3.0], [0.5, 0.5, 4.0]]), np.array([0.3, 1.7]), np.array([1.2, 0.2]))
+    t = superquadric_volume(torch.tensor([[1.0, 2.0, 3.0], [0.5, 0.5, 4.0]], dtype=torch.float64),
+                            torch.tensor([0.3, 1.7], dtype=torch.float64), torch.tensor([1.2, 0.2], dtype=torch.float64))
+    assert isinstance(v, np.ndarray) and np.array_equal(v, t.numpy())
+    assert superquadric_volume(s, 1.0, 1.0).dtype == torch.float32
+
+
+def test_split_longest_axis_halves_cover_the_parent():
+    # long along its local y, turned 90 degrees about z: the longest axis is the world x axis
+    c = math.cos(math.pi / 4)
+    sq = Superquadrics.create([[1.0, 2.0, 3.0], [0.0, 0.0, 0.0]], [[1.0, 4.0, 0.5], [2.0, 1.0, 1.0]],
+                              quats=[[c, 0, 0, c], [1.0, 0, 0, 0]], dtype=torch.float64)
+    scales = sq.scales.clone().requires_grad_(True)
+    side = torch.tensor([[1, 0]])
+    out = split_longest_axis(sq.replace(scales=scales), side)
+    torch.testing.assert_close(out.means[0, 0], torch.tensor([-1.0, 2.0, 3.0], dtype=torch.float64))  # + (s_y / 2) r_y
+    assert out.scales[0, 0].tolist() == [1.0, 2.0, 0.5]
+    assert torch.equal(out.means[0, 1], sq.means[0, 1]) and torch.equal(out.scales[0, 1], sq.scales[0, 1])
+    out.means[0, 0, 0].backward()  # the offset follows the split axis's extent
+    torch.testing.assert_close(scales.grad[0, 0], torch.tensor([0.0, -0.5, 0.0], dtype=torch.float64))
+    other = split_longest_axis(sq, -side)
+    torch.testing.assert_close(other.means[0, 0], torch.tensor([3.0, 2.0, 3.0], dtype=torch.float64))
+    # the halved axis is kept at least scale_min; the other axes are left as they are
+    small = split_longest_axis(sq, torch.tensor([[0, 1]]), scale_min=1.5)
+    assert small.scales[0, 1].tolist() == [1.5, 1.0, 1.0] and small.means[0, 1].tolist() == [1.0, 0.0, 0.0]

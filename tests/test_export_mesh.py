@@ -9,7 +9,7 @@ import pytest
 import torch
 
 import quadtk
-from quadtk.core import CLASS_NAMES, PALETTE, GridSpec, Superquadrics, quat_to_matrix, world_to_local
+from quadtk.core import CLASS_NAMES, PALETTE, GridSpec, Superquadrics, quat_to_matrix, superquadric_volume, world_to_local
 from quadtk.export import mesh as M
 
 o3d = pytest.importorskip("open3d")
@@ -82,20 +82,13 @@ def test_volume_matches_analytic():
     for e1 in EPS_GRID:
         for e2 in EPS_GRID:
             a = M.iso_semi_axes(scale, e1)
-            ref = M.superquadric_volume(a, e1, e2)
+            ref = superquadric_volume(a, e1, e2)
             v64 = M.superquadric_mesh(scale=scale, eps1=e1, eps2=e2, resolution=64).signed_volume()
             v24 = M.superquadric_mesh(scale=scale, eps1=e1, eps2=e2).signed_volume()
             worst64 = max(worst64, abs(v64 / ref - 1))
             worst24 = max(worst24, abs(v24 / ref - 1))
     assert worst64 < 0.01, worst64
     assert worst24 < 0.03, worst24
-
-
-def test_analytic_volume_special_cases():
-    # eps = 1: ellipsoid 4/3 pi abc; eps1 = eps2 -> 0: box 8abc; eps = 2: octahedron 4/3 abc
-    assert M.superquadric_volume((1, 2, 3), 1.0, 1.0) == pytest.approx(4 / 3 * math.pi * 6, rel=1e-12)
-    assert M.superquadric_volume((1, 2, 3), 1e-3, 1e-3) == pytest.approx(8 * 6, rel=1e-2)
-    assert M.superquadric_volume((1, 2, 3), 2.0, 2.0) == pytest.approx(4 / 3 * 6, rel=1e-12)
 
 
 def test_iso_semi_axes_level():

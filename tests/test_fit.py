@@ -90,7 +90,7 @@ def test_leave_one_out_worth_matches_removing_each_primitive():
     """Worth = right voxels lost minus wrong voxels freed when a primitive is removed, checked
     against re-running the mixture without it (one class, so the class probabilities cannot
     change): one inside a larger one is worth 0, one mostly over empty space less than 0."""
-    from quadtk.fit.fitter import leave_one_out_worth
+    from quadtk.fit.edits import leave_one_out_worth
     from quadtk.ops import superquadric_mixture
 
     grid = GridSpec((0.0, 0.0, 0.0), 0.5, (16, 16, 8))
@@ -121,7 +121,8 @@ def test_leave_one_out_worth_matches_removing_each_primitive():
 
 @pytest.mark.parametrize("kind", ["faded", "collapsed"])
 def test_prune_and_split_reuses_useless_primitives(kind):
-    from quadtk.fit.fitter import RESEED_OPACITY, densify, leave_one_out_worth
+    from quadtk.fit.edits import RESEED_OPACITY, leave_one_out_worth
+    from quadtk.fit.fitter import densify
 
     grid, target, model = _densify_case()
     with torch.no_grad():

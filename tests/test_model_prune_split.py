@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from quadtk import Superquadrics
-from quadtk.core import quat_to_matrix
+from quadtk.core import quat_to_matrix, superquadric_volume
 from quadtk.model.anchors import resample
-from quadtk.model.prune_split import plan_prune_split, prune_and_split, superquadric_volume
+from quadtk.model.prune_split import plan_prune_split, prune_and_split
 
 
 def _scene():
@@ -19,14 +19,6 @@ def _scene():
     quats = torch.tensor([[1.0, 0, 0, 0]] * 4 + [[c, 0, 0, s]] + [[1.0, 0, 0, 0]])
     means = torch.arange(6.0)[:, None] * torch.tensor([10.0, 0.0, 0.0])
     return Superquadrics.create(means, scales, quats=quats, semantics=torch.arange(6) % 17, opacity=0.8)
-
-
-def test_volume_of_an_ellipsoid_and_a_box():
-    s = torch.tensor([[1.0, 2.0, 3.0]])
-    one = torch.ones(1)
-    torch.testing.assert_close(superquadric_volume(s, one, one), torch.tensor([4 / 3 * math.pi * 6]))
-    tiny = torch.full((1,), 1e-3)  # eps -> 0: the box of side 2 s
-    torch.testing.assert_close(superquadric_volume(s, tiny, tiny), torch.tensor([8.0 * 6]), rtol=1e-2, atol=0)
 
 
 def test_prune_smallest_split_largest_keeps_p():

@@ -1,7 +1,7 @@
 """Shared building blocks: the grid spec, the class table and the superquadric container."""
 
 from .classes import CLASS_NAMES, EMPTY, NOISE, NUM_CLASSES, NUM_SEMANTIC, PALETTE
-from .grid import GridSpec
+from .grid import GridSpec, grid_bounds
 from .superquadrics import (
     ParamRanges,
     RawParams,
@@ -12,11 +12,14 @@ from .superquadrics import (
     matrix_to_quat_np,
     quat_to_matrix,
     quat_to_matrix_np,
+    split_longest_axis,
+    superquadric_volume,
     world_to_local,
 )
 
 __all__ = [
     "CLASS_NAMES", "EMPTY", "NOISE", "NUM_CLASSES", "NUM_SEMANTIC", "PALETTE", "GridSpec",
-    "ParamRanges", "RawParams", "Superquadrics", "activate", "deactivate", "matrix_to_quat",
-    "matrix_to_quat_np", "quat_to_matrix", "quat_to_matrix_np", "world_to_local",
+    "ParamRanges", "RawParams", "Superquadrics", "activate", "deactivate", "grid_bounds", "matrix_to_quat",
+    "matrix_to_quat_np", "quat_to_matrix", "quat_to_matrix_np", "split_longest_axis", "superquadric_volume",
+    "world_to_local",
 ]

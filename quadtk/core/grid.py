@@ -111,3 +111,10 @@ class GridSpec:
                 raise ValueError(f"crop {lo}+{size} is outside grid of shape {self.shape}")
         origin = tuple(o + i * v for o, i, v in zip(self.origin, lo, self.voxel_size))
         return GridSpec(origin, self.voxel_size, tuple(size))
+
+
+def grid_bounds(grid: GridSpec, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The grid's minimum and maximum corners as ``(3,)`` tensors of ``like``'s dtype and device."""
+    lo = torch.tensor(grid.origin, dtype=like.dtype, device=like.device)
+    hi = torch.tensor(grid.upper, dtype=like.dtype, device=like.device)
+    return lo, hi

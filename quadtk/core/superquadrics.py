@@ -1,4 +1,4 @@
-"""The batched semantic superquadric container and its raw (unconstrained) parameterisation.
+"""The batched semantic superquadric container, its geometry and its raw (unconstrained) parameterisation.
 
 A superquadric has a mean ``m`` (3, metres), semi-axes ``s`` (3, metres), a unit quaternion
 ``q = (w, x, y, z)`` giving its orientation, exponents ``eps1`` (z / north-south) and ``eps2``
@@ -6,6 +6,10 @@ A superquadric has a mean ``m`` (3, metres), semi-axes ``s`` (3, metres), a unit
 0..16. Rotation convention: ``R(q)`` is the usual rotation matrix of ``q``; it maps the
 primitive's local axes to the world, so world points go to local coordinates with
 ``t = R(q)^T (x - m)`` (:func:`world_to_local`, the matrix the kernels consume).
+
+Geometry shared by the fitter, the network and the exporters: the volume inside ``f <= 1``
+(:func:`superquadric_volume`) and the split of a primitive into two halves along its longest
+axis (:func:`split_longest_axis`).
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ import numpy as np
 import torch
 
 from .classes import NUM_SEMANTIC
-from .grid import GridSpec
+from .grid import GridSpec, grid_bounds
 
 _ATTRS = ("means", "scales", "quats", "eps1", "eps2", "opacity", "semantics")
 _TRAILING = {"means": (3,), "scales": (3,), "quats": (4,), "eps1": (), "eps2": (), "opacity": ()}
@@ -254,6 +258,58 @@ def world_to_local(quats: torch.Tensor) -> torch.Tensor:
 
 
 # ---------------------------------------------------------------------------------------
+# Geometry
+# ---------------------------------------------------------------------------------------
+
+
+def superquadric_volume(scales, eps1, eps2):
+    """Volume inside ``f <= 1`` of superquadrics with semi-axes ``scales`` and exponents ``eps1, eps2``.
+
+    ``V = 2 s_x s_y s_z eps1 eps2 B(eps1/2 + 1, eps1) B(eps2/2, eps2/2)`` with the beta function
+    ``B(x, y) = Gamma(x) Gamma(y) / Gamma(x + y)`` (through ``lgamma``). Special cases: eps = 1 an
+    ellipsoid ``4/3 pi s_x s_y s_z``; eps -> 0 the box ``8 s_x s_y s_z``; eps = 2 an octahedron.
+
+    With tensors (``scales (..., 3)``, exponents ``(...)``): a ``(...)`` tensor in their dtype,
+    differentiable. With numbers or arrays only: evaluated in float64, a float for one superquadric
+    (``scales`` three numbers), else a numpy array.
+    """
+    given = (scales, eps1, eps2)
+    if not any(isinstance(x, torch.Tensor) for x in given):
+        v = superquadric_volume(*(torch.as_tensor(np.asarray(x, dtype=np.float64)) for x in given))
+        return float(v) if v.dim() == 0 else v.numpy()
+    like = next(x for x in given if isinstance(x, torch.Tensor))
+    scales, eps1, eps2 = (x if isinstance(x, torch.Tensor) else torch.as_tensor(x, dtype=like.dtype, device=like.device)
+                          for x in given)
+
+    def beta(a, b):
+        return torch.exp(torch.lgamma(a) + torch.lgamma(b) - torch.lgamma(a + b))
+
+    return 2.0 * scales.prod(-1) * eps1 * eps2 * beta(eps1 / 2 + 1, eps1) * beta(eps2 / 2, eps2 / 2)
+
+
+def split_longest_axis(sq: Superquadrics, side: torch.Tensor, scale_min: float = 0.0) -> Superquadrics:
+    """Halves of superquadrics cut across their longest local axis ``j``.
+
+    ``side (B, P)`` in ``{-1, 0, +1}``: 0 leaves a primitive as it is; -1 / +1 give its half on that
+    side of the centre: every attribute kept except ``s_j``, halved (at least ``scale_min``), and
+    the mean, moved to ``m + side (s_j / 2) r_j`` (``r_j`` the axis in world coordinates), so that
+    the two halves cover the parent's extent along ``j``. Differentiable in the attributes; the
+    choice of the axis is not.
+    """
+    dtype = sq.scales.dtype
+    split = side != 0
+    axis = torch.argmax(sq.scales.detach(), dim=-1)  # (B, P) longest local axis
+    onehot = torch.nn.functional.one_hot(axis, 3).to(dtype) * split[..., None].to(dtype)
+    half = (sq.scales * onehot).sum(-1, keepdim=True) / 2  # s_j / 2 for split slots, else 0
+    r_j = (quat_to_matrix(sq.quats) * onehot[..., None, :]).sum(-1)  # column j: the axis in the world
+    means = sq.means + side[..., None].to(sq.means.dtype) * half * r_j
+    scales = sq.scales * (1 - 0.5 * onehot)
+    if scale_min > 0:
+        scales = torch.where(onehot.bool(), scales.clamp_min(scale_min), scales)
+    return sq.replace(means=means, scales=scales)
+
+
+# ---------------------------------------------------------------------------------------
 # Raw parameterisation
 # ---------------------------------------------------------------------------------------
 
@@ -279,15 +335,9 @@ class RawParams:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
-def _bounds(grid: GridSpec, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    lo = torch.tensor(grid.origin, dtype=like.dtype, device=like.device)
-    hi = torch.tensor(grid.upper, dtype=like.dtype, device=like.device)
-    return lo, hi
-
-
 def activate(raw: RawParams, grid: GridSpec, ranges: ParamRanges = ParamRanges()) -> Superquadrics:
     """Map raw parameters to superquadrics (differentiable)."""
-    lo, hi = _bounds(grid, raw.means)
+    lo, hi = grid_bounds(grid, raw.means)
     eps = ranges.eps_min + (ranges.eps_max - ranges.eps_min) * torch.sigmoid(raw.eps)
     return Superquadrics(
         means=lo + (hi - lo) * torch.sigmoid(raw.means),
@@ -307,7 +357,7 @@ def _logit(x: torch.Tensor, margin: float = 1e-4) -> torch.Tensor:
 
 def deactivate(sq: Superquadrics, grid: GridSpec, ranges: ParamRanges = ParamRanges()) -> RawParams:
     """Inverse of :func:`activate`; values outside the ranges are clamped just inside them."""
-    lo, hi = _bounds(grid, sq.means)
+    lo, hi = grid_bounds(grid, sq.means)
     eps = torch.stack([sq.eps1, sq.eps2], dim=-1)
     return RawParams(
         means=_logit((sq.means - lo) / (hi - lo)),

@@ -15,7 +15,6 @@ from .mesh import (
     primitives_to_labels,
     scene_mesh,
     superquadric_mesh,
-    superquadric_volume,
     voxel_mesh,
     voxel_points,
 )
@@ -23,6 +22,6 @@ from .writers import MESH_FORMATS, export_file, write_mesh, write_point_cloud, w
 
 __all__ = [
     "DEFAULT_RESOLUTION", "ISO_F", "Mesh", "PrimitiveMesh", "iso_semi_axes", "primitive_meshes",
-    "primitives_to_labels", "scene_mesh", "superquadric_mesh", "superquadric_volume", "voxel_mesh",
+    "primitives_to_labels", "scene_mesh", "superquadric_mesh", "voxel_mesh",
     "voxel_points", "MESH_FORMATS", "export_file", "write_mesh", "write_point_cloud", "write_primitive_meshes",
 ]

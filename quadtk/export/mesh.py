@@ -59,7 +59,7 @@ _PALETTE01 = np.asarray(PALETTE, dtype=np.float64) / 255.0
 __all__ = [
     "ISO_F", "DEFAULT_RESOLUTION", "Mesh", "PrimitiveMesh", "iso_semi_axes", "unit_quarter_angles",
     "superquadric_mesh", "superquadrics_to_arrays", "scene_mesh", "primitive_meshes", "voxel_mesh",
-    "voxel_points", "superquadric_volume", "inside_outside", "primitives_to_labels", "palette_colors",
+    "voxel_points", "inside_outside", "primitives_to_labels", "palette_colors",
 ]
 
 
@@ -200,20 +200,6 @@ def inside_outside(t: np.ndarray, scales: np.ndarray, eps1, eps2) -> np.ndarray:
     lr = np.log(np.maximum(np.abs(t / s), 1e-300))
     lxy = np.logaddexp(2.0 / e2 * lr[..., 0], 2.0 / e2 * lr[..., 1])
     return np.exp(e2 / e1 * lxy) + np.exp(2.0 / e1 * lr[..., 2])
-
-
-def superquadric_volume(semi_axes, eps1: float, eps2: float) -> float:
-    """Analytic volume of the superquadric with semi-axes ``a`` (3) and exponents ``eps1, eps2``.
-
-    ``V = 2 a1 a2 a3 eps1 eps2 B(eps1/2 + 1, eps1) B(eps2/2, eps2/2)`` with the beta function
-    ``B(x, y) = Gamma(x) Gamma(y) / Gamma(x + y)`` (evaluated with ``math.lgamma``).
-    """
-
-    def beta(x: float, y: float) -> float:
-        return math.exp(math.lgamma(x) + math.lgamma(y) - math.lgamma(x + y))
-
-    a1, a2, a3 = (float(v) for v in semi_axes)
-    return 2.0 * a1 * a2 * a3 * eps1 * eps2 * beta(eps1 / 2.0 + 1.0, eps1) * beta(eps2 / 2.0, eps2 / 2.0)
 
 
 _EPS_TABLE = np.exp(np.linspace(math.log(0.02), math.log(8.0), 385))

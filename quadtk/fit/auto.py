@@ -5,12 +5,12 @@ The search never starts a stage from scratch:
 1. **Grow.** The first stage fits ``auto.start`` primitives (``optim.iters`` iterations). While
    the fit misses the targets (``auto.iou`` and ``auto.miou``), P grows by ``auto.growth``: the
    fitted primitives stay, half of the new ones split the primitives with the largest error mass
-   along their longest axis (:func:`quadtk.fit.fitter.split_halves`), the other half cover the
+   along their longest axis (:func:`quadtk.fit.edits.split_halves`), the other half cover the
    *missed regions* (ground-truth voxels predicted wrong) exactly as the initialisation covers a
    grid; then ``auto.stage_iters`` iterations fit them all.
 2. **Refine.** Once a stage reaches the targets, the smallest good P lies between the last P that
    missed (or 0) and it. ``auto.refine`` bisection steps each prune the smallest good fit down to
-   the midpoint, keeping its most useful primitives (:func:`quadtk.fit.fitter.leave_one_out_worth`,
+   the midpoint, keeping its most useful primitives (:func:`quadtk.fit.edits.leave_one_out_worth`,
    larger mass first on ties), and fit ``auto.stage_iters`` iterations.
 
 The result is the smallest P that reached the targets (or, when even ``auto.max_primitives``
@@ -27,19 +27,17 @@ from typing import Callable
 
 import torch
 
-from ..core.classes import EMPTY
 from ..core.grid import GridSpec
 from ..core.superquadrics import Superquadrics
 from ..ops import superquadric_mixture
 from .config import FitConfig
-from .init import initialize
+from .edits import coverage, leave_one_out_worth, mispredicted, reseed, split_halves
 
 
-def fit_auto(labels, grid: GridSpec, cfg: FitConfig, *, valid=None, init: Superquadrics | None = None,
+def fit_auto(labels, grid: GridSpec, cfg: FitConfig, fit: Callable, *, valid=None, init: Superquadrics | None = None,
              progress: Callable[[dict], None] | None = None):
-    """:func:`quadtk.fit.fit` with ``cfg.primitives == "auto"`` (module docstring)."""
-    from .fitter import fit
-
+    """:func:`quadtk.fit.fit` with ``cfg.primitives == "auto"`` (module docstring); ``fit`` fits
+    each stage's fixed P (:func:`quadtk.fit.fit` passes itself: this module does not import the fitter)."""
     a = cfg.auto
     target = torch.as_tensor(labels).long()
     valid_t = None if valid is None else torch.as_tensor(valid).bool()
@@ -100,24 +98,19 @@ def grow(sq: Superquadrics, num: int, target: torch.Tensor, grid: GridSpec, cfg:
     """``(1, num)`` primitives: ``sq`` (scene 0) and ``num - P`` new ones, half splitting the
     primitives with the largest error mass, half covering the missed regions (module docstring).
     With fewer missed voxels than new primitives the rest are splits, at most P of them."""
-    from .fitter import RESEED_OPACITY, _coverage, split_halves
-
     P = sq.num_primitives
     add = num - P
     if add <= 0:
         return sq
     out = superquadric_mixture(sq, grid, threshold=cfg.threshold, check=False)
     pred = out.labels()[0].cpu()
-    wrong = (pred != target) & (target != 0)
-    if valid is not None:
-        wrong &= valid
-    missed = wrong & (target >= 1) & (target <= 16)
+    wrong, missed = mispredicted(pred, target, valid)
     n_seed = min(add - add // 2, int(missed.sum()))  # at most one new primitive per missed voxel
     n_split = min(add - n_seed, P)  # with few missed voxels (mostly false positives) P grows less
     parts = [sq]
     if n_split:
         with torch.enable_grad():
-            _, err_mass = _coverage(sq, grid, cfg.threshold, wrong)
+            _, err_mass = coverage(sq, grid, cfg.threshold, wrong)
         parents = torch.argsort(err_mass, descending=True)[:n_split]
         first, second = split_halves(sq, parents, cfg.ranges.scale_min)
         d = {k: v.clone() for k, v in sq.tensors().items()}
@@ -125,10 +118,7 @@ def grow(sq: Superquadrics, num: int, target: torch.Tensor, grid: GridSpec, cfg:
             d[k][:, parents] = v
         parts = [Superquadrics(**d), second]
     if n_seed:
-        eps = 1.0 if cfg.shape == "gaussian" else cfg.init_eps
-        new = initialize(torch.where(missed, target, torch.full_like(target, EMPTY)), grid, n_seed, eps=eps,
-                         ranges=cfg.ranges, seed=seed, dtype=sq.dtype)
-        parts.append(new.replace(opacity=torch.full_like(new.opacity, RESEED_OPACITY)))
+        parts.append(reseed(missed, target, grid, n_seed, cfg, seed, sq.dtype))
     return Superquadrics.cat(parts)
 
 
@@ -137,13 +127,11 @@ def prune_to(sq: Superquadrics, num: int, target: torch.Tensor, grid: GridSpec, 
              valid: torch.Tensor | None) -> Superquadrics:
     """The ``num`` most useful primitives of ``sq`` (scene 0): largest leave-one-out worth,
     larger mass first among equals; their order is kept."""
-    from .fitter import _coverage, leave_one_out_worth
-
     if num >= sq.num_primitives:
         return sq
     worth = leave_one_out_worth(sq, grid, cfg.threshold, target, valid).double()
     with torch.enable_grad():
-        mass, _ = _coverage(sq, grid, cfg.threshold, torch.zeros_like(target, dtype=torch.bool))
+        mass, _ = coverage(sq, grid, cfg.threshold, torch.zeros_like(target, dtype=torch.bool))
     order = torch.argsort(mass.double(), descending=True)
     order = order[torch.argsort(worth[order], descending=True, stable=True)]
     return sq.select(torch.sort(order[:num]).values)

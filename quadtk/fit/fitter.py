@@ -6,9 +6,10 @@ the loss against the grid's labels, step Adam. Every ``prune_split.every`` itera
 
 1. each primitive's mass ``sum_v q_i(v)`` and error mass ``sum_v q_i(v) [v mispredicted]``
    are read off the kernels' backward (gradients with respect to the opacities), and its
-   *worth* is counted by leaving it out (:func:`leave_one_out_worth`): the voxels occupied in
-   the ground truth that only it keeps predicted occupied, minus the empty ones that only it
-   keeps occupied — exact, from ``1 - p' = (1 - p) / (1 - q_i)`` over its support pairs;
+   *worth* is counted by leaving it out (:func:`~quadtk.fit.edits.leave_one_out_worth`): the
+   voxels occupied in the ground truth that only it keeps predicted occupied, minus the empty
+   ones that only it keeps occupied — exact, from ``1 - p' = (1 - p) / (1 - q_i)`` over its
+   support pairs;
 2. up to ``k = prune_split.fraction * P`` (at least 2 from P = 8 on, at most the number of
    primitives with an error mass over 2 voxels) primitives are removed: first the faded ones
    (opacity below ``PRUNE_OPACITY``), then those worth less than ``PRUNE_MASS`` = half a voxel
@@ -17,12 +18,13 @@ the loss against the grid's labels, step Adam. Every ``prune_split.every`` itera
    right (a traffic cone) is worth 1 and stays; so does one on a thin part. (Why this rule and
    not the mass-based ones before it: docs/design.md §9.5.)
 3. half of the freed slots split the worst-fitting primitives (largest error mass) in two
-   along their longest axis (two halves of half the extent, offset by half of it);
+   along their longest axis (two halves of half the extent, offset by half of it:
+   :func:`quadtk.core.split_longest_axis`);
 4. the other half are re-seeded over the *missed regions* — ground-truth voxels of classes
    1..16 that the fit currently gets wrong — by the initialisation itself
-   (:func:`quadtk.fit.init.initialize` on a grid of only those voxels): each missed connected
-   region of a class gets at least one primitive where the slots allow (largest regions first),
-   sized and oriented to the region, with the region's class.
+   (:func:`~quadtk.fit.edits.reseed`: :func:`quadtk.fit.init.initialize` on a grid of only
+   those voxels): each missed connected region of a class gets at least one primitive where the
+   slots allow (largest regions first), sized and oriented to the region, with the region's class.
 
 Adam's moments are reset for every slot that changed. The run stops at ``optim.iters``; or, once
 the primitives are frozen, when the predicted labels have stopped changing (at most
@@ -40,18 +42,18 @@ from typing import Callable
 
 import torch
 
-from ..core.classes import EMPTY
 from ..core.grid import GridSpec
-from ..core.superquadrics import Superquadrics, deactivate, quat_to_matrix
+from ..core.superquadrics import Superquadrics, deactivate
 from ..losses import LOSSES, LossTarget
 from ..metrics import OccupancyMetrics, occupancy_metrics
 from ..ops import superquadric_mixture
+from .auto import fit_auto
 from .config import FitConfig
+from .edits import coverage, leave_one_out_worth, mispredicted, reseed, split_halves
 from .init import initialize
 
 PRUNE_MASS = 0.5  # prune primitives worth less than half a voxel (leave_one_out_worth)
 PRUNE_OPACITY = 0.1  # ... or below this opacity
-RESEED_OPACITY = 0.5  # opacity of re-seeded primitives
 
 
 @dataclass
@@ -170,75 +172,6 @@ class _Model:
         self.reset_state(slots)
 
 
-def _coverage(sq: Superquadrics, grid: GridSpec, threshold: float, wrong: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(P,)`` mass ``sum_v q_i(v)`` and error mass ``sum_v q_i(v) [v wrong]`` of each primitive.
-
-    Both come from the gradient of ``sum_v w(v) * weight(v)`` with respect to the opacities
-    (``weight = sum_i a_i q_i``), for ``w = 1`` and ``w = wrong``.
-    """
-    opacity = sq.opacity.clone().requires_grad_(True)
-    out = superquadric_mixture(sq.replace(opacity=opacity), grid, threshold=threshold, semantics=False, check=False)
-    (mass,) = torch.autograd.grad(out.weight.sum(), opacity, retain_graph=True)
-    (err,) = torch.autograd.grad((out.weight[0] * wrong.to(out.weight)).sum(), opacity)
-    return mass[0].detach().cpu(), err[0].detach().cpu()
-
-
-@torch.no_grad()
-def leave_one_out_worth(sq: Superquadrics, grid: GridSpec, threshold: float, target: torch.Tensor,
-                        valid: torch.Tensor | None) -> torch.Tensor:
-    """``(P,)`` what each primitive of scene 0 is worth to the prediction: the voxels it alone
-    keeps occupied that are occupied in ``target`` (classes 1..16), minus those it alone keeps
-    occupied that are empty there (17); noise and voxels outside ``valid`` count 0.
-
-    Removing primitive ``i`` changes a voxel's free probability exactly, ``1 - p' = (1 - p) /
-    (1 - q_i)`` (opacity plays no part in ``p_occ``), and the voxel stays predicted occupied
-    while ``p' * s > 1 - p'``, ``s`` its largest class probability (the argmax of ``probs``; ``s``
-    taken as unchanged). The pairs are those the mixture op evaluates (the twin's
-    :func:`~quadtk.ops.reference.contributing_pairs`). A primitive fully overlapped by others,
-    or covering only voxels still predicted empty, is worth 0; one that only adds false
-    positives is worth less.
-    """
-    from ..core.superquadrics import world_to_local
-    from ..ops.reference import Q_CAP, contributing_pairs
-    from ..ops.support import plan_support
-
-    sq = sq.map(lambda t: t[:1])
-    out = superquadric_mixture(sq, grid, threshold=threshold, check=False)
-    occ = out.occupancy[0].reshape(-1)
-    smax = torch.full_like(occ, 1.0 / out.num_classes)  # largest class share: uniform, or listed
-    smax[out.sem_index] = out.sem.amax(1)
-    smax = smax.clamp(1e-6, 1.0)
-    log_free = out.log_free[0].reshape(-1)
-    limit = torch.log(smax / (1.0 + smax))  # occupied while log(1 - p) < log(s / (1 + s))
-    occupied = log_free < limit
-    t = target.to(occ.device).reshape(-1)
-    sign = torch.where((t >= 1) & (t <= 16), 1.0, torch.where(t == EMPTY, -1.0, 0.0)).to(occ.dtype)
-    if valid is not None:
-        sign = sign * valid.to(occ.device).reshape(-1)
-    rot = world_to_local(sq.quats)
-    plan = plan_support(sq.means, rot, sq.scales, sq.eps1, grid, threshold, eps2=sq.eps2)
-    worth = torch.zeros(sq.num_primitives, dtype=occ.dtype, device=occ.device)
-    for pi, vi, q in contributing_pairs(sq.means, rot, torch.log(sq.scales), sq.eps1, sq.eps2, plan):
-        without = log_free[vi] - torch.log1p(-q.clamp_max(Q_CAP))
-        lost = occupied[vi] & (without >= limit[vi])
-        worth.index_add_(0, pi, sign[vi] * lost)
-    return worth.cpu()
-
-
-def split_halves(sq: Superquadrics, parents: torch.Tensor, scale_min: float) -> tuple[Superquadrics, Superquadrics]:
-    """The two halves of primitives ``parents`` of scene 0, split along their longest axis: half
-    the extent on that axis (at least ``scale_min``), centres offset by half of it either way."""
-    R = quat_to_matrix(sq.quats[0, parents])  # local -> world
-    s = sq.scales[0, parents].clone()
-    axis = s.argmax(-1)
-    ar = torch.arange(parents.numel())
-    offset = R[ar, :, axis] * (0.5 * s[ar, axis])[:, None]
-    s[ar, axis] = (0.5 * s[ar, axis]).clamp_min(scale_min)
-    first, second = (sq.select(parents).replace(means=(sq.means[0, parents] + sign * offset)[None], scales=s[None])
-                     for sign in (1.0, -1.0))
-    return first, second
-
-
 @torch.no_grad()
 def densify(model: _Model, pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | None,
             gen: torch.Generator) -> dict:
@@ -253,14 +186,12 @@ def densify(model: _Model, pred: torch.Tensor, target: torch.Tensor, valid: torc
     P = cfg.primitives
     fraction = cfg.prune_split.fraction
     k = max(int(fraction * P), 2 if P >= 8 and fraction > 0 else 0)  # small P: 1 split + 1 re-seed
-    wrong = (pred != target) & (target != 0)
-    if valid is not None:
-        wrong &= valid
+    wrong, missed = mispredicted(pred, target, valid)
     if k < 2 or not wrong.any():
         return {"pruned": 0, "split": 0, "reseeded": 0}
     current = model.superquadrics().detach()
     with torch.enable_grad():
-        mass, err_mass = _coverage(current, model.grid, cfg.threshold, wrong.to(model.lo.device))
+        mass, err_mass = coverage(current, model.grid, cfg.threshold, wrong.to(model.lo.device))
     sq = current.to("cpu")
     # a primitive's worth: the right voxels it alone keeps occupied minus the wrong ones
     # (leave_one_out_worth). Faded primitives (opacity < PRUNE_OPACITY: their class vote no longer
@@ -286,14 +217,10 @@ def densify(model: _Model, pred: torch.Tensor, target: torch.Tensor, valid: torc
     # re-seed: cover the missed regions (ground-truth voxels predicted wrong), class by class and
     # connected region by region, exactly as the initialisation covers a grid
     rest = pruned[n_split:]
-    missed = wrong & (target >= 1) & (target <= 16)
     reseeded = 0
     if rest.numel() and missed.any():
-        eps = 1.0 if cfg.shape == "gaussian" else cfg.init_eps
         seed = int(torch.randint(2**31 - 1, (1,), generator=gen))
-        new = initialize(torch.where(missed, target, torch.full_like(target, EMPTY)), model.grid, rest.numel(),
-                         eps=eps, ranges=model.ranges, seed=seed, dtype=sq.dtype)
-        model.write(rest, new.replace(opacity=torch.full_like(new.opacity, RESEED_OPACITY)))
+        model.write(rest, reseed(missed, target, model.grid, rest.numel(), cfg, seed, sq.dtype))
         reseeded = rest.numel()
     return {"pruned": n, "split": n_split, "reseeded": reseeded}
 
@@ -322,9 +249,7 @@ def fit(
     """
     cfg = config or FitConfig()
     if cfg.primitives == "auto":
-        from .auto import fit_auto
-
-        return fit_auto(labels, grid, cfg, valid=valid, init=init, progress=progress)
+        return fit_auto(labels, grid, cfg, fit, valid=valid, init=init, progress=progress)
     device = torch.device(cfg.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError("device cuda requested but no CUDA GPU is available")

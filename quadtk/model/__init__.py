@@ -26,11 +26,11 @@ from .config import (
     from_overrides,
     preset,
 )
-from .prune_split import prune_and_split, superquadric_volume
+from .prune_split import prune_and_split
 from .quadricformer import ModelOutput, QuadricFormer
 
 __all__ = [
     "PRESETS", "AnchorConfig", "AttentionConfig", "BackboneConfig", "HeadConfig", "LoadReport", "ModelConfig",
     "ModelOutput", "NeckConfig", "PruneSplitConfig", "QuadricFormer", "SparseConvConfig", "WeightsError",
-    "from_overrides", "load_backbone_weights", "preset", "prune_and_split", "superquadric_volume",
+    "from_overrides", "load_backbone_weights", "preset", "prune_and_split",
 ]

@@ -22,9 +22,9 @@ import torch.nn as nn
 
 from ..core.classes import NUM_SEMANTIC
 from ..core.grid import GridSpec
-from ..core.superquadrics import ParamRanges, RawParams, Superquadrics, activate, deactivate
+from ..core.superquadrics import ParamRanges, RawParams, Superquadrics, activate, deactivate, superquadric_volume
 from .config import AnchorConfig
-from .prune_split import apply_prune_split, superquadric_volume
+from .prune_split import apply_prune_split
 
 _RAW = ("means", "scales", "quats", "eps", "opacity", "semantics")
 

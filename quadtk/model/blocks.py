@@ -19,7 +19,7 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from ..core.grid import GridSpec
+from ..core.grid import GridSpec, grid_bounds
 from ..core.superquadrics import ParamRanges, RawParams, Superquadrics, activate
 from .attention import DeformableCrossAttention
 from .config import ModelConfig
@@ -27,12 +27,6 @@ from .sparse_conv import SparseConv3d
 
 RAW_WIDTH = 3 + 3 + 4 + 2 + 1  # mean residual, scales, quaternion, eps, opacity (+ classes)
 _QUAT_BIAS = (1.0, 0.0, 0.0, 0.0)  # the refine layer's quaternion output starts near identity
-
-
-def grid_bounds(grid: GridSpec, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    lo = torch.tensor(grid.origin, dtype=like.dtype, device=like.device)
-    hi = torch.tensor(grid.upper, dtype=like.dtype, device=like.device)
-    return lo, hi
 
 
 def attribute_vector(sq: Superquadrics, grid: GridSpec) -> torch.Tensor:

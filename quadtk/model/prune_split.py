@@ -4,13 +4,14 @@ The rule, per scene (so a batch never mixes scenes), with P kept constant:
 
 1. **prune** the ``k`` primitives with the smallest score: ``volume`` (the superquadric's own
    volume ``V = 2 s_x s_y s_z eps1 eps2 B(eps1/2 + 1, eps1) B(eps2/2, eps2/2)``, the volume
-   inside ``f <= 1``) or ``opacity_volume`` (``a V``: how much evidence it can add to the
+   inside ``f <= 1``: :func:`quadtk.core.superquadric_volume`) or ``opacity_volume`` (``a V``: how much evidence it can add to the
    class vote);
 2. **split** the ``k`` largest by volume among the others into two halves along their longest
    local axis ``j``: both keep every attribute except ``s_j``, which is halved, and the means,
    moved to ``m ± (s_j / 2) r_j`` (``r_j`` the axis in world coordinates), so the two halves
-   cover the parent's extent along ``j``. The first half stays in the parent's slot, the
-   second takes a pruned slot; both take the parent's instance feature.
+   cover the parent's extent along ``j`` (:func:`quadtk.core.split_longest_axis`). The first half
+   stays in the parent's slot, the second takes a pruned slot; both take the parent's instance
+   feature.
 
 ``k`` is capped at ``P // 2``. The step is a gather: gradients flow to every surviving and
 split primitive's attributes and features; the choice itself is not differentiable.
@@ -20,24 +21,14 @@ from __future__ import annotations
 
 import torch
 
-from ..core.superquadrics import Superquadrics, quat_to_matrix
-
-CRITERIA = ("volume", "opacity_volume")
-
-
-def superquadric_volume(scales: torch.Tensor, eps1: torch.Tensor, eps2: torch.Tensor) -> torch.Tensor:
-    """Volume inside ``f <= 1`` of superquadrics with semi-axes ``scales (..., 3)``, ``(...)`` exponents."""
-
-    def beta(a, b):
-        return torch.exp(torch.lgamma(a) + torch.lgamma(b) - torch.lgamma(a + b))
-
-    return 2.0 * scales.prod(-1) * eps1 * eps2 * beta(eps1 / 2 + 1, eps1) * beta(eps2 / 2, eps2 / 2)
+from ..core.superquadrics import Superquadrics, split_longest_axis, superquadric_volume
+from .config import PRUNE_CRITERIA
 
 
 def prune_scores(sq: Superquadrics, criterion: str) -> torch.Tensor:
     """``(B, P)`` scores; the smallest are pruned."""
-    if criterion not in CRITERIA:
-        raise ValueError(f"criterion must be one of {CRITERIA}, got {criterion!r}")
+    if criterion not in PRUNE_CRITERIA:
+        raise ValueError(f"criterion must be one of {PRUNE_CRITERIA}, got {criterion!r}")
     v = superquadric_volume(sq.scales, sq.eps1, sq.eps2)
     return v if criterion == "volume" else sq.opacity * v
 
@@ -69,16 +60,7 @@ def apply_prune_split(sq: Superquadrics, feats: torch.Tensor, source: torch.Tens
     Returns ``(superquadrics, features)`` of the same shapes as the inputs.
     """
     gather = lambda t: torch.gather(t, 1, source.view(*source.shape, *([1] * (t.dim() - 2))).expand(*source.shape, *t.shape[2:]))  # noqa: E731
-    new = sq.map(gather)
-    f = gather(feats)
-    split = side != 0
-    axis = torch.argmax(new.scales.detach(), dim=-1)  # (B, P) longest local axis
-    onehot = torch.nn.functional.one_hot(axis, 3).to(new.scales.dtype) * split[..., None].to(new.scales.dtype)
-    half = (new.scales * onehot).sum(-1, keepdim=True) / 2  # s_j / 2 for split slots, else 0
-    r_j = (quat_to_matrix(new.quats) * onehot[..., None, :]).sum(-1)  # column j: the axis in the world
-    means = new.means + side[..., None].to(new.means.dtype) * half * r_j
-    scales = new.scales * (1 - 0.5 * onehot)
-    return new.replace(means=means, scales=scales), f
+    return split_longest_axis(sq.map(gather), side), gather(feats)
 
 
 def prune_and_split(sq: Superquadrics, feats: torch.Tensor, k: int, criterion: str = "opacity_volume"):
