@@ -60,17 +60,17 @@ import torch  # noqa: E402
 
 from quadtk.core.classes import CLASS_NAMES  # noqa: E402
 from quadtk.core.grid import GridSpec  # noqa: E402
+from quadtk.core.superquadrics import SHAPES  # noqa: E402
 from quadtk.data.scenes import generate_scene  # noqa: E402
 from quadtk.fit import FitConfig, fit  # noqa: E402
 from quadtk.io.atomic import atomic_path  # noqa: E402
+from quadtk.losses import LOSS_KINDS as LOSSES  # noqa: E402
 from quadtk.metrics import OccupancyMetrics, occupancy_metrics  # noqa: E402
 
 from benchmarks._objects import build_objects  # noqa: E402
 from benchmarks._report import cpu_model, loadavg, markers, rich_table, write_section  # noqa: E402
 
 MARK_START, MARK_END = markers("bench_fit")
-SHAPES = ("superquadric", "gaussian")
-LOSSES = ("fit", "head")
 FULL_GRID = GridSpec.surroundocc()
 
 

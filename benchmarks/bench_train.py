@@ -46,7 +46,7 @@ VARIANTS = {
     "superquadric": {},
     "gaussian": {"shape": "gaussian"},
     "no-prune-split": {"prune_split": {"k": 0}},
-    "fit-loss": {"head": {"loss": "fit"}},
+    "fit-loss": {"head": {"loss_kind": "fit"}},
 }
 QUICK_MODEL = {"image_size": [48, 96], "dim": 16, "ffn_dim": 32, "blocks": 1, "neck": {"channels": 16},
                "anchors": {"num": 40}, "attention": {"groups": 2}, "prune_split": {"k": 6, "extra_blocks": 1},
@@ -214,7 +214,7 @@ def _other_loss(name: str) -> bool:
     another scale)."""
     from quadtk.model.config import HeadConfig
 
-    return VARIANTS[name].get("head", {}).get("loss", HeadConfig.loss) != HeadConfig.loss
+    return VARIANTS[name].get("head", {}).get("loss_kind", HeadConfig.loss_kind) != HeadConfig.loss_kind
 
 
 def run_curve(run: Path) -> dict | None:

@@ -39,7 +39,7 @@ def build_config(preset, config, data, val_data, steps, batch_size, accumulate, 
     if primitives:
         model.setdefault("anchors", {})["num"] = primitives
     if loss:
-        model.setdefault("head", {})["loss"] = loss
+        model.setdefault("head", {})["loss_kind"] = loss
     if weights:
         model.setdefault("backbone", {})["weights"] = str(weights)
     d["model"] = model

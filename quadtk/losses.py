@@ -352,3 +352,5 @@ def _lovasz_candidates(rows, scale, free, ta, cls, skip_below):
 
 
 LOSSES = {"fit": fit_loss, "head": head_loss}
+"""The loss kinds by name: what ``fit.loss.kind`` and ``model.head.loss_kind`` choose."""
+LOSS_KINDS = tuple(LOSSES)

@@ -9,15 +9,15 @@ from pathlib import Path
 import pytest
 
 from quadtk import ParamRanges
-from quadtk.fit import FIT_RANGES, FitConfig, LossConfig, OptimConfig, PruneSplitConfig
+from quadtk.fit import FIT_RANGES, FitConfig, FitLossConfig, FitOptimConfig, FitPruneSplitConfig
 
 
 def test_defaults_and_groups():
     cfg = FitConfig()
     assert cfg.ranges == FIT_RANGES == ParamRanges(scale_min=0.1, scale_max=12.0, eps_min=0.1, eps_max=2.0)
-    assert cfg.optim == OptimConfig() and cfg.optim.iters == 200 and cfg.optim.lr.means == 0.05
-    assert cfg.loss == LossConfig() and cfg.loss.kind == "fit" and cfg.loss.class_weights == "balanced"
-    assert cfg.prune_split == PruneSplitConfig() and cfg.prune_split.every == 50
+    assert cfg.optim == FitOptimConfig() and cfg.optim.iters == 200 and cfg.optim.lr.means == 0.05
+    assert cfg.loss == FitLossConfig() and cfg.loss.kind == "fit" and cfg.loss.class_weights == "balanced"
+    assert cfg.prune_split == FitPruneSplitConfig() and cfg.prune_split.every == 50
     # dicts are read into the groups; a ranges dict is completed from the fitter's ranges
     cfg = FitConfig(optim={"iters": 5, "lr": {"means": 0.01}}, ranges={"scale_max": 4.0})
     assert cfg.optim.iters == 5 and cfg.optim.lr.means == 0.01 and cfg.optim.lr.scales == 0.02

@@ -1,10 +1,13 @@
 """Model settings: presets, JSON/TOML round trips, overrides and clear errors."""
 
+import warnings
+
 import pytest
 
 from quadtk import GridSpec
 from quadtk.io.settings import ConfigError
 from quadtk.model import PRESETS, ModelConfig, from_overrides, preset
+from quadtk.train import TrainConfig
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
@@ -53,3 +56,27 @@ def test_bad_file_is_one_clear_line(tmp_path):
         ModelConfig.from_file(f)
     with pytest.raises(ConfigError, match="cannot read"):
         ModelConfig.from_file(tmp_path / "missing.toml")
+
+
+def test_the_earlier_name_of_the_loss_kind_is_read_with_a_warning(tmp_path):
+    """``head.loss`` (earlier versions) is ``head.loss_kind`` now: read from files, overrides and
+    stored run settings with one warning each; both names at once are an error."""
+    f = tmp_path / "old.toml"
+    f.write_text('[model]\npreset = "tiny"\n[model.head]\nloss = "fit"\n')
+    with pytest.warns(FutureWarning) as got:
+        cfg = ModelConfig.from_file(f)
+    assert [str(w.message) for w in got] == ["model setting 'head.loss' is now 'head.loss_kind'"]
+    assert cfg.head.loss_kind == "fit" and cfg.anchors.num == preset("tiny").anchors.num
+    old_run = preset("tiny").to_dict()
+    old_run["head"]["loss"] = old_run["head"].pop("loss_kind")
+    with pytest.warns(FutureWarning, match="head.loss"):
+        assert ModelConfig.from_dict(old_run) == preset("tiny")
+    with pytest.warns(FutureWarning, match="head.loss"):
+        assert TrainConfig.from_dict({"model": {"head": {"loss": "fit"}}}).model.head.loss_kind == "fit"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert from_overrides({"preset": "tiny", "head": {"loss_kind": "fit"}}).head.loss_kind == "fit"
+    with pytest.raises(ConfigError, match="'head.loss' given twice"):
+        from_overrides({"head": {"loss": "fit", "loss_kind": "head"}})
+    with pytest.raises(ValueError, match="head.loss_kind must be one of"):
+        from_overrides({"head": {"loss_kind": "l2"}})

@@ -23,6 +23,9 @@ import torch
 from .classes import NUM_SEMANTIC
 from .grid import GridSpec, grid_bounds
 
+SHAPES = ("superquadric", "gaussian")
+"""Kinds of primitive: superquadrics, or Gaussians (superquadrics with eps1 = eps2 = 1)."""
+
 _ATTRS = ("means", "scales", "quats", "eps1", "eps2", "opacity", "semantics")
 _TRAILING = {"means": (3,), "scales": (3,), "quats": (4,), "eps1": (), "eps2": (), "opacity": ()}
 

@@ -1,9 +1,11 @@
 """Settings of the fitter: a dataclass of small groups, readable from a JSON or TOML file.
 
-The groups (:class:`OptimConfig`, :class:`LossConfig`, :class:`PruneSplitConfig` and the
-attribute ranges, a :class:`quadtk.core.ParamRanges`) stand alone, so that other settings (a
-training run's) can reuse them. A file holds a ``[fit]`` table (or the settings at its top level)
-with one sub-table per group::
+The groups (:class:`FitOptimConfig`, :class:`FitLossConfig`, :class:`FitPruneSplitConfig`,
+:class:`FitAutoConfig` and the attribute ranges, a :class:`quadtk.core.ParamRanges`) are small
+dataclasses of their own; the ``Fit`` prefix keeps them apart from the network's and the
+training run's groups of the same purpose (:class:`quadtk.model.PruneSplitConfig`,
+:class:`quadtk.train.OptimConfig`), which set other things. A file holds a ``[fit]`` table (or
+the settings at its top level) with one sub-table per group::
 
     [fit]
     primitives = 1600
@@ -24,15 +26,13 @@ string, ...) are still read, each with a warning naming its new key.
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
-from ..core.superquadrics import ParamRanges
-from ..io.settings import read_config_file
+from ..core.superquadrics import SHAPES, ParamRanges
+from ..io.settings import move_settings, read_config_file
+from ..losses import LOSS_KINDS
 
-SHAPES = ("superquadric", "gaussian")
-LOSS_KINDS = ("fit", "head")
 CLASS_WEIGHTS = ("uniform", "reference", "balanced")
 
 FIT_RANGES = ParamRanges(scale_min=0.1, scale_max=12.0, eps_min=0.1, eps_max=2.0)
@@ -55,7 +55,7 @@ class LearningRates:
 
 
 @dataclass
-class OptimConfig:
+class FitOptimConfig:
     """Adam and when to stop.
 
     Attributes:
@@ -98,12 +98,13 @@ class OptimConfig:
 
 
 @dataclass
-class LossConfig:
+class FitLossConfig:
     """The loss against the ground-truth grid.
 
     Attributes:
-        kind: ``fit`` (Lovász over all non-noise voxels, empty included — the default) or
-            ``head`` (the reference network's loss, for parity).
+        kind: the loss kind (:data:`quadtk.losses.LOSS_KINDS`, as the network's
+            ``head.loss_kind``): ``fit`` (Lovász over all non-noise voxels, empty included — the
+            default) or ``head`` (the reference network's loss, for parity).
         class_weights: NLL weights of the ``fit`` loss: ``uniform``, ``reference`` (the head
             loss's table, empty 0.5) or ``balanced`` (``sqrt(median count / count)`` per
             class present, clipped to [1, 8]: rare, small classes weigh more).
@@ -128,7 +129,7 @@ class LossConfig:
 
 
 @dataclass
-class PruneSplitConfig:
+class FitPruneSplitConfig:
     """Prune-and-split (:mod:`quadtk.fit.fitter`): re-use useless primitives, keeping P.
 
     Attributes:
@@ -151,7 +152,7 @@ class PruneSplitConfig:
 
 
 @dataclass
-class AutoConfig:
+class FitAutoConfig:
     """``primitives = "auto"`` (:mod:`quadtk.fit.auto`): the smallest P that reaches a quality.
 
     The fit starts with ``start`` primitives and grows by ``growth`` (new primitives split the
@@ -193,18 +194,17 @@ class AutoConfig:
 
 
 # group name -> its class; the ranges group is a ParamRanges completed from FIT_RANGES
-_GROUPS = {"optim": OptimConfig, "loss": LossConfig, "prune_split": PruneSplitConfig, "ranges": ParamRanges,
-           "auto": AutoConfig}
-# flat names of earlier versions -> (group, name)
+_GROUPS = {"optim": FitOptimConfig, "loss": FitLossConfig, "prune_split": FitPruneSplitConfig,
+           "ranges": ParamRanges, "auto": FitAutoConfig}
+# flat names of earlier versions -> their place now
 _MOVED = {
-    "iters": ("optim", "iters"), "lr": ("optim", "lr"), "adam_eps": ("optim", "adam_eps"),
-    "patience": ("optim", "patience"), "min_improvement": ("optim", "min_improvement"),
-    "class_weights": ("loss", "class_weights"), "sharpness": ("loss", "sharpness"),
-    "sharpen_until": ("loss", "sharpen_until"),
-    "densify_every": ("prune_split", "every"), "densify_fraction": ("prune_split", "fraction"),
-    "densify_until": ("prune_split", "until"),
-    "scale_min": ("ranges", "scale_min"), "scale_max": ("ranges", "scale_max"),
-    "eps_min": ("ranges", "eps_min"), "eps_max": ("ranges", "eps_max"),
+    "iters": "optim.iters", "lr": "optim.lr", "adam_eps": "optim.adam_eps", "patience": "optim.patience",
+    "min_improvement": "optim.min_improvement",
+    "class_weights": "loss.class_weights", "sharpness": "loss.sharpness", "sharpen_until": "loss.sharpen_until",
+    "densify_every": "prune_split.every", "densify_fraction": "prune_split.fraction",
+    "densify_until": "prune_split.until",
+    "scale_min": "ranges.scale_min", "scale_max": "ranges.scale_max", "eps_min": "ranges.eps_min",
+    "eps_max": "ranges.eps_max",
 }
 
 
@@ -223,10 +223,10 @@ class FitConfig:
         ranges: ranges of the semi-axes (metres) and exponents (:data:`FIT_RANGES`).
         init_eps: initial exponents of superquadrics (boxy shapes fit voxels better).
         threshold: the mixture's contribution threshold tau.
-        optim: Adam, iterations and stopping (:class:`OptimConfig`).
-        loss: the loss (:class:`LossConfig`).
-        prune_split: prune-and-split (:class:`PruneSplitConfig`).
-        auto: how ``primitives = "auto"`` chooses P (:class:`AutoConfig`).
+        optim: Adam, iterations and stopping (:class:`FitOptimConfig`).
+        loss: the loss (:class:`FitLossConfig`).
+        prune_split: prune-and-split (:class:`FitPruneSplitConfig`).
+        auto: how ``primitives = "auto"`` chooses P (:class:`FitAutoConfig`).
         eval_every: iterations between IoU/mIoU evaluations for the progress display.
         seed: seeds the initialisation and every random choice.
         device: ``cpu`` or ``cuda``.
@@ -240,10 +240,10 @@ class FitConfig:
     ranges: ParamRanges = FIT_RANGES
     init_eps: float = 0.5
     threshold: float = 0.01
-    optim: OptimConfig = field(default_factory=OptimConfig)
-    loss: LossConfig = field(default_factory=LossConfig)
-    prune_split: PruneSplitConfig = field(default_factory=PruneSplitConfig)
-    auto: AutoConfig = field(default_factory=AutoConfig)
+    optim: FitOptimConfig = field(default_factory=FitOptimConfig)
+    loss: FitLossConfig = field(default_factory=FitLossConfig)
+    prune_split: FitPruneSplitConfig = field(default_factory=FitPruneSplitConfig)
+    auto: FitAutoConfig = field(default_factory=FitAutoConfig)
     eval_every: int = 10
     seed: int = 0
     device: str = "cpu"
@@ -285,20 +285,8 @@ class FitConfig:
     def from_dict(cls, d: dict) -> "FitConfig":
         """Settings from nested dicts (:meth:`to_dict`); earlier flat names are moved, with a
         warning each. Unknown names are a ``ValueError`` naming them."""
-        d = dict(d)
-        if isinstance(d.get("loss"), str):  # the loss kind was a flat string
-            d["loss"] = {"kind": d["loss"]}
-            _warn_moved("loss", "loss.kind")
-        for old, (group, name) in _MOVED.items():
-            if old not in d:
-                continue
-            table = d.setdefault(group, {})
-            if not isinstance(table, dict):
-                raise ValueError(f"fit setting {group} must be a table")
-            if name in table:
-                raise ValueError(f"fit setting {old!r} given twice (also as {group}.{name})")
-            d[group] = {**table, name: d.pop(old)}
-            _warn_moved(old, f"{group}.{name}")
+        moves = {"loss": "loss.kind", **_MOVED} if isinstance(d.get("loss"), str) else _MOVED  # a flat loss kind
+        d = move_settings(d, moves, "fit")
         unknown = sorted(set(d) - {f.name for f in fields(cls)})
         for group, kind in _GROUPS.items():
             table = d.get(group)
@@ -326,6 +314,3 @@ class FitConfig:
         except (TypeError, ValueError) as e:
             raise ValueError(f"{Path(path)}: {e}") from None
 
-
-def _warn_moved(old: str, new: str) -> None:
-    warnings.warn(f"fit setting {old!r} is now {new!r}", FutureWarning, stacklevel=3)

@@ -352,7 +352,7 @@ def fit(
 
 
 def nll_weights(kind: str, target: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor | None:
-    """``(18,)`` NLL class weights of the fit loss (``None`` = uniform); see ``LossConfig.class_weights``."""
+    """``(18,)`` NLL class weights of the fit loss (``None`` = uniform); see ``FitLossConfig.class_weights``."""
     if kind == "uniform":
         return None
     if kind == "reference":

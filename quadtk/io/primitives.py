@@ -23,12 +23,11 @@ import torch
 
 from ..core.classes import CLASS_NAMES
 from ..core.grid import GridSpec
-from ..core.superquadrics import Superquadrics
+from ..core.superquadrics import SHAPES, Superquadrics
 from .atomic import atomic_path
 
 FORMAT = "quadtk.primitives"
 VERSION = 1
-SHAPES = ("superquadric", "gaussian")
 
 
 class PrimitivesFormatError(ValueError):

@@ -5,7 +5,8 @@ type is a dataclass (or :class:`~quadtk.core.grid.GridSpec`), turning lists into
 the field is a tuple, and refusing unknown keys with one line that names the key's path.
 :func:`config_to_dict` is the inverse (JSON/TOML-ready: tuples become lists, ``None`` values
 are left out so TOML can hold them). :func:`read_config_file` / :func:`write_config_file`
-do the file part (TOML through ``tomllib`` / ``tomli_w``).
+do the file part (TOML through ``tomllib`` / ``tomli_w``). :func:`move_settings` reads settings
+under the names of earlier versions, with a warning each.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import dataclasses
 import json
 import tomllib
 import typing
+import warnings
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -89,6 +91,45 @@ def config_from_dict(cls: type[T], data: Any, where: str = "") -> T:
         return cls(**kwargs)
     except (TypeError, ValueError) as e:
         raise ConfigError(f"{where.rstrip('.') + ': ' if where else ''}{e}") from None
+
+
+def move_settings(data: dict, moves: dict[str, str], scope: str, stacklevel: int = 3) -> dict:
+    """``data`` with the settings under earlier names moved to their new ones.
+
+    ``moves`` maps an earlier dotted name to the new one (``{"iters": "optim.iters"}``); each one
+    found is moved with a one-line ``FutureWarning`` (``"<scope> setting 'iters' is now
+    'optim.iters'"``). A setting given under both names is a :class:`ConfigError`. ``data`` is
+    not changed (the tables on the way are copied).
+    """
+    out = dict(data)
+    for old, new in moves.items():
+        *old_path, old_name = old.split(".")
+        table = out
+        for part in old_path:
+            table = table.get(part) if isinstance(table, dict) else None
+        if not isinstance(table, dict) or old_name not in table:
+            continue
+        value = _table(out, old_path, scope).pop(old_name)
+        *new_path, new_name = new.split(".")
+        target = _table(out, new_path, scope)
+        if new_name in target:
+            raise ConfigError(f"{scope} setting {old!r} given twice (also as {new})")
+        target[new_name] = value
+        warnings.warn(f"{scope} setting {old!r} is now {new!r}", FutureWarning, stacklevel=stacklevel)
+    return out
+
+
+def _table(data: dict, path: list[str], scope: str) -> dict:
+    """The (copied, or new) table at ``path`` of ``data``, made a fresh dict in place."""
+    table = data
+    for i, part in enumerate(path):
+        sub = table.setdefault(part, {})
+        if not isinstance(sub, dict):
+            raise ConfigError(f"{scope} setting {'.'.join(path[: i + 1])} must be a table")
+        copy = dict(sub)
+        table[part] = copy
+        table = copy
+    return table
 
 
 def read_config_file(path, table: str | None = None) -> dict:

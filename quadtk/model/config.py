@@ -19,15 +19,16 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 from ..core.grid import GridSpec
-from ..core.superquadrics import ParamRanges
-from ..io.settings import config_from_dict, config_to_dict, read_config_file, require, write_config_file
+from ..core.superquadrics import SHAPES, ParamRanges
+from ..io.settings import config_from_dict, config_to_dict, move_settings, read_config_file, require, write_config_file
+from ..losses import LOSS_KINDS
 
-SHAPES = ("superquadric", "gaussian")
-LOSSES = ("head", "fit")
 RESNET_DEPTHS = (18, 34, 50, 101)
 SPARSE_IMPLS = ("auto", "torch", "spconv")
 PRUNE_CRITERIA = ("volume", "opacity_volume")
 ANCHOR_INITS = ("uniform", "file")
+#: Settings of earlier versions, read under their new names with a warning each.
+RENAMED = {"head.loss": "head.loss_kind"}
 
 
 @dataclass(frozen=True)
@@ -188,7 +189,9 @@ class HeadConfig:
         threshold: the mixture's contribution threshold tau.
         backend: ``auto``, ``taichi`` or ``torch`` (:func:`quadtk.superquadric_mixture`).
         position_bound: bound of the per-block position residual in metres (x, y, z).
-        loss: ``head`` (reference: 10 x weighted NLL + Lovász on occupied voxels) or ``fit``.
+        loss_kind: the loss kind (:data:`quadtk.losses.LOSS_KINDS`, as the fitter's
+            ``loss.kind``): ``head`` (reference: 10 x weighted NLL + Lovász on occupied voxels)
+            or ``fit``. Files of earlier versions name it ``loss`` (read with a warning).
         supervise_last: how many of the last blocks' outputs are supervised.
     """
 
@@ -197,11 +200,11 @@ class HeadConfig:
     threshold: float = 0.01
     backend: str = "auto"
     position_bound: tuple[float, float, float] = (4.0, 4.0, 1.0)
-    loss: str = "head"
+    loss_kind: str = "head"
     supervise_last: int = 2
 
     def __post_init__(self) -> None:
-        require(self.loss in LOSSES, f"head.loss must be one of {LOSSES}, got {self.loss!r}")
+        require(self.loss_kind in LOSS_KINDS, f"head.loss_kind must be one of {LOSS_KINDS}, got {self.loss_kind!r}")
         require(self.backend in ("auto", "taichi", "torch"), f"head.backend must be auto, taichi or torch, got {self.backend!r}")
         require(len(self.position_bound) == 3 and min(self.position_bound) > 0, "head.position_bound must be 3 positive numbers")
         require(self.supervise_last >= 1, f"head.supervise_last must be >= 1, got {self.supervise_last}")
@@ -256,7 +259,7 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
-        return config_from_dict(cls, d)
+        return config_from_dict(cls, move_settings(d, RENAMED, "model"))
 
     def save(self, path, overwrite: bool = True):
         """Write as ``.json`` or ``.toml`` (a ``[model]`` table)."""
@@ -325,7 +328,7 @@ def _merge(base: dict, over: dict) -> dict:
 
 def from_overrides(d: dict, base: ModelConfig | None = None) -> ModelConfig:
     """``base`` (or ``d["preset"]``, or the defaults) with the nested settings of ``d`` on top."""
-    d = dict(d)
+    d = move_settings(d, RENAMED, "model")
     name = d.pop("preset", None)
     if name is not None:
         base = preset(name)

@@ -18,11 +18,9 @@ import torch
 import torch.nn as nn
 
 from ..core.superquadrics import Superquadrics
-from ..losses import fit_loss, head_loss
+from ..losses import LOSSES
 from ..ops import MixtureOutput, superquadric_mixture
 from .config import HeadConfig
-
-_LOSSES = {"head": head_loss, "fit": fit_loss}
 
 
 class OccupancyHead(nn.Module):
@@ -37,7 +35,7 @@ class OccupancyHead(nn.Module):
 
     def loss(self, out: MixtureOutput, labels: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """Mean over the batch of the configured loss; labels ``(B, X, Y, Z)``, mask bool or None."""
-        fn = _LOSSES[self.cfg.loss]
+        fn = LOSSES[self.cfg.loss_kind]
         terms = []
         for b in range(labels.shape[0]):
             terms.append(fn(out.select(b), labels[b : b + 1], None if mask is None else mask[b : b + 1]))

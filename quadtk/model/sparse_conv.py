@@ -28,6 +28,7 @@ import torch
 import torch.nn as nn
 
 from ..core.grid import GridSpec
+from .config import SPARSE_IMPLS
 
 def spconv_available() -> bool:
     try:
@@ -127,13 +128,14 @@ class SparseConv3d(nn.Module):
 
     Args:
         channels: feature width (in = out); kernel: odd size; cell: metres; grid: the voxel grid
-        the cells tile; impl: ``auto``, ``torch`` or ``spconv`` (module docstring).
+        the cells tile; impl: one of :data:`~quadtk.model.config.SPARSE_IMPLS`, ``auto``, ``torch``
+        or ``spconv`` (module docstring).
     """
 
     def __init__(self, channels: int, kernel: int, cell: float, grid: GridSpec, impl: str = "auto"):
         super().__init__()
-        if impl not in ("auto", "torch", "spconv"):
-            raise ValueError(f"sparse_conv.impl must be auto, torch or spconv, got {impl!r}")
+        if impl not in SPARSE_IMPLS:
+            raise ValueError(f"sparse_conv.impl must be one of {SPARSE_IMPLS}, got {impl!r}")
         if impl == "spconv" and not spconv_available():
             raise ValueError("sparse_conv.impl = 'spconv' but spconv is not installed (pip install spconv-cu12x)")
         self.impl = impl
