@@ -22,6 +22,7 @@ from ..core.grid import GridSpec
 from ..core.superquadrics import SHAPES, ParamRanges
 from ..io.settings import config_from_dict, config_to_dict, move_settings, read_config_file, require, write_config_file
 from ..losses import LOSS_KINDS
+from ..ops.mixture import BACKENDS
 
 RESNET_DEPTHS = (18, 34, 50, 101)
 SPARSE_IMPLS = ("auto", "torch", "spconv")
@@ -205,7 +206,7 @@ class HeadConfig:
 
     def __post_init__(self) -> None:
         require(self.loss_kind in LOSS_KINDS, f"head.loss_kind must be one of {LOSS_KINDS}, got {self.loss_kind!r}")
-        require(self.backend in ("auto", "taichi", "torch"), f"head.backend must be auto, taichi or torch, got {self.backend!r}")
+        require(self.backend in BACKENDS, f"head.backend must be one of {BACKENDS}, got {self.backend!r}")
         require(len(self.position_bound) == 3 and min(self.position_bound) > 0, "head.position_bound must be 3 positive numbers")
         require(self.supervise_last >= 1, f"head.supervise_last must be >= 1, got {self.supervise_last}")
 
