@@ -101,3 +101,22 @@ def test_param_ranges_validate():
         ParamRanges(scale_min=1.0, scale_max=0.5)
     with pytest.raises(ValueError, match="eps range"):
         ParamRanges(eps_min=0.0)
+
+
+def test_resolve_device_is_the_one_check_of_a_device_name(monkeypatch):
+    from quadtk.core.device import NO_GPU, resolve_device
+    from quadtk.fit import FitConfig, fit
+    from quadtk.train import select_device
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert resolve_device("auto") == "cpu" and resolve_device("cpu") == "cpu"
+    with pytest.raises(ValueError, match="device must be one of auto, cpu, cuda"):
+        resolve_device("gpu")
+    labels = torch.full((4, 4, 4), 17, dtype=torch.uint8)
+    for call in (lambda: resolve_device("cuda"), lambda: select_device("cuda", env={}),
+                 lambda: fit(labels, GridSpec((0.0, 0.0, 0.0), 1.0, (4, 4, 4)), FitConfig(device="cuda"))):
+        with pytest.raises(ValueError) as e:
+            call()
+        assert str(e.value) == NO_GPU
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert resolve_device("auto") == "cuda" and resolve_device("cuda") == "cuda"

@@ -148,6 +148,7 @@ def test_rank_setup_gives_each_rank_its_own_gpu(monkeypatch):
 
     monkeypatch.setattr(torch.cuda, "is_initialized", lambda: False)
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 4)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)  # the narrowing, not the GPU, is tested
     env = {"WORLD_SIZE": "4", "LOCAL_RANK": "2", "RANK": "6"}
     assert distributed.select_device("cuda", env) == "cuda"
     assert env["CUDA_VISIBLE_DEVICES"] == "2"

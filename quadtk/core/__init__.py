@@ -1,4 +1,5 @@
-"""Shared building blocks: the grid spec, the class table and the superquadric container."""
+"""Shared building blocks: the grid spec, the class table, the superquadric container and the device check
+(:mod:`.device`)."""
 
 from .classes import CLASS_NAMES, EMPTY, NOISE, NUM_CLASSES, NUM_SEMANTIC, PALETTE
 from .grid import GridSpec

@@ -41,6 +41,7 @@ from typing import Callable
 import torch
 
 from ..core.classes import EMPTY
+from ..core.device import resolve_device
 from ..core.grid import GridSpec
 from ..core.superquadrics import Superquadrics, deactivate, quat_to_matrix
 from ..losses import LOSSES, LossTarget
@@ -325,9 +326,7 @@ def fit(
         from .auto import fit_auto
 
         return fit_auto(labels, grid, cfg, valid=valid, init=init, progress=progress)
-    device = torch.device(cfg.device)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError("device cuda requested but no CUDA GPU is available")
+    device = torch.device(resolve_device(cfg.device))
     target = torch.as_tensor(labels).long()
     if tuple(target.shape) != grid.shape:
         raise ValueError(f"labels have shape {tuple(target.shape)}, grid expects {grid.shape}")

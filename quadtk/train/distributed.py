@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import torch
 
+from ..core.device import resolve_device
+
 
 @dataclass(frozen=True)
 class Dist:
@@ -51,7 +53,8 @@ def select_device(device: str, env=None) -> str:
     """Resolve ``auto`` / ``cpu`` / ``cuda`` for this process; for CUDA under torchrun, narrow
     ``CUDA_VISIBLE_DEVICES`` in ``env`` (default ``os.environ``) to this rank's GPU.
 
-    Returns ``"cpu"`` or ``"cuda"`` (the process's own GPU is then ``cuda:0``).
+    Returns ``"cpu"`` or ``"cuda"`` (the process's own GPU is then ``cuda:0``); raises
+    ``ValueError`` for ``cuda`` without a GPU (:func:`quadtk.core.device.resolve_device`).
     """
     env = os.environ if env is None else env
     world = _env_int(env, "WORLD_SIZE", 1)
@@ -71,7 +74,7 @@ def select_device(device: str, env=None) -> str:
             raise ValueError(f"LOCAL_RANK {local} but only {len(ids)} GPU(s) are visible ({','.join(ids)})")
         env["CUDA_VISIBLE_DEVICES"] = ids[local]
         env["QUADTK_GPU_SELECTED"] = "1"
-    return device
+    return resolve_device(device)  # after the narrowing: the check must not start CUDA before it
 
 
 def setup(device: str = "auto") -> Dist:
