@@ -1,9 +1,10 @@
-"""Shared bits of the command modules: the console, the one-line error exit, and the report of an
-error that a command let out."""
+"""Shared bits of the command modules: the console, the one-line error exit, bad option values,
+``--print-config``, and the report of an error that a command let out."""
 
 from __future__ import annotations
 
-from typing import NoReturn
+import json
+from typing import Callable, NoReturn, TypeVar
 
 import typer
 from rich.console import Console
@@ -24,6 +25,29 @@ def fail(message, code: int = 1) -> NoReturn:
     line = str(message).strip().splitlines()[0] if str(message).strip() else "failed"
     typer.echo(f"error: {line}", err=True)
     raise typer.Exit(code)
+
+
+T = TypeVar("T")
+
+#: Help of ``--print-config``.
+PRINT_CONFIG_HELP = "Print the resolved settings as JSON and exit, doing nothing else."
+
+
+def checked(check: Callable[..., T], *args, **kwargs) -> T:
+    """``check(*args, **kwargs)`` on option values (e.g. :func:`quadtk.ops.runtime.set_threads`,
+    :func:`quadtk.train.select_device`): a ``ValueError`` it raises is a bad option, reported in
+    one line with exit code 2 before the command does any work."""
+    try:
+        return check(*args, **kwargs)
+    except ValueError as e:
+        fail(e, code=2)
+
+
+def print_config(settings: dict) -> NoReturn:
+    """``--print-config``: the settings as JSON on stdout (a settings file ``--config`` reads
+    back), then exit 0."""
+    typer.echo(json.dumps(settings, indent=2))
+    raise typer.Exit(0)
 
 
 def fail_on(error: Exception) -> NoReturn:

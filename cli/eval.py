@@ -8,12 +8,14 @@ from typing import Annotated, Optional
 
 import typer
 
-from ._common import ProgressBar, console, fail
+from ._common import ProgressBar, checked, console, fail
 
 HELP = (
     "Evaluate a checkpoint: SurroundOcc IoU (occupied vs empty) and mIoU over classes 1-16, a per-class "
     "table, inference latency (median over frames, batch 1, warm) and peak memory. The Occ3D camera mask "
-    "restricts the metric when the data has one. Writes the figures as JSON."
+    "restricts the metric when the data has one. Writes the figures as JSON.\n\n"
+    "Settings: the network and the data settings (image and ground-truth folders, format, the run's "
+    "splits) come from the checkpoint; the options given here win over them."
 )
 
 
@@ -23,27 +25,26 @@ def register(app: typer.Typer) -> None:
 
 def eval_command(
     checkpoint: Annotated[Path, typer.Argument(help="A checkpoint of quadtk train (e.g. RUN/checkpoints/best.pt).")],
-    data: Annotated[Optional[Path], typer.Option(help="Info pickle to evaluate on (default: the run's data, --split).")] = None,
+    data: Annotated[Optional[Path], typer.Option(help="Info pickle to evaluate on (default: the run's data, --split); wins over --split.")] = None,
     split: Annotated[str, typer.Option(help="val (default) or train: which of the run's splits, without --data.")] = "val",
-    frames: Annotated[int, typer.Option(help="Evaluate the first N frames only (0 = all).")] = 0,
+    frames: Annotated[int, typer.Option(help="Evaluate the first N frames only (default 0 = all; the run's data.val_frames limits only its validations).")] = 0,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="JSON file (default: RUN/eval/<split>-step<N>.json).")] = None,
     device: Annotated[str, typer.Option(help="auto (default), cpu or cuda.")] = "auto",
-    threads: Annotated[Optional[int], typer.Option(help="CPU threads (default QUADTK_THREADS or all cores).")] = None,
+    threads: Annotated[Optional[int], typer.Option(help="CPU threads (default QUADTK_THREADS or all cores; 0 = all cores).")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar or table.")] = False,
 ) -> None:
     from quadtk.io.atomic import atomic_path
+    from quadtk.ops.runtime import set_threads
     from quadtk.train import evaluate, model_predictor, select_device
     from quadtk.train.data import open_dataset, resolve_splits
     from quadtk.train.predict import load_model
-
-    from .train import _threads
 
     if split not in ("val", "train"):
         fail(f"--split must be val or train, got {split!r}", code=2)
     if frames < 0:
         fail("--frames must be >= 0", code=2)
-    dev = select_device(device)
-    _threads(threads)
+    checked(set_threads, threads)
+    dev = checked(select_device, device)
     model, cfg, ckpt = load_model(checkpoint, dev)
     infos = data if data is not None else resolve_splits(cfg.data, cfg.model.head.grid, log=console.print)[split == "val"]
     dataset = open_dataset(Path(infos), cfg.data, cfg.model.image_size)

@@ -8,13 +8,15 @@ from typing import Annotated, Optional
 
 import typer
 
-from ._common import ProgressBar, console, fail
+from ._common import PRINT_CONFIG_HELP, ProgressBar, checked, console, fail, print_config
 
 HELP = (
     "Fit semantic superquadrics to ground-truth voxel occupancy.\n\n"
     "GRID is a SurroundOcc .npy, an Occ3D labels.npz, a dense .npy/.npz volume, a folder of such files, "
     "or an infos pickle (dataset mode: resumable, shardable). Without GRID the built-in procedural "
-    "driving scene is fitted. Writes primitives.safetensors and metrics.json to the output folder."
+    "driving scene is fitted. Writes primitives.safetensors and metrics.json to the output folder.\n\n"
+    "Settings: options given here win over the --config file, the file over the defaults; the file and the "
+    "options change only the settings they name. --print-config shows the result."
 )
 
 
@@ -30,18 +32,20 @@ def fit_command(
     iters: Annotated[Optional[int], typer.Option(help="Maximum Adam steps (default 200; 0 = evaluate the initialisation only).")] = None,
     loss: Annotated[Optional[str], typer.Option(help="fit (default: penalises false positives) or head (reference).")] = None,
     device: Annotated[Optional[str], typer.Option(help="cpu or cuda.")] = None,
-    seed: Annotated[Optional[int], typer.Option(help="Random seed (default 0).")] = None,
+    seed: Annotated[Optional[int], typer.Option(help="Random seed (default 0; >= 0).")] = None,
     scale_min: Annotated[Optional[float], typer.Option(help="Smallest semi-axis in metres (default 0.1).")] = None,
     scale_max: Annotated[Optional[float], typer.Option(help="Largest semi-axis in metres (default 12).")] = None,
-    config: Annotated[Optional[Path], typer.Option(help="JSON or TOML file of settings (options given here win).")] = None,
+    config: Annotated[Optional[Path], typer.Option(help="JSON or TOML file of settings, its fit table: over the defaults, under the options given here.")] = None,
     origin: Annotated[Optional[str], typer.Option(help="Grid origin x,y,z for dense volumes without one.")] = None,
-    voxel_size: Annotated[Optional[float], typer.Option(help="Voxel size for dense volumes without one.")] = None,
+    voxel_size: Annotated[Optional[float], typer.Option(help="Voxel size in metres (positive) for dense volumes without one.")] = None,
     save_prediction: Annotated[bool, typer.Option("--save-prediction", help="Also write the predicted grid.")] = False,
     shard: Annotated[Optional[str], typer.Option(help="Dataset mode: this process's share i/n (default torchrun's RANK/WORLD_SIZE).")] = None,
     threads: Annotated[Optional[int], typer.Option(help="CPU threads (default QUADTK_THREADS or all cores; 0 = all cores).")] = None,
     force: Annotated[bool, typer.Option("--force", help="Replace existing outputs.")] = False,
+    print_settings: Annotated[bool, typer.Option("--print-config", help=PRINT_CONFIG_HELP)] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar or table.")] = False,
 ) -> None:
+    from quadtk.core.device import resolve_device
     from quadtk.fit import FitConfig
     from quadtk.fit.run import FitInput, builtin_scene, fit_one
     from quadtk.io import GridFormatError, load_grid
@@ -61,12 +65,19 @@ def fit_command(
             try:
                 grid_kw["origin"] = tuple(float(v) for v in origin.split(","))
             except ValueError:
-                raise ValueError(f"--origin must be three numbers x,y,z, got {origin!r}") from None
+                grid_kw["origin"] = ()
+            if len(grid_kw["origin"]) != 3:
+                raise ValueError(f"--origin must be three numbers x,y,z, got {origin!r}")
         if voxel_size is not None:
+            if not voxel_size > 0:
+                raise ValueError(f"--voxel-size must be positive, got {voxel_size}")
             grid_kw["voxel_size"] = voxel_size
-        n_threads = set_threads(threads)
     except ValueError as e:
         fail(str(e), code=2)
+    if print_settings:
+        print_config(cfg.to_dict())
+    n_threads = checked(set_threads, threads)
+    checked(resolve_device, cfg.device)
 
     if grid is not None and (grid.is_dir() or grid.suffix == ".pkl"):
         _dataset(grid, out, cfg, shard, force, save_prediction, quiet)

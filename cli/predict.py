@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from ._common import console, fail
+from ._common import checked, console, fail
 
 HELP = (
     "Predict frames with a checkpoint and write, per frame, OUT/<token>/primitives.safetensors (the predicted "
@@ -23,20 +23,19 @@ def register(app: typer.Typer) -> None:
 def predict_command(
     checkpoint: Annotated[Path, typer.Argument(help="A checkpoint of quadtk train.")],
     infos: Annotated[Path, typer.Argument(help="Info pickle holding the frames (nuScenes / Occ3D layout or quadtk synth).")],
-    frame: Annotated[Optional[list[str]], typer.Option("--frame", "-f", help="Frame index or token (repeatable; default all).")] = None,
+    frame: Annotated[Optional[list[str]], typer.Option("--frame", "-f", help="Frame index (negative: counted from the end) or token (repeatable; default all).")] = None,
     out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path("out/predict"),
     device: Annotated[str, typer.Option(help="auto (default), cpu or cuda.")] = "auto",
-    threads: Annotated[Optional[int], typer.Option(help="CPU threads (default QUADTK_THREADS or all cores).")] = None,
+    threads: Annotated[Optional[int], typer.Option(help="CPU threads (default QUADTK_THREADS or all cores; 0 = all cores).")] = None,
     force: Annotated[bool, typer.Option("--force", help="Replace existing outputs.")] = False,
 ) -> None:
+    from quadtk.ops.runtime import set_threads
     from quadtk.train import select_device
     from quadtk.train.data import open_dataset
     from quadtk.train.predict import load_model, predict_frames
 
-    from .train import _threads
-
-    dev = select_device(device)
-    _threads(threads)
+    checked(set_threads, threads)
+    dev = checked(select_device, device)
     model, cfg, ckpt = load_model(checkpoint, dev)
     dataset = open_dataset(infos, cfg.data, cfg.model.image_size)
     tokens = {str(fr.get("token")): i for i, (_, fr) in enumerate(dataset.frames)}

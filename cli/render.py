@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from ._common import SCENE_FILE_HELP, fail
+from ._common import SCENE_FILE_HELP, checked, fail
 
 
 class View(str, Enum):
@@ -21,15 +21,18 @@ def render(
     out: Annotated[Path, typer.Option("--out", "-o", help="Output PNG.")],
     compare: Annotated[Path | None, typer.Option(help="A second scene drawn beside the first with the same camera (e.g. GT vs fit).")] = None,
     view: Annotated[View, typer.Option(help="perspective (Open3D offscreen) or bev (top-most class per column).")] = View.perspective,
-    width: Annotated[int, typer.Option(help="Image width in pixels.")] = 960,
-    height: Annotated[int, typer.Option(help="Image height in pixels.")] = 720,
-    resolution: Annotated[int, typer.Option(help="Segments around each superquadric (multiple of 4).")] = 24,
+    width: Annotated[int, typer.Option(help="Image width in pixels (at least 16).")] = 960,
+    height: Annotated[int, typer.Option(help="Image height in pixels (at least 16).")] = 720,
+    resolution: Annotated[int, typer.Option(help="Segments around each superquadric (a multiple of 4, at least 8).")] = 24,
     bev_method: Annotated[str, typer.Option(help="How superquadrics become voxels for bev: mixture (the occupancy op) or iso (q >= 0.5 regions).")] = "mixture",
     force: Annotated[bool, typer.Option("--force", help="Overwrite an existing PNG.")] = False,
 ) -> None:
     """Render a scene (or two side by side) to a PNG, without a display."""
-    from quadtk.export.render import RenderError, render_file
+    from quadtk.export.mesh import check_resolution
+    from quadtk.export.render import RenderError, check_image_size, render_file
 
+    checked(check_image_size, width, height)
+    checked(check_resolution, resolution)
     try:
         path = render_file(src, out, compare=compare, view=view.value, width=width, height=height,
                            resolution=resolution, bev_method=bev_method, overwrite=force)
@@ -40,11 +43,13 @@ def render(
 
 def view(
     src: Annotated[Path, typer.Argument(help="Primitives file or voxel grid to show.")],
-    resolution: Annotated[int, typer.Option(help="Segments around each superquadric (multiple of 4).")] = 24,
+    resolution: Annotated[int, typer.Option(help="Segments around each superquadric (a multiple of 4, at least 8).")] = 24,
 ) -> None:
     """Show a scene in an interactive Open3D window (needs a display)."""
+    from quadtk.export.mesh import check_resolution
     from quadtk.export.render import RenderError, view_file
 
+    checked(check_resolution, resolution)
     try:
         view_file(src, resolution=resolution)
     except RenderError as e:

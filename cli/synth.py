@@ -18,8 +18,8 @@ class ImageFormat(str, Enum):
 
 def synth(
     out: Annotated[Path, typer.Option("--out", "-o", help="Dataset root folder (created if needed).")],
-    scenes: Annotated[int, typer.Option("--scenes", "-n", help="Number of frames (one procedural scene each).")] = 10,
-    seed: Annotated[int, typer.Option(help="Base seed; frame i uses a seed derived from (seed, i).")] = 0,
+    scenes: Annotated[int, typer.Option("--scenes", "-n", help="Number of frames (one procedural scene each; at least 1).")] = 10,
+    seed: Annotated[int, typer.Option(help="Base seed (>= 0); frame i uses a seed derived from (seed, i).")] = 0,
     split: Annotated[str, typer.Option(help="Split name: writes synth_infos_<split>.pkl; splits can share a root.")] = "train",
     resolution: Annotated[str, typer.Option(help="Image size HxW; intrinsics are scaled from nuScenes 1600x900.")] = "224x400",
     image_format: Annotated[ImageFormat, typer.Option("--image-format", help="jpg or png.")] = ImageFormat.jpg,

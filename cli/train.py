@@ -8,83 +8,83 @@ from typing import Annotated, Optional
 
 import typer
 
-from ._common import ProgressBar, console, fail
+from ._common import PRINT_CONFIG_HELP, ProgressBar, checked, console, fail, print_config
 
 HELP = (
     "Train the QuadricFormer network on camera frames with occupancy ground truth.\n\n"
     "Without --data it generates (once) and uses the synthetic dataset (200 train, 50 val frames in "
     "data/synth). Running it again on the same --out continues from the last checkpoint. For several "
     "GPUs or nodes start it with torchrun (one process per GPU): "
-    "torchrun --nproc-per-node 8 -m quadtk_cli train --preset nuscenes-1600 --data infos_train.pkl ..."
+    "torchrun --nproc-per-node 8 -m quadtk_cli train --preset nuscenes-1600 --data infos_train.pkl ...\n\n"
+    "Settings: options given here win over the --config file, the file over the model preset (--preset, "
+    "else the file's model.preset, else tiny), the preset over the defaults; the file and the options "
+    "change only the settings they name. --print-config shows the result."
 )
+
+#: The setting each option of ``quadtk train`` sets (a dotted path in :class:`quadtk.train.TrainConfig`).
+SETTINGS = {
+    "preset": "model.preset", "data": "data.train", "val_data": "data.val", "workers": "data.workers",
+    "steps": "steps", "batch_size": "batch_size", "seed": "seed", "device": "device", "val_every": "val_every",
+    "ckpt_every": "ckpt_every", "accumulate": "optim.accumulate", "lr": "optim.lr", "shape": "model.shape",
+    "primitives": "model.anchors.num", "loss": "model.head.loss", "weights": "model.backbone.weights",
+}
 
 
 def register(app: typer.Typer) -> None:
     app.command("train", help=HELP)(train_command)
 
 
-def build_config(preset, config, data, val_data, steps, batch_size, accumulate, lr, workers, seed, device, shape,
-                 primitives, loss, val_every, ckpt_every, weights):
-    """A TrainConfig from a file and/or a preset, with the options given on top."""
+def build_config(config: Path | None = None, **options):
+    """``(TrainConfig, preset name)``: the defaults, the preset, the file ``config`` and the
+    ``options`` (keyword per :data:`SETTINGS`; None = not given), each over the one before."""
     from quadtk.train import TrainConfig
+    from quadtk.train.config import layered_settings
 
-    d = TrainConfig.from_file(config).to_dict() if config else {}
-    model = d.setdefault("model", {})
-    if preset:
-        model = {"preset": preset} if not config else {**model, "preset": preset}
-    elif not config:
-        model = {"preset": "tiny"}
-    if shape:
-        model["shape"] = shape
-    if primitives:
-        model.setdefault("anchors", {})["num"] = primitives
-    if loss:
-        model.setdefault("head", {})["loss"] = loss
-    if weights:
-        model.setdefault("backbone", {})["weights"] = str(weights)
-    d["model"] = model
-    data_over = {"train": str(data) if data else None, "val": str(val_data) if val_data else None, "workers": workers}
-    d["data"] = {**d.get("data", {}), **{k: v for k, v in data_over.items() if v is not None}}
-    top = dict(steps=steps, batch_size=batch_size, seed=seed, device=device, val_every=val_every, ckpt_every=ckpt_every)
-    d.update({k: v for k, v in top.items() if v is not None})
-    optim = {"accumulate": accumulate, "lr": lr}
-    d["optim"] = {**d.get("optim", {}), **{k: v for k, v in optim.items() if v is not None}}
-    return TrainConfig.from_dict(d)
+    given = {SETTINGS[k]: str(v) if isinstance(v, Path) else v for k, v in options.items()}
+    d = layered_settings(config, given)
+    return TrainConfig.from_dict(d), d["model"]["preset"]
 
 
 def train_command(
-    preset: Annotated[Optional[str], typer.Option(help="Model preset: tiny (default), nuscenes-1600, nuscenes-6400, nuscenes-12800.")] = None,
-    config: Annotated[Optional[Path], typer.Option(help="TOML/JSON settings file, its train table (options given here win).")] = None,
+    preset: Annotated[Optional[str], typer.Option(help="Model preset: tiny, nuscenes-1600, nuscenes-6400, nuscenes-12800 (default: the --config file's model.preset, else tiny); wins over the file's.")] = None,
+    config: Annotated[Optional[Path], typer.Option(help="TOML/JSON settings file, its train table: over the preset, under the options given here.")] = None,
     data: Annotated[Optional[Path], typer.Option(help="Training info pickle (or a folder with synth_infos_train.pkl); default: synthetic data.")] = None,
     val_data: Annotated[Optional[Path], typer.Option("--val-data", help="Validation info pickle (default: the train one with 'train' -> 'val').")] = None,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Run folder (default out/train/<preset>); an existing run continues.")] = None,
-    steps: Annotated[Optional[int], typer.Option(help="Optimizer steps in all (default 4000).")] = None,
-    batch_size: Annotated[Optional[int], typer.Option("--batch-size", "-b", help="Frames per process per micro-batch (default 1).")] = None,
-    accumulate: Annotated[Optional[int], typer.Option(help="Micro-batches per optimizer step (default 1).")] = None,
-    lr: Annotated[Optional[float], typer.Option(help="Peak learning rate (default 4e-4).")] = None,
-    workers: Annotated[Optional[int], typer.Option(help="DataLoader worker processes (default 0).")] = None,
-    seed: Annotated[Optional[int], typer.Option(help="Seed of initialisation, data order and augmentation (default 0).")] = None,
+    steps: Annotated[Optional[int], typer.Option(help="Optimizer steps in all (default 4000; at least 1).")] = None,
+    batch_size: Annotated[Optional[int], typer.Option("--batch-size", "-b", help="Frames per process per micro-batch (default 1; at least 1).")] = None,
+    accumulate: Annotated[Optional[int], typer.Option(help="Micro-batches per optimizer step (default 1; at least 1).")] = None,
+    lr: Annotated[Optional[float], typer.Option(help="Peak learning rate (default 4e-4; positive, at least optim.min_lr).")] = None,
+    workers: Annotated[Optional[int], typer.Option(help="DataLoader worker processes (default 0: frames are read in the training process).")] = None,
+    seed: Annotated[Optional[int], typer.Option(help="Seed of initialisation, data order and augmentation (default 0; >= 0).")] = None,
     device: Annotated[Optional[str], typer.Option(help="auto (default), cpu or cuda.")] = None,
     shape: Annotated[Optional[str], typer.Option(help="superquadric or gaussian (overrides the preset).")] = None,
-    primitives: Annotated[Optional[int], typer.Option("--primitives", "-p", help="Number of primitives (overrides the preset).")] = None,
+    primitives: Annotated[Optional[int], typer.Option("--primitives", "-p", help="Number of primitives (overrides the preset's, 600 in tiny; 0 = the anchors file's, with anchors.init = \"file\").")] = None,
     loss: Annotated[Optional[str], typer.Option(help="head (reference) or fit (overrides the preset).")] = None,
     weights: Annotated[Optional[Path], typer.Option(help="Pretrained trunk: torchvision ResNet or mmdet-style checkpoint.")] = None,
-    val_every: Annotated[Optional[int], typer.Option("--val-every", help="Steps between validations (default 500).")] = None,
-    ckpt_every: Annotated[Optional[int], typer.Option("--ckpt-every", help="Steps between checkpoints (default 100).")] = None,
+    val_every: Annotated[Optional[int], typer.Option("--val-every", help="Steps between validations (default 500; 0 = only at the end).")] = None,
+    ckpt_every: Annotated[Optional[int], typer.Option("--ckpt-every", help="Steps between checkpoints (default 100; 0 = only at the end).")] = None,
     resume: Annotated[Optional[Path], typer.Option(help="Continue from this checkpoint (default: the run folder's newest).")] = None,
     threads: Annotated[Optional[int], typer.Option(help="CPU threads per process (default QUADTK_THREADS or all cores; 0 = all cores).")] = None,
+    print_settings: Annotated[bool, typer.Option("--print-config", help=PRINT_CONFIG_HELP)] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
-    from quadtk.train import RunError, train
+    from quadtk.ops.runtime import set_threads
+    from quadtk.train import RunError, select_device, train
     from quadtk.train.checkpoint import CheckpointError
 
     try:
-        cfg = build_config(preset, config, data, val_data, steps, batch_size, accumulate, lr, workers, seed, device,
-                           shape, primitives, loss, val_every, ckpt_every, weights)
+        cfg, preset_name = build_config(
+            config, preset=preset, data=data, val_data=val_data, workers=workers, steps=steps, batch_size=batch_size,
+            seed=seed, device=device, val_every=val_every, ckpt_every=ckpt_every, accumulate=accumulate, lr=lr,
+            shape=shape, primitives=primitives, loss=loss, weights=weights)
     except ValueError as e:
         fail(e, code=2)
-    _threads(threads)
-    run_dir = out or Path("out") / "train" / (preset or "tiny")
+    if print_settings:
+        print_config(cfg.to_dict())
+    checked(set_threads, threads)
+    checked(select_device, cfg.device)
+    run_dir = out or Path("out") / "train" / preset_name
     if not quiet:
         console.print(f"run {run_dir}; settings:")
         console.print_json(json.dumps(cfg.to_dict()))
@@ -103,13 +103,3 @@ def train_command(
         console.print(f"step {result.step}: val IoU {result.final['iou']:.4f}, mIoU {result.final['miou']:.4f}"
                       + (f"; best mIoU {best['miou']:.4f} at step {best['step']}" if best else ""))
     console.print(f"checkpoints in {run_dir / 'checkpoints'}; TensorBoard: tensorboard --logdir {run_dir / 'tb'}")
-
-
-def _threads(threads: int | None) -> None:
-    """torch and Taichi threads: ``--threads``, else QUADTK_THREADS, else all cores (0 = all cores)."""
-    from quadtk.ops import runtime
-
-    try:
-        runtime.set_threads(threads)
-    except ValueError as e:
-        fail(e, code=2)

@@ -75,7 +75,6 @@ def test_export_primitives_and_grid(tmp_path):
     (["{tmp}/bad.json", "--out", "{tmp}/a.ply"], "bad.json is not valid JSON"),
     (["{tmp}/bad.npy", "--out", "{tmp}/a.ply"], "unreadable or corrupt .npy"),
     (["{tmp}/ok.json", "--out", "{tmp}/a.stl"], "unsupported mesh format"),
-    (["{tmp}/ok.json", "--out", "{tmp}/a.ply", "--resolution", "30"], "multiple of 4"),
     (["{tmp}/ok.json", "--out", "{tmp}/a.ply", "--points"], "--points is for voxel grids"),
     (["{tmp}/grid.npz", "--out", "{tmp}/a.ply", "--per-primitive"], "--per-primitive is for superquadrics"),
     (["{tmp}/grid.npz", "--out", "{tmp}/a.json"], "JSON export is for superquadrics"),
@@ -204,3 +203,57 @@ def test_usage_errors_stay_typers(tmp_path):
     assert res.exit_code == 2 and "Missing argument" in res.output
     res = _quadtk("exprt", tmp_path / "x")
     assert res.exit_code == 2 and "No such command" in res.output
+
+
+# ---------------------------------------------------------------------------------------
+# --device cuda without a GPU: one message from every command that takes --device
+# ---------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("args", [
+    ["train", "--device", "cuda", "--out", "{tmp}/run", "--quiet"],
+    ["fit", "{tmp}/g.npz", "--device", "cuda", "--out", "{tmp}/fit", "--quiet"],
+    ["eval", "{tmp}/run/checkpoints/last.pt", "--device", "cuda", "--quiet"],
+    ["predict", "{tmp}/run/checkpoints/last.pt", "{tmp}/infos.pkl", "--device", "cuda", "--out", "{tmp}/pred"],
+], ids=lambda a: a[0])
+def test_device_cuda_without_a_gpu_is_one_line_and_exit_2(args, tmp_path, monkeypatch):
+    """Checked before any work (no input read, no synthetic data, no output folder)."""
+    from quadtk.core.device import NO_GPU
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # a GPU machine behaves as this one
+    monkeypatch.chdir(tmp_path)
+    _grid_file(tmp_path / "g.npz")
+    res = _quadtk(*[a.format(tmp=tmp_path) for a in args])
+    assert res.exit_code == 2 and _one_error_line(res) == f"error: {NO_GPU}", res.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["g.npz"]
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["export", "{tmp}/ok.json", "--out", "{tmp}/a.ply", "--resolution", "30"], "multiple of 4"),
+    (["export", "{tmp}/ok.json", "--out", "{tmp}/a.ply", "--resolution", "0"], "multiple of 4"),
+    (["export", "{tmp}/ok.json", "--out", "{tmp}/a.ply", "--resolution", "-8"], "multiple of 4"),
+    (["export", "{tmp}/ok.json", "--out", "{tmp}/a.ply", "--min-opacity", "-0.1"], "--min-opacity must be in [0, 1)"),
+    (["export", "{tmp}/ok.json", "--out", "{tmp}/a.ply", "--min-opacity", "1"], "--min-opacity must be in [0, 1)"),
+    (["render", "{tmp}/ok.json", "--out", "{tmp}/a.png", "--width", "0"], "at least 16x16"),
+    (["render", "{tmp}/ok.json", "--out", "{tmp}/a.png", "--height", "-5"], "at least 16x16"),
+    (["render", "{tmp}/ok.json", "--out", "{tmp}/a.png", "--resolution", "0"], "multiple of 4"),
+    (["view", "{tmp}/ok.json", "--resolution", "-4"], "multiple of 4"),
+    (["synth", "--out", "{tmp}/s", "--scenes", "0"], "scenes must be a positive integer"),
+    (["synth", "--out", "{tmp}/s", "--seed", "-1"], "seed must be a non-negative integer"),
+])
+def test_bad_numbers_are_one_line_and_exit_2(args, needle, tmp_path):
+    write_primitives_json(_prims(), tmp_path / "ok.json")
+    res = _quadtk(*[a.format(tmp=tmp_path) for a in args])
+    assert res.exit_code == 2 and needle in _one_error_line(res), res.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ok.json"]
+
+
+def test_zero_min_opacity_keeps_every_primitive(tmp_path):
+    src = write_primitives_json(_prims(3).replace(opacity=torch.tensor([[0.01, 0.5, 0.9]], dtype=torch.float64)),
+                                tmp_path / "p.json")
+    res = _quadtk("export", src, "--out", tmp_path / "all.ply", "--min-opacity", "0", "--resolution", "8")
+    assert res.exit_code == 0, res.output
+    res = _quadtk("export", src, "--out", tmp_path / "some.ply", "--resolution", "8")
+    assert res.exit_code == 0, res.output
+    n_all = len(o3d.io.read_triangle_mesh(str(tmp_path / "all.ply")).triangles)
+    assert n_all == 3 * 2 * 8 * 3 and len(o3d.io.read_triangle_mesh(str(tmp_path / "some.ply")).triangles) == n_all * 2 // 3

@@ -2,6 +2,7 @@
 
 import json
 import os
+import typing
 
 import numpy as np
 import pytest
@@ -195,3 +196,53 @@ def test_cli_fit_reads_earlier_flat_config_names_with_a_warning(tmp_path):
     assert f"warning: {cfg}: fit setting 'scale_max' is now 'ranges.scale_max'" in lines
     m = json.loads((tmp_path / "o" / "metrics.json").read_text())
     assert m["iterations"] == 3 and m["config"]["ranges"]["scale_max"] == 4.0
+
+
+#: What each layer of ``quadtk fit`` sets: the settings file, the options on the command line.
+FIT_LAYERS = {
+    "file": {"primitives": 300, "optim.iters": 7, "loss.kind": "head", "ranges.scale_max": 6.0, "seed": 4},
+    "options": {"primitives": 50, "optim.iters": 0, "seed": 0},
+}
+
+
+@pytest.mark.parametrize("layers", [(), ("file",), ("options",), ("file", "options")],
+                         ids=lambda c: "+".join(c) or "defaults")
+def test_cli_fit_settings_come_from_the_highest_layer_that_sets_them(layers, tmp_path, monkeypatch):
+    """Options over the --config file over the defaults, key by key; --print-config shows the
+    result without reading the grid or writing anything (0 given as an option is a value)."""
+    (tmp_path / "fit.toml").write_text('[fit]\nprimitives = 300\nseed = 4\n[fit.optim]\niters = 7\n[fit.loss]\n'
+                                       'kind = "head"\n[fit.ranges]\nscale_max = 6.0\n')
+    args = ["fit", str(tmp_path / "scene.npz"), "--print-config"]
+    if "file" in layers:
+        args += ["--config", str(tmp_path / "fit.toml")]
+    if "options" in layers:
+        args += ["-p", "50", "--iters", "0", "--seed", "0"]
+    monkeypatch.chdir(tmp_path)
+    res = CliRunner().invoke(_app(), args)
+    assert res.exit_code == 0, res.output
+    expected = {}
+    for name in ("file", "options"):
+        if name in layers:
+            expected.update(FIT_LAYERS[name])
+    assert json.loads(res.stdout) == FitConfig().updated(expected).to_dict()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fit.toml"]  # no out/, the (missing) grid not read
+
+
+def test_cli_fit_help_says_which_wins():
+    from quadtk_cli.fit import HELP, fit_command
+
+    assert "options given here win over the --config file, the file over the defaults" in HELP
+    hints = typing.get_type_hints(fit_command, include_extras=True)
+    assert "under the options given here" in hints["config"].__metadata__[0].help
+
+
+@pytest.mark.parametrize("args", [["--seed", "-1"], ["-p", "0"], ["-p", "-4"], ["--voxel-size", "0"],
+                                  ["--voxel-size", "-0.5"], ["--origin", "0,0"], ["--scale-max", "0"],
+                                  ["--device", "gpu"]])
+def test_cli_fit_bad_numbers_exit_2_before_reading_the_grid(args, tmp_path):
+    np.save(tmp_path / "dense.npy", np.full((4, 4, 4), 17, np.uint8))
+    res = CliRunner().invoke(_app(), ["fit", str(tmp_path / "dense.npy"), "--out", str(tmp_path / "o"), "--quiet",
+                                      *args])
+    assert res.exit_code == 2, res.output
+    assert res.output.startswith("error:") and len(res.output.strip().splitlines()) == 1, res.output
+    assert not (tmp_path / "o").exists()

@@ -288,7 +288,8 @@ def _template_triangles(resolution: int) -> np.ndarray:
     return np.concatenate(tris).astype(np.int64)
 
 
-def _check_resolution(resolution: int) -> int:
+def check_resolution(resolution: int) -> int:
+    """``resolution`` as an int; ``ValueError`` unless it is a multiple of 4 and at least 8."""
     resolution = int(resolution)
     if resolution < 8 or resolution % 4:
         raise ValueError(f"resolution must be a multiple of 4 and at least 8, got {resolution}")
@@ -361,7 +362,7 @@ def superquadric_mesh(
 
 def _mesh_arrays(means, scales, quats, eps1, eps2, resolution, level=0.5, chunk: int = 2048):
     """World vertices ``(N, V, 3)`` and the shared template triangles ``(F, 3)``."""
-    resolution = _check_resolution(resolution)
+    resolution = check_resolution(resolution)
     if np.any(scales <= 0) or np.any(eps1 <= 0) or np.any(eps2 <= 0):
         raise ValueError("scales and exponents must be positive")
     n = len(means)

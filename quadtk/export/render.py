@@ -141,6 +141,12 @@ def _mesh_for_render(mesh) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     )
 
 
+def check_image_size(width: int, height: int) -> None:
+    """``ValueError`` unless a picture of ``width`` x ``height`` pixels is at least 16x16."""
+    if width < 16 or height < 16:
+        raise ValueError(f"image size must be at least 16x16, got {width}x{height}")
+
+
 def render_meshes(
     meshes: list,
     width: int = 1024,
@@ -161,8 +167,7 @@ def render_meshes(
     """
     from .mesh import Mesh
 
-    if width < 16 or height < 16:
-        raise ValueError(f"image size must be at least 16x16, got {width}x{height}")
+    check_image_size(width, height)
     mesh = Mesh.concatenate([m for m in meshes if m.num_triangles])
     if viewpoint is None:
         if mesh.num_vertices:
@@ -457,6 +462,7 @@ def render_to_png(
     """
     from ..io.grids import OccupancyGrid
 
+    check_image_size(width, height)
     items = [item] if compare is None else [item, compare]
     if grid is None:
         grid = next((it.grid for it in items if isinstance(it, OccupancyGrid)), None)

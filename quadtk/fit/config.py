@@ -29,7 +29,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 from ..core.superquadrics import ParamRanges
-from ..io.settings import read_config_file
+from ..io.settings import merge_settings, nested_settings, read_config_file
 
 SHAPES = ("superquadric", "gaussian")
 LOSS_KINDS = ("fit", "head")
@@ -228,7 +228,7 @@ class FitConfig:
         prune_split: prune-and-split (:class:`PruneSplitConfig`).
         auto: how ``primitives = "auto"`` chooses P (:class:`AutoConfig`).
         eval_every: iterations between IoU/mIoU evaluations for the progress display.
-        seed: seeds the initialisation and every random choice.
+        seed: seeds the initialisation and every random choice (>= 0).
         device: ``cpu`` or ``cuda``.
 
     Groups may be given as dicts (``FitConfig(optim={"iters": 50})``); a ``ranges`` dict is
@@ -261,6 +261,8 @@ class FitConfig:
             raise ValueError(f"primitives must be a whole number >= 1 or 'auto', got {self.primitives!r}")
         if self.shape not in SHAPES:
             raise ValueError(f"shape must be one of {', '.join(SHAPES)}, got {self.shape!r}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed}")
         if self.eval_every < 1:
             raise ValueError(f"eval_every must be at least 1, got {self.eval_every}")
         if self.device not in ("cpu", "cuda"):
@@ -272,14 +274,7 @@ class FitConfig:
 
     def updated(self, changes: dict) -> "FitConfig":
         """A copy with ``changes`` applied; keys name a setting by its path (``"optim.iters"``)."""
-        d = self.to_dict()
-        for key, value in changes.items():
-            *path, name = key.split(".")
-            table = d
-            for part in path:
-                table = table.setdefault(part, {})
-            table[name] = value
-        return FitConfig.from_dict(d)
+        return FitConfig.from_dict(merge_settings(self.to_dict(), nested_settings(changes)))
 
     @classmethod
     def from_dict(cls, d: dict) -> "FitConfig":

@@ -5,7 +5,9 @@ type is a dataclass (or :class:`~quadtk.core.grid.GridSpec`), turning lists into
 the field is a tuple, and refusing unknown keys with one line that names the key's path.
 :func:`config_to_dict` is the inverse (JSON/TOML-ready: tuples become lists, ``None`` values
 are left out so TOML can hold them). :func:`read_config_file` / :func:`write_config_file`
-do the file part (TOML through ``tomllib`` / ``tomli_w``).
+do the file part (TOML through ``tomllib`` / ``tomli_w``). :func:`merge_settings` and
+:func:`nested_settings` put one layer of settings over another (a file over a preset, options
+over a file) so that each layer changes only the keys it names.
 """
 
 from __future__ import annotations
@@ -89,6 +91,28 @@ def config_from_dict(cls: type[T], data: Any, where: str = "") -> T:
         return cls(**kwargs)
     except (TypeError, ValueError) as e:
         raise ConfigError(f"{where.rstrip('.') + ': ' if where else ''}{e}") from None
+
+
+def merge_settings(base: dict, over: dict) -> dict:
+    """``base`` with ``over`` on top, table by table: a table in ``over`` changes only the keys it
+    holds; any other value replaces the one in ``base``. Neither input is changed."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = merge_settings(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def nested_settings(changes: dict) -> dict:
+    """Settings named by their dotted path (``{"optim.lr": 1e-3}``) as nested tables
+    (``{"optim": {"lr": 1e-3}}``)."""
+    out: dict = {}
+    for key, value in changes.items():
+        *path, name = key.split(".")
+        table = out
+        for part in path:
+            table = table.setdefault(part, {})
+        table[name] = value
+    return out
 
 
 def read_config_file(path, table: str | None = None) -> dict:

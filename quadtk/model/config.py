@@ -20,7 +20,7 @@ from dataclasses import dataclass, field, replace
 
 from ..core.grid import GridSpec
 from ..core.superquadrics import ParamRanges
-from ..io.settings import config_from_dict, config_to_dict, read_config_file, require, write_config_file
+from ..io.settings import config_from_dict, config_to_dict, merge_settings, read_config_file, require, write_config_file
 
 SHAPES = ("superquadric", "gaussian")
 LOSSES = ("head", "fit")
@@ -316,13 +316,6 @@ def preset(name: str) -> ModelConfig:
     return PRESETS[name]()
 
 
-def _merge(base: dict, over: dict) -> dict:
-    out = dict(base)
-    for k, v in over.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
 def from_overrides(d: dict, base: ModelConfig | None = None) -> ModelConfig:
     """``base`` (or ``d["preset"]``, or the defaults) with the nested settings of ``d`` on top."""
     d = dict(d)
@@ -330,7 +323,7 @@ def from_overrides(d: dict, base: ModelConfig | None = None) -> ModelConfig:
     if name is not None:
         base = preset(name)
     start = config_to_dict(base if base is not None else ModelConfig())
-    return config_from_dict(ModelConfig, _merge(start, d))
+    return config_from_dict(ModelConfig, merge_settings(start, d))
 
 
 __all__ = [

@@ -13,6 +13,10 @@ same keys in JSON); ``model`` may name a ``preset`` and override parts of it::
     [train.optim]
     lr = 4e-4
 
+Without a ``preset`` the model starts from :data:`DEFAULT_PRESET`; the keys given override it
+and nothing else. :func:`layered_settings` stacks the layers of a command line: the defaults,
+the preset, a settings file and options, each changing only the keys it names.
+
 The run folder keeps the settings it was started with (``config.json``); a resumed run must
 have the same settings except those in :data:`RESUMABLE_CHANGES`.
 """
@@ -21,13 +25,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
-from ..io.settings import ConfigError, config_from_dict, config_to_dict, read_config_file, require, write_config_file
+from ..core.device import DEVICES
+from ..io.settings import (ConfigError, config_from_dict, config_to_dict, merge_settings, nested_settings, read_config_file,
+                           require, write_config_file)
 from ..model.config import ModelConfig, from_overrides, preset
 
 #: Settings that may differ between a run and its resumption (they do not change what a step computes).
 RESUMABLE_CHANGES = ("steps", "val_every", "ckpt_every", "log_every", "keep_checkpoints", "data.workers",
                      "data.val_frames", "device")
-DEVICES = ("auto", "cpu", "cuda")
+#: The model preset of a run whose settings name none.
+DEFAULT_PRESET = "tiny"
 
 
 @dataclass(frozen=True)
@@ -97,12 +104,12 @@ class TrainConfig:
     """A training run.
 
     Attributes:
-        model: the network (default: the ``tiny`` preset).
+        model: the network (default: the :data:`DEFAULT_PRESET` preset, ``tiny``).
         data, optim: see :class:`DataConfig`, :class:`OptimConfig`.
         steps: optimizer steps in all.
         batch_size: frames per process per micro-batch (the global batch is
             ``batch_size x accumulate x processes``).
-        seed: seeds the model's initialisation, the order of the frames and the augmentation.
+        seed: seeds the model's initialisation, the order of the frames and the augmentation (>= 0).
         device: ``auto`` (CUDA when available), ``cpu`` or ``cuda``.
         val_every: steps between validations (0 = only at the end); the best by mIoU is kept.
         ckpt_every: steps between checkpoints (and one at the end).
@@ -110,7 +117,7 @@ class TrainConfig:
         keep_checkpoints: numbered checkpoints kept besides ``last.pt`` and ``best.pt``.
     """
 
-    model: ModelConfig = field(default_factory=lambda: preset("tiny"))
+    model: ModelConfig = field(default_factory=lambda: preset(DEFAULT_PRESET))
     data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     steps: int = 4000
@@ -125,6 +132,7 @@ class TrainConfig:
     def __post_init__(self) -> None:
         require(self.steps >= 1, f"steps must be >= 1, got {self.steps}")
         require(self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}")
+        require(self.seed >= 0, f"seed must be >= 0, got {self.seed}")
         require(self.device in DEVICES, f"device must be one of {DEVICES}, got {self.device!r}")
         require(min(self.val_every, self.ckpt_every, self.log_every, self.keep_checkpoints) >= 0,
                "val_every, ckpt_every, log_every and keep_checkpoints must be >= 0")
@@ -137,13 +145,14 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
-        """Nested settings; ``model`` may hold ``preset = "name"`` plus overrides."""
+        """Nested settings; ``model`` may hold ``preset = "name"`` (default :data:`DEFAULT_PRESET`)
+        plus overrides of that preset."""
         d = dict(d)
         model = d.pop("model", None)
         cfg = config_from_dict(cls, d)
         if model is not None:
             try:
-                cfg = replace(cfg, model=from_overrides(model))
+                cfg = replace(cfg, model=from_overrides(model, base=cfg.model))
             except ValueError as e:
                 raise ConfigError(f"model: {e}") from None
         return cfg
@@ -158,6 +167,36 @@ class TrainConfig:
 
     def save(self, path, overwrite: bool = True):
         return write_config_file(path, self.to_dict(), overwrite=overwrite)
+
+
+def layered_settings(file=None, options: dict | None = None) -> dict:
+    """The settings of a run, each layer over the one before: the defaults, the model's preset,
+    a settings file, options (a command line's).
+
+    Args:
+        file: a ``.toml`` / ``.json`` settings file (its ``[train]`` table, or the top level); it
+            changes only the keys it sets.
+        options: settings by dotted path (``"optim.lr"``, ``"model.anchors.num"``,
+            ``"model.preset"``), over the file's; ``None`` values are left out (not given).
+
+    Returns:
+        Nested settings for :meth:`TrainConfig.from_dict`, whose ``["model"]["preset"]`` is the
+        preset that applies: the one in ``options``, else the file's, else :data:`DEFAULT_PRESET`.
+
+    Raises:
+        ConfigError: the file cannot be read, or its settings are not valid on their own (the
+            message names the file).
+    """
+    d = {}
+    if file is not None:
+        d = read_config_file(file, table="train")
+        try:
+            TrainConfig.from_dict(d)
+        except ValueError as e:
+            raise ConfigError(f"{file}: {e}") from None
+    d = merge_settings(d, nested_settings({k: v for k, v in (options or {}).items() if v is not None}))
+    d["model"] = {"preset": DEFAULT_PRESET, **d.get("model", {})}
+    return d
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:
