@@ -6,7 +6,8 @@ cross-attention), :mod:`.sparse_conv`, :mod:`.blocks` (embedding, FFN, refine, t
 block), :mod:`.prune_split`, :mod:`.head` (mixture-op decoder and loss), :mod:`.quadricformer`.
 
 The network imports the geometry core (:mod:`quadtk.core`, :mod:`quadtk.ops`), the losses and
-the primitives file reader; it never imports :mod:`quadtk.data`, :mod:`quadtk.fit` or the CLI.
+:mod:`quadtk.io` (settings files, the primitives file reader); it never imports
+:mod:`quadtk.data`, :mod:`quadtk.fit` or the CLI.
 
 The design (shapes, key points, masking, pooling, the pruning-and-splitting rule, presets) is in
 docs/design.md §10.

@@ -10,12 +10,14 @@ into every camera with ``lidar2img`` (homogeneous pixel ``[u d, v d, d, 1]``): a
 **Weights** come from a linear layer on the instance feature plus the anchor embedding (plus,
 with ``camera_embed``, an embedding of each camera's projection matrix, normalised to the image
 size), one per (camera, level, key point, group). Invalid points get ``-inf`` before a softmax
-over cameras x levels x key points, so their weight is exactly zero; a primitive seen by no
-camera gets all-zero weights (its attention output is zero, not NaN).
+over cameras x levels x key points (per group), so their weight is exactly zero; a primitive
+seen by no camera gets all-zero weights, not NaN: its sampled sum is zero, so its output is the
+output projection's bias (zero at initialisation, learned afterwards).
 
 **Sampling** is bilinear with ``grid_sample`` (``align_corners=False``: pixel ``(u, v)`` in the
 continuous convention of :mod:`quadtk.data.cameras` maps to ``2 u / W - 1``; zero padding).
-The sampled features, weighted per channel group, are summed and projected.
+The sampled features, weighted per channel group, are summed, projected by a linear layer and
+passed through dropout.
 """
 
 from __future__ import annotations

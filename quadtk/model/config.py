@@ -163,7 +163,7 @@ class PruneSplitConfig:
     """Pruning-and-splitting between the first ``blocks`` blocks and the ``extra_blocks``.
 
     Attributes:
-        k: primitives pruned and split per scene (0 = off; the extra blocks still run).
+        k: primitives pruned and split per scene, at most P // 2 (0 = off; the extra blocks still run).
         criterion: what "contributes least" means: ``volume`` (smallest superquadric volume)
             or ``opacity_volume`` (smallest opacity x volume).
         extra_blocks: blocks after the step.
