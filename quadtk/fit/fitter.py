@@ -42,6 +42,7 @@ from typing import Callable
 
 import torch
 
+from ..core.device import resolve_device
 from ..core.grid import GridSpec
 from ..core.superquadrics import Superquadrics, deactivate
 from ..losses import LOSSES, LossTarget
@@ -250,9 +251,7 @@ def fit(
     cfg = config or FitConfig()
     if cfg.primitives == "auto":
         return fit_auto(labels, grid, cfg, fit, valid=valid, init=init, progress=progress)
-    device = torch.device(cfg.device)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError("device cuda requested but no CUDA GPU is available")
+    device = torch.device(resolve_device(cfg.device))
     target = torch.as_tensor(labels).long()
     if tuple(target.shape) != grid.shape:
         raise ValueError(f"labels have shape {tuple(target.shape)}, grid expects {grid.shape}")

@@ -20,7 +20,8 @@ from dataclasses import dataclass, field, replace
 
 from ..core.grid import GridSpec
 from ..core.superquadrics import SHAPES, ParamRanges
-from ..io.settings import config_from_dict, config_to_dict, move_settings, read_config_file, require, write_config_file
+from ..io.settings import (config_from_dict, config_to_dict, merge_settings, move_settings, read_config_file, require,
+                           write_config_file)
 from ..losses import LOSS_KINDS
 from ..ops.mixture import BACKENDS
 
@@ -165,7 +166,7 @@ class PruneSplitConfig:
     """Pruning-and-splitting between the first ``blocks`` blocks and the ``extra_blocks``.
 
     Attributes:
-        k: primitives pruned and split per scene (0 = off; the extra blocks still run).
+        k: primitives pruned and split per scene, at most P // 2 (0 = off; the extra blocks still run).
         criterion: what "contributes least" means: ``volume`` (smallest superquadric volume)
             or ``opacity_volume`` (smallest opacity x volume).
         extra_blocks: blocks after the step.
@@ -320,13 +321,6 @@ def preset(name: str) -> ModelConfig:
     return PRESETS[name]()
 
 
-def _merge(base: dict, over: dict) -> dict:
-    out = dict(base)
-    for k, v in over.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
 def from_overrides(d: dict, base: ModelConfig | None = None) -> ModelConfig:
     """``base`` (or ``d["preset"]``, or the defaults) with the nested settings of ``d`` on top."""
     d = move_settings(d, RENAMED, "model")
@@ -334,7 +328,7 @@ def from_overrides(d: dict, base: ModelConfig | None = None) -> ModelConfig:
     if name is not None:
         base = preset(name)
     start = config_to_dict(base if base is not None else ModelConfig())
-    return config_from_dict(ModelConfig, _merge(start, d))
+    return config_from_dict(ModelConfig, merge_settings(start, d))
 
 
 __all__ = [
