@@ -160,28 +160,21 @@ def train_variant(name: str, args, deadline: float, log) -> dict:
 
 def evaluate_variant(name: str, args, log) -> dict:
     """Score the variant's last checkpoint on every validation frame (cached in bench_state.json)."""
-    from quadtk.train import evaluate, model_predictor
-    from quadtk.train.data import open_dataset, resolve_splits
-    from quadtk.train.predict import load_model
+    from quadtk.train import evaluate_checkpoint
 
     run = args.runs / name
     state = _state(run)
-    ckpt_path = run / "checkpoints" / "last.pt"
     if "eval" in state and state["eval"].get("step") == state.get("step"):
         return state["eval"]
-    model, cfg, ckpt = load_model(ckpt_path)
-    _, val = resolve_splits(cfg.data, cfg.model.head.grid, log=log)
-    ds = open_dataset(val, cfg.data, cfg.model.image_size)
-    log(f"{name}: evaluating step {ckpt['step']} on {len(ds)} frames")
-    res = evaluate(model_predictor(model, "cpu"), ds)
-    state["eval"] = {"step": ckpt["step"], **res.to_dict()}
+    log(f"{name}: evaluating step {state.get('step')} on every validation frame")
+    scored = evaluate_checkpoint(run / "checkpoints" / "last.pt", log=log)
+    state["eval"] = {"step": scored.step, **scored.result.to_dict()}
     _save_state(run, state)
     return state["eval"]
 
 
 def prior_baseline(args, log) -> dict:
-    from quadtk.train import VoxelPrior, evaluate
-    from quadtk.train.data import open_dataset, resolve_splits
+    from quadtk.train import VoxelPrior, evaluate, open_dataset, resolve_splits
 
     cfg = variant_config("superquadric", args)
     path = args.results / "prior.json"

@@ -56,9 +56,10 @@ class ProgressBar:
             self.task = self.bar.add_task(self.label, total=self.total, info="")
         return self
 
-    def update(self, completed: int, info: str = "") -> None:
+    def update(self, completed: int, info: str = "", total: int | None = None) -> None:
+        """Show ``completed`` (of ``total`` when given: a count known only once the work starts)."""
         if not self.quiet:
-            self.bar.update(self.task, completed=completed, info=info)
+            self.bar.update(self.task, completed=completed, info=info, **({} if total is None else {"total": total}))
 
     def restart(self, total: int, label: str | None = None) -> None:
         """Start over at 0 of ``total`` (a new stage of the same job), optionally relabelled."""

@@ -32,9 +32,7 @@ def eval_command(
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar or table.")] = False,
 ) -> None:
     from quadtk.io.atomic import atomic_path
-    from quadtk.train import evaluate, model_predictor, select_device
-    from quadtk.train.data import open_dataset, resolve_splits
-    from quadtk.train.predict import load_model
+    from quadtk.train import evaluate_checkpoint, select_device
 
     from .train import _threads
 
@@ -44,14 +42,12 @@ def eval_command(
         fail("--frames must be >= 0", code=2)
     dev = select_device(device)
     _threads(threads)
-    model, cfg, ckpt = load_model(checkpoint, dev)
-    infos = data if data is not None else resolve_splits(cfg.data, cfg.model.head.grid, log=console.print)[split == "val"]
-    dataset = open_dataset(Path(infos), cfg.data, cfg.model.image_size)
-    with ProgressBar("eval", len(dataset) if not frames else min(frames, len(dataset)), quiet) as bar:
-        res = evaluate(model_predictor(model, dev), dataset, frames=frames, device=dev,
-                       progress=lambda done, total: bar.update(done))
-    report = {"checkpoint": str(checkpoint), "step": ckpt["step"], "data": str(infos), "device": dev, **res.to_dict()}
-    target = out or _default_out(Path(checkpoint), "val" if data is None and split == "val" else Path(infos).stem, ckpt["step"])
+    with ProgressBar("eval", 0, quiet) as bar:
+        scored = evaluate_checkpoint(checkpoint, data, split=split, frames=frames, device=dev, log=console.print,
+                                     progress=lambda done, total: bar.update(done, total=total))
+    res, infos = scored.result, scored.data
+    report = {"checkpoint": str(checkpoint), "step": scored.step, "data": str(infos), "device": dev, **res.to_dict()}
+    target = out or _default_out(Path(checkpoint), "val" if data is None and split == "val" else infos.stem, scored.step)
     target.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(target, overwrite=True) as tmp:
         tmp.write_text(json.dumps(report, indent=2) + "\n")

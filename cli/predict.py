@@ -29,9 +29,7 @@ def predict_command(
     threads: Annotated[Optional[int], typer.Option(help="CPU threads (default QUADTK_THREADS or all cores).")] = None,
     force: Annotated[bool, typer.Option("--force", help="Replace existing outputs.")] = False,
 ) -> None:
-    from quadtk.train import select_device
-    from quadtk.train.data import open_dataset
-    from quadtk.train.predict import load_model, predict_frames
+    from quadtk.train import load_model, open_dataset, predict_frames, select_device
 
     from .train import _threads
 

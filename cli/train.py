@@ -72,17 +72,22 @@ def train_command(
     val_every: Annotated[Optional[int], typer.Option("--val-every", help="Steps between validations (default 500).")] = None,
     ckpt_every: Annotated[Optional[int], typer.Option("--ckpt-every", help="Steps between checkpoints (default 100).")] = None,
     resume: Annotated[Optional[Path], typer.Option(help="Continue from this checkpoint (default: the run folder's newest).")] = None,
+    until_step: Annotated[Optional[int], typer.Option("--until-step", help="Leave at this step of the --steps schedule, with a checkpoint (the schedule is not shortened; the same command without it continues).")] = None,
+    time_limit: Annotated[Optional[float], typer.Option("--time-limit", help="Leave after the first step that ends this many seconds into the command, with a checkpoint (for jobs with a wall-clock limit).")] = None,
     threads: Annotated[Optional[int], typer.Option(help="CPU threads per process (default QUADTK_THREADS or all cores; 0 = all cores).")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
-    from quadtk.train import RunError, train
-    from quadtk.train.checkpoint import CheckpointError
+    from quadtk.train import CheckpointError, RunError, train
 
     try:
         cfg = build_config(preset, config, data, val_data, steps, batch_size, accumulate, lr, workers, seed, device,
                            shape, primitives, loss, val_every, ckpt_every, weights)
     except ValueError as e:
         fail(e, code=2)
+    if until_step is not None and until_step < 1:
+        fail(f"--until-step must be >= 1, got {until_step}", code=2)
+    if time_limit is not None and not time_limit > 0:
+        fail(f"--time-limit must be > 0 seconds, got {time_limit}", code=2)
     _threads(threads)
     run_dir = out or Path("out") / "train" / (preset or "tiny")
     if not quiet:
@@ -90,19 +95,33 @@ def train_command(
         console.print_json(json.dumps(cfg.to_dict()))
     try:
         with ProgressBar("train", cfg.steps, quiet) as bar:
-            result = train(cfg, run_dir, resume=resume, log=console.print, on_step=lambda r: bar.update(
-                r["step"], f"loss {r['loss']:.4f}  lr {r['lr']:.2e}  {r['frames_per_s']:.2f} frames/s"))
+            result = train(cfg, run_dir, resume=resume, until_step=until_step, time_limit_s=time_limit, log=console.print,
+                           on_step=lambda r: bar.update(r["step"], f"loss {r['loss']:.4f}  lr {r['lr']:.2e}  {r['frames_per_s']:.2f} frames/s"))
     except (RunError, CheckpointError, FileNotFoundError, FloatingPointError) as e:
-        fail(e)
+        fail(_with_hint(e))
     except KeyboardInterrupt:
         fail(f"interrupted; continue with: quadtk train --out {run_dir}", code=130)
     if result.stopped_by_signal:
         fail(f"stopped by SIGTERM at step {result.step}; continue with: quadtk train --out {run_dir}", code=143)
+    if result.step < cfg.steps:  # --until-step or --time-limit
+        again = " without --until-step" if until_step is not None and result.step >= until_step else ""
+        console.print(f"left at step {result.step} of {cfg.steps} with a checkpoint; the same command{again} continues")
     best = result.best
     if result.final is not None:
         console.print(f"step {result.step}: val IoU {result.final['iou']:.4f}, mIoU {result.final['miou']:.4f}"
                       + (f"; best mIoU {best['miou']:.4f} at step {best['step']}" if best else ""))
     console.print(f"checkpoints in {run_dir / 'checkpoints'}; TensorBoard: tensorboard --logdir {run_dir / 'tb'}")
+
+
+def _with_hint(error: Exception) -> str:
+    """The library's one line, with the option that gets past it where there is one."""
+    from quadtk.train import RunError, SettingsDiffer
+
+    if isinstance(error, SettingsDiffer):
+        return f"{error}; use another --out folder to start a new run"
+    if isinstance(error, RunError) and error.older is not None:
+        return f"{error}; resume from an older one with --resume {error.older}"
+    return str(error)
 
 
 def _threads(threads: int | None) -> None:

@@ -29,8 +29,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     from quadtk.ops import set_threads
-    from quadtk.train import TrainConfig, evaluate, model_predictor, train
-    from quadtk.train.data import open_dataset, resolve_splits
+    from quadtk.train import TrainConfig, evaluate_checkpoint, train
 
     set_threads(None)  # QUADTK_THREADS, or all cores
     model = {"preset": "tiny", **(SMALL_MODEL if args.small else {})}
@@ -39,11 +38,7 @@ def main(argv: list[str] | None = None) -> int:
                                  "ckpt_every": 25, "optim": {"warmup": min(500, args.steps // 5 + 1)}})
     result = train(cfg, args.out, on_step=lambda r: print(f"\rstep {r['step']}/{r['steps']} loss {r['loss']:.3f}", end=""))
     print()
-    from quadtk.train.predict import load_model
-
-    net, cfg, _ = load_model(args.out / "checkpoints" / "last.pt")
-    _, val = resolve_splits(cfg.data, cfg.model.head.grid)
-    res = evaluate(model_predictor(net, "cpu"), open_dataset(val, cfg.data, cfg.model.image_size))
+    res = evaluate_checkpoint(args.out / "checkpoints" / "last.pt").result  # the run's validation frames
     print(f"step {result.step}: val IoU {res.metrics.iou:.4f} mIoU {res.metrics.miou:.4f} "
           f"({res.frames} frames, {res.latency_s:.3f} s/frame)")
     return 0

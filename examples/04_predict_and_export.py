@@ -25,8 +25,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from quadtk.export import export_file
     from quadtk.export.render import render_to_png
-    from quadtk.train.data import open_dataset
-    from quadtk.train.predict import load_model, predict_frames
+    from quadtk.train import load_model, open_dataset, predict_frames
 
     model, cfg, _ = load_model(args.checkpoint)
     dataset = open_dataset(args.infos, cfg.data, cfg.model.image_size)

@@ -61,7 +61,7 @@ def test_a_few_steps_write_logs_checkpoints_and_summary(small_data, tmp_path):
 def test_resumed_run_repeats_the_uninterrupted_losses(small_data, tmp_path):
     cfg = micro_run(small_data, steps=5, ckpt_every=0, val_every=0, data=DataConfig(train=str(small_data), augment=True))
     whole = train(cfg, tmp_path / "whole", log=lambda m: None)
-    first = train(cfg, tmp_path / "split", stop_after=2, log=lambda m: None)
+    first = train(cfg, tmp_path / "split", until_step=2, log=lambda m: None)
     torch.manual_seed(123)  # a different global RNG state: the checkpoint must restore it
     rest = train(cfg, tmp_path / "split", log=lambda m: None)
     assert first.losses + rest.losses == whole.losses
@@ -161,8 +161,7 @@ def test_rank_setup_gives_each_rank_its_own_gpu(monkeypatch):
 
 
 def test_eval_metrics_equal_the_confusion_matrix_by_hand(small_data):
-    from quadtk.train import evaluate
-    from quadtk.train.data import open_dataset
+    from quadtk.train import evaluate, open_dataset
 
     ds = open_dataset(small_data / "synth_infos_val.pkl", DataConfig(), (48, 96))
     gts = [torch.from_numpy(ds.ground_truth(i).labels.astype("int64")) for i in range(len(ds))]

@@ -19,19 +19,29 @@ leaves the previous checkpoint intact; half-written temporaries start with ``.``
 read. :func:`load_checkpoint` refuses, with one line naming the file, a file that is missing,
 truncated or corrupt, one that is not a quadtk checkpoint, and (via :func:`check_config`) one
 whose settings do not match the run's.
+
+A run folder's checkpoints (``RUN/checkpoints/``) are kept by a :class:`Checkpointer`: it picks
+and checks the one a run continues from, restores it, and writes ``last.pt`` with its
+``keep_checkpoints`` newest numbered copies ``step-NNNNNN.pt`` and ``best.pt``; rank 0 alone
+writes. :func:`load_model` rebuilds the network of a checkpoint (settings from the checkpoint,
+weights loaded strictly: a missing or unexpected key is an error).
 """
 
 from __future__ import annotations
 
 import random
 import re
+import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from ..io.atomic import atomic_path
+from ..model import QuadricFormer
 from .config import TrainConfig, config_differences
+from .distributed import Dist
 
 FORMAT = "quadtk.checkpoint"
 VERSION = 1
@@ -40,6 +50,24 @@ _NUMBERED = re.compile(r"step-(\d+)\.pt")
 
 class CheckpointError(ValueError):
     """A checkpoint that cannot be used; the message is one line naming the file."""
+
+
+class SettingsDiffer(CheckpointError):
+    """A run's settings differ from those its folder or checkpoint was written with (a new run
+    with other settings needs another folder)."""
+
+
+class RunError(ValueError):
+    """A run that cannot start or continue (settings, data, checkpoints); one line.
+
+    Attributes:
+        older: where the checkpoint to continue from is unusable, the run's newest other
+            numbered checkpoint (one it may continue from instead), else None.
+    """
+
+    def __init__(self, message: str, older: Path | None = None):
+        super().__init__(message)
+        self.older = older
 
 
 def rng_state() -> dict:
@@ -104,12 +132,11 @@ def load_checkpoint(path, map_location="cpu") -> dict:
 
 
 def check_config(path, stored: TrainConfig, wanted: TrainConfig) -> None:
-    """Refuse to continue a run whose settings differ from the checkpoint's (one line)."""
+    """Refuse to continue a run whose settings differ from the checkpoint's (:class:`SettingsDiffer`, one line)."""
     diff = config_differences(stored, wanted)
     if diff:
         more = f" (+{len(diff) - 1} more)" if len(diff) > 1 else ""
-        raise CheckpointError(f"{path}: settings differ from the checkpoint's: {diff[0]}{more}; "
-                              "use another --out folder to start a new run")
+        raise SettingsDiffer(f"{path}: settings differ from the checkpoint's: {diff[0]}{more}")
 
 
 def numbered_checkpoints(folder: Path) -> list[tuple[int, Path]]:
@@ -135,3 +162,89 @@ def prune_numbered(folder: Path, keep: int) -> None:
     """Remove all but the ``keep`` newest ``step-NNNNNN.pt`` files."""
     for _, p in numbered_checkpoints(folder)[: max(0, len(numbered_checkpoints(folder)) - keep)]:
         p.unlink(missing_ok=True)
+
+
+@dataclass
+class Progress:
+    """Where a run stands: optimizer steps done, the data position (``position`` steps of
+    ``epoch`` consumed) and the best validation so far (``{"miou", "iou", "step"}`` or None)."""
+
+    step: int = 0
+    epoch: int = 0
+    position: int = 0
+    best: dict | None = None
+
+
+class Checkpointer:
+    """The checkpoints of run folder ``run_dir`` (module docstring).
+
+    ``parts`` (given to :meth:`restore` and :meth:`save`) are the objects whose state dicts a
+    checkpoint holds, by name: ``model``, ``optimizer``, ``scheduler``.
+    """
+
+    def __init__(self, run_dir: Path, cfg: TrainConfig, dist: Dist):
+        self.folder = Path(run_dir) / "checkpoints"
+        self.cfg, self.dist = cfg, dist
+
+    def load(self, resume=None) -> tuple[dict, Path] | None:
+        """``(checkpoint, its path)`` to continue from — ``resume`` (a path), else the folder's
+        newest — read and checked against the run's settings and process count; None when
+        there is none (a new run).
+
+        Raises:
+            RunError: unreadable, or written by another number of processes; SettingsDiffer.
+        """
+        path = Path(resume) if resume is not None else latest(self.folder)
+        if path is None:
+            return None
+        try:
+            ckpt = load_checkpoint(path)
+        except CheckpointError as e:
+            older = [p for _, p in numbered_checkpoints(self.folder) if p != path]
+            raise RunError(str(e), older[-1] if older else None) from None
+        check_config(path, ckpt["train_config"], self.cfg)
+        if ckpt.get("world_size", 1) != self.dist.world_size:
+            raise RunError(f"{path}: written by {ckpt.get('world_size', 1)} processes, resumed with "
+                           f"{self.dist.world_size}; the data order would change")
+        return ckpt, path
+
+    def restore(self, ckpt: dict, parts: dict) -> Progress:
+        """Load ``parts`` and every random generator from ``ckpt``; returns where the run stood."""
+        for name, part in parts.items():
+            part.load_state_dict(ckpt[name])
+        set_rng_state(ckpt["rng"])
+        return Progress(ckpt["step"], ckpt["epoch"], ckpt["position"], ckpt.get("best"))
+
+    def save(self, progress: Progress, parts: dict) -> None:
+        """Write ``last.pt`` and, with ``keep_checkpoints`` > 0, its numbered copy (the oldest
+        copies beyond that many are removed)."""
+        if not self.dist.main:
+            return
+        last = save_checkpoint(self.folder / "last.pt", self._state(progress, parts))
+        if self.cfg.keep_checkpoints:
+            with atomic_path(self.folder / f"step-{progress.step:06d}.pt", overwrite=True) as tmp:
+                shutil.copyfile(last, tmp)
+            prune_numbered(self.folder, self.cfg.keep_checkpoints)
+
+    def save_best(self, progress: Progress, parts: dict) -> None:
+        """Write ``best.pt``."""
+        if self.dist.main:
+            save_checkpoint(self.folder / "best.pt", self._state(progress, parts))
+
+    def _state(self, progress: Progress, parts: dict) -> dict:
+        return {"step": progress.step, "epoch": progress.epoch, "position": progress.position,
+                "config": self.cfg.to_dict(), **{name: part.state_dict() for name, part in parts.items()},
+                "rng": rng_state(), "best": progress.best, "world_size": self.dist.world_size}
+
+
+def load_model(path, device: str = "cpu") -> tuple[QuadricFormer, TrainConfig, dict]:
+    """``(model in eval mode on device, its TrainConfig, the checkpoint dict)`` of a checkpoint."""
+    ckpt = load_checkpoint(path)
+    cfg = ckpt["train_config"]
+    model = QuadricFormer(cfg.model, pretrained=False)
+    try:
+        model.load_state_dict(ckpt["model"])
+    except RuntimeError as e:
+        first = " ".join(str(e).split())[:200]
+        raise CheckpointError(f"{path}: the weights do not fit the network of its settings ({first})") from None
+    return model.to(device).eval(), cfg, ckpt

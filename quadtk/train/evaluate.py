@@ -1,6 +1,10 @@
 """Evaluation: SurroundOcc IoU / mIoU over a dataset, inference latency and memory, and the
 voxel-prior baseline.
 
+:func:`evaluate_checkpoint` scores a checkpoint on its run's validation (or training) frames or
+on an info pickle: the network rebuilt from the checkpoint, the frames found and opened as the
+run's settings say, then :func:`evaluate`.
+
 :func:`evaluate` runs a predictor frame by frame (batch 1), adds up one 18x18 confusion matrix
 over the whole set (:mod:`quadtk.metrics`; the Occ3D camera mask restricts it when the data
 has one) and times each prediction; under torchrun each rank takes every ``world``-th frame
@@ -16,6 +20,7 @@ from __future__ import annotations
 import statistics
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -23,7 +28,9 @@ import torch
 
 from ..core.classes import NUM_CLASSES
 from ..metrics import OccupancyMetrics, confusion_matrix
+from .checkpoint import load_model
 from .distributed import Dist, all_reduce_sum
+from .frames import open_dataset, resolve_splits
 
 
 @dataclass
@@ -88,6 +95,38 @@ def evaluate(predict: Callable[[dict], torch.Tensor], dataset, *, dist: Dist = D
     cm = all_reduce_sum(cm.to("cuda") if dist.enabled and device == "cuda" else cm, dist).cpu()
     warm = times[1:] if len(times) > 1 else times
     return EvalResult(OccupancyMetrics(cm), n, statistics.median(warm) if warm else None, peak_memory_mb(device), times)
+
+
+@dataclass
+class CheckpointEval:
+    """What :func:`evaluate_checkpoint` returns: the scores of ``checkpoint`` (at ``step``) on ``data``."""
+
+    checkpoint: Path
+    step: int
+    data: Path
+    result: EvalResult
+
+
+def evaluate_checkpoint(path, data=None, *, split: str = "val", frames: int = 0, device: str = "cpu",
+                        progress: Callable[[int, int], None] | None = None,
+                        log: Callable[[str], None] = print) -> CheckpointEval:
+    """Score the network of checkpoint ``path`` (module docstring).
+
+    Args:
+        data: an info pickle to evaluate on; None: the ``split`` (``"val"`` or ``"train"``) of the
+            run's data settings (the synthetic dataset is generated if it is missing).
+        frames: the first N frames only (0 = all); device: ``"cpu"`` or ``"cuda"``;
+        progress: called as ``progress(done, total)`` after each frame; log: one-line messages.
+    Raises:
+        CheckpointError: the checkpoint cannot be used; FileNotFoundError: the frames are missing.
+    """
+    if split not in ("val", "train"):
+        raise ValueError(f"split must be val or train, got {split!r}")
+    model, cfg, ckpt = load_model(path, device)
+    infos = Path(data) if data is not None else resolve_splits(cfg.data, cfg.model.head.grid, log=log)[split == "val"]
+    dataset = open_dataset(infos, cfg.data, cfg.model.image_size)
+    res = evaluate(model_predictor(model, device), dataset, frames=frames, device=device, progress=progress)
+    return CheckpointEval(Path(path), ckpt["step"], infos, res)
 
 
 class VoxelPrior:

@@ -1,8 +1,6 @@
-"""A trained network from its checkpoint, and its predictions written as files.
+"""Predictions of a trained network written as files.
 
-:func:`load_model` rebuilds the network of a checkpoint (settings from the checkpoint, weights
-loaded strictly: a missing or unexpected key is an error). :func:`predict_frames` writes, per
-frame, what ``quadtk export`` and ``quadtk render`` read::
+:func:`predict_frames` writes, per frame, what ``quadtk export`` and ``quadtk render`` read::
 
     OUT/<token>/primitives.safetensors   the predicted superquadrics (shape, checkpoint, step in the metadata)
     OUT/<token>/prediction.npy           the predicted grid, SurroundOcc rows [x, y, z, label]
@@ -19,21 +17,6 @@ from ..io import OccupancyGrid, save_grid, save_primitives
 from ..io.atomic import atomic_path
 from ..metrics import occupancy_metrics
 from ..model import QuadricFormer
-from .checkpoint import CheckpointError, load_checkpoint
-from .config import TrainConfig
-
-
-def load_model(path, device: str = "cpu") -> tuple[QuadricFormer, TrainConfig, dict]:
-    """``(model in eval mode on device, its TrainConfig, the checkpoint dict)``."""
-    ckpt = load_checkpoint(path)
-    cfg = ckpt["train_config"]
-    model = QuadricFormer(cfg.model, pretrained=False)
-    try:
-        model.load_state_dict(ckpt["model"])
-    except RuntimeError as e:
-        first = " ".join(str(e).split())[:200]
-        raise CheckpointError(f"{path}: the weights do not fit the network of its settings ({first})") from None
-    return model.to(device).eval(), cfg, ckpt
 
 
 def predict_frames(model: QuadricFormer, dataset, indices, out_dir, *, device: str = "cpu", overwrite: bool = False,

@@ -1,0 +1,118 @@
+"""One optimizer step of the training loop: forward, loss, backward, clip, step.
+
+:class:`TrainStep` owns the network (wrapped in ``DistributedDataParallel`` under torchrun), the
+AdamW optimizer and the learning-rate schedule. A call runs ``optim.accumulate`` micro-batches
+(forward, :meth:`TrainStep.loss`, backward; gradients are synchronised over the ranks on the
+last one only), clips the global gradient norm, steps the optimizer and the schedule, and
+returns the loss averaged over the micro-batches and the ranks. :meth:`TrainStep.loss` is the
+loss of one micro-batch: the one place a new loss term goes.
+"""
+
+from __future__ import annotations
+
+import math
+from contextlib import nullcontext
+from dataclasses import dataclass
+from typing import Callable, Iterator
+
+import torch
+
+from ..model import ModelOutput, QuadricFormer
+from .config import TrainConfig
+from .distributed import Dist
+
+
+def lr_lambda(cfg: TrainConfig) -> Callable[[int], float]:
+    """Linear warm-up from 1 % to the peak, then cosine to ``min_lr`` (factor of the peak lr)."""
+    o = cfg.optim
+    floor = o.min_lr / o.lr
+
+    def f(step: int) -> float:
+        if o.warmup and step < o.warmup:
+            return 0.01 + 0.99 * step / o.warmup
+        span = max(1, cfg.steps - o.warmup)
+        t = min(1.0, (step - o.warmup) / span)
+        return floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * t))
+
+    return f
+
+
+def build_optimizer(model: QuadricFormer, cfg: TrainConfig):
+    """AdamW over the network's parameters (the trunk's lr times ``backbone.lr_mult``; a factor of
+    0 leaves it out) and its :func:`lr_lambda` schedule."""
+    groups = model.parameter_groups()
+    mult = cfg.model.backbone.lr_mult
+    params = [{"params": groups["other"], "lr": cfg.optim.lr}]
+    if groups["backbone"] and mult > 0:
+        params.append({"params": groups["backbone"], "lr": cfg.optim.lr * mult})
+    opt = torch.optim.AdamW(params, lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
+    return opt, sched
+
+
+@dataclass
+class StepResult:
+    """What one optimizer step gives: the loss (mean over micro-batches and ranks), each supervised
+    block's term of this rank (mean over micro-batches), and the learning rate after the step."""
+
+    loss: float
+    layers: list[float]
+    lr: float
+
+
+class TrainStep:
+    """Forward, loss, backward, clip and optimizer step (module docstring).
+
+    Args:
+        model: the network, on ``dist.device``, with its weights in place (wrapped in DDP here
+            when there are several processes); optimizer, scheduler: from :func:`build_optimizer`;
+        cfg: the run's settings (accumulation, clipping); dist: this process's place.
+    """
+
+    def __init__(self, model: QuadricFormer, optimizer, scheduler, cfg: TrainConfig, dist: Dist):
+        self.model, self.optimizer, self.scheduler = model, optimizer, scheduler
+        self.dist, self.device = dist, dist.device
+        self.accumulate, self.grad_clip = cfg.optim.accumulate, cfg.optim.grad_clip
+        self.ddp = model
+        if dist.enabled:
+            from torch.nn.parallel import DistributedDataParallel
+
+            self.ddp = DistributedDataParallel(model, device_ids=[0] if self.device == "cuda" else None)
+
+    def loss(self, out: ModelOutput, batch: dict) -> dict:
+        """The loss of one micro-batch: ``{"loss": total (scalar tensor), "layers": [per supervised
+        block, detached]}``; today the head loss of the last supervised blocks
+        (:meth:`QuadricFormer.loss`). A new term is added to ``"loss"`` here."""
+        mask = None if batch["mask"] is None else batch["mask"].to(self.device)
+        return self.model.loss(out, batch["labels"].to(self.device), mask)
+
+    def __call__(self, micro_batches: Iterator[dict], step: int) -> StepResult:
+        """Optimizer step number ``step`` (counted from 1) on the next ``accumulate`` micro-batches.
+
+        Raises:
+            FloatingPointError: the loss is not finite (nothing is stepped).
+        """
+        n = self.accumulate
+        total, layers = 0.0, None
+        for m in range(n):
+            batch = next(micro_batches)
+            sync = nullcontext() if (not self.dist.enabled or m == n - 1) else self.ddp.no_sync()
+            with sync:
+                out = self.ddp(batch["images"].to(self.device), batch["lidar2img"].to(self.device))
+                terms = self.loss(out, batch)
+                (terms["loss"] / n).backward()
+            total += float(terms["loss"].detach()) / n
+            per_layer = torch.stack(terms["layers"]) / n
+            layers = per_layer if layers is None else layers + per_layer
+        if not math.isfinite(total):
+            raise FloatingPointError(f"step {step}: the loss is {total}; stopping (last checkpoint kept)")
+        if self.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.grad_clip)
+        self.optimizer.step()
+        self.scheduler.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        if self.dist.enabled:
+            t = torch.tensor([total], dtype=torch.float64, device=self.device)
+            torch.distributed.all_reduce(t)
+            total = float(t) / self.dist.world_size
+        return StepResult(total, [float(v) for v in layers], self.optimizer.param_groups[0]["lr"])
