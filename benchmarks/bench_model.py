@@ -71,6 +71,15 @@ def _inputs(cfg, batch: int):
     return images, l2i.expand(batch, 6, 4, 4).contiguous(), labels.expand(batch, *labels.shape).contiguous()
 
 
+def _clock() -> float:
+    """``time.perf_counter()`` once the GPU has finished what was queued (CUDA runs asynchronously)."""
+    import torch
+
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        torch.cuda.synchronize()
+    return time.perf_counter()
+
+
 def worker(task: dict) -> dict:
     import torch
 
@@ -88,25 +97,27 @@ def worker(task: dict) -> dict:
     train = task["mode"] == "train"
     model.train(train)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4) if train else None
+    marks = {}  # the trunk + neck end where the anchors start (the forward's next part)
+    model.anchors.register_forward_pre_hook(lambda module, args: marks.__setitem__("features", _clock()))
 
     def once() -> dict:
-        t = {}
         with torch.set_grad_enabled(train):
-            out = model(images, l2i, timed=True)
-            t.update(out.timings)
-            t0 = time.perf_counter()
+            t0 = _clock()
+            out = model(images, l2i)
+            t1 = _clock()
+            t = {"backbone": marks["features"] - t0, "encoder": t1 - marks["features"]}
             layers = model.supervised(out) if train else [out.final]
             occs = [model.head(sq) for sq in layers]
-            t1 = time.perf_counter()
-            t["head"] = t1 - t0
+            t2 = _clock()
+            t["head"] = t2 - t1
             if train:
                 loss = torch.stack([model.head.loss(o, labels) for o in occs]).sum()
-                t2 = time.perf_counter()
+                t3 = _clock()
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
-                t3 = time.perf_counter()
+                t4 = _clock()
                 opt.step()
-                t.update(loss=t2 - t1, backward=t3 - t2, optimizer=time.perf_counter() - t3)
+                t.update(loss=t3 - t2, backward=t4 - t3, optimizer=_clock() - t4)
         t["total"] = sum(t.values())
         return t
 

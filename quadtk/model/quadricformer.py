@@ -23,8 +23,7 @@ Example:
 
 from __future__ import annotations
 
-import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
@@ -47,12 +46,10 @@ class ModelOutput:
     Attributes:
         layers: every block's superquadrics ``(B, P)``, in order (the last is the prediction).
         prune_split: ``(source, side)`` of the pruning-and-splitting step (``(B, P)`` each), or None.
-        timings: seconds spent in ``backbone`` (trunk + neck) and ``encoder`` when timing was asked for.
     """
 
     layers: list[Superquadrics]
     prune_split: tuple[torch.Tensor, torch.Tensor] | None = None
-    timings: dict[str, float] = field(default_factory=dict)
 
     @property
     def final(self) -> Superquadrics:
@@ -98,21 +95,18 @@ class QuadricFormer(nn.Module):
         maps = self.neck(self.backbone(images.flatten(0, 1)))
         return [self.proj(m).unflatten(0, (B, N)) for m in maps]
 
-    def forward(self, images: torch.Tensor, lidar2img: torch.Tensor, timed: bool = False) -> ModelOutput:
+    def forward(self, images: torch.Tensor, lidar2img: torch.Tensor) -> ModelOutput:
         """Superquadrics of every block.
 
         Args:
             images: ``(B, N, 3, H, W)`` normalised; lidar2img: ``(B, N, 4, 4)`` for those images.
-            timed: record the seconds of the trunk and the encoder in ``timings``.
         """
         if images.dim() != 5 or lidar2img.shape[:2] != images.shape[:2] or lidar2img.shape[-2:] != (4, 4):
             raise ValueError(f"need images (B, N, 3, H, W) and lidar2img (B, N, 4, 4), got "
                              f"{tuple(images.shape)} and {tuple(lidar2img.shape)}")
         if images.shape[1] != self.cams:
             raise ValueError(f"the model was built for {self.cams} cameras, got {images.shape[1]}")
-        t0 = time.perf_counter()
         maps = self.image_features(images)
-        t1 = time.perf_counter()
         hw = tuple(images.shape[-2:])
         sq, x = self.anchors(images.shape[0])
         layers, plan = [], None
@@ -121,8 +115,7 @@ class QuadricFormer(nn.Module):
                 sq, x, plan = prune_and_split(sq, x, self.cfg.prune_split.k, self.cfg.prune_split.criterion)
             sq, x = block(sq, x, maps, lidar2img, hw)
             layers.append(sq)
-        timings = {"backbone": t1 - t0, "encoder": time.perf_counter() - t1} if timed else {}
-        return ModelOutput(layers=layers, prune_split=plan, timings=timings)
+        return ModelOutput(layers=layers, prune_split=plan)
 
     def supervised(self, out: ModelOutput) -> list[Superquadrics]:
         return out.layers[-self.cfg.head.supervise_last:]
