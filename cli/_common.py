@@ -15,7 +15,7 @@ SCENE_FILE_HELP = "Primitives file (.json, or quadtk.io.primitives) or voxel gri
 
 #: Errors a user can cause (a bad option, a missing, unreadable or malformed input file, an output
 #: that exists or a folder that does not): the library raises them with a one-line message, and
-#: that message is the whole report.
+#: that message is the whole report (:func:`user_message`: the option that gets past it added).
 USER_ERRORS = (ValueError, OSError)
 
 
@@ -26,14 +26,25 @@ def fail(message, code: int = 1) -> NoReturn:
     raise typer.Exit(code)
 
 
-def fail_on(error: Exception) -> NoReturn:
+def user_message(error: Exception, options) -> str:
+    """A user error's message, said with the option among ``options`` (the running command's) that
+    gets past it where there is one: the library's messages name no command-line options."""
+    from quadtk.io import OutputExistsError
+
+    if isinstance(error, OutputExistsError) and "--force" in options:
+        return f"{error.path} exists; use --force to replace it"
+    return str(error)
+
+
+def fail_on(error: Exception, options=()) -> NoReturn:
     """Report an exception that a command let out in one line on stderr, and exit 1.
 
-    A user error (:data:`USER_ERRORS`) is reported by its message; anything else is unexpected:
-    its type is named and the line says how to get the traceback.
+    A user error (:data:`USER_ERRORS`) is reported by its message (:func:`user_message`, for the
+    command's ``options``); anything else is unexpected: its type is named and the line says how to
+    get the traceback.
     """
     if isinstance(error, USER_ERRORS):
-        fail(error)
+        fail(user_message(error, options))
     text = str(error).strip()
     what = f"{type(error).__name__}: {text.splitlines()[0]}" if text else type(error).__name__
     fail(f"{what} (`quadtk --debug <command> ...` shows the traceback)")

@@ -92,7 +92,7 @@ def fit_command(
                 bar.update(r["iteration"], f"loss {r['loss']:.4f}  IoU {r['iou']:.4f}  mIoU {r['miou']:.4f}")
 
             result, summary = fit_one(item, target, cfg, overwrite=force, save_prediction=save_prediction, progress=show)
-    except (FileExistsError, ValueError, FloatingPointError) as e:
+    except (ValueError, FloatingPointError) as e:  # an existing output: the --force hint is added on the way out
         fail(str(e))
     if not quiet:
         _print_table(summary)

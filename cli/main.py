@@ -41,7 +41,12 @@ class _Commands(TyperGroup):
         except Exception as e:
             if _debug_requested(ctx.meta.get(_DEBUG, False)):
                 raise
-            fail_on(e)
+            fail_on(e, self._options(ctx))
+
+    def _options(self, ctx: typer.Context) -> set[str]:
+        """The option names (``--force``, ...) of the command being run."""
+        command = self.get_command(ctx, ctx.invoked_subcommand) if ctx.invoked_subcommand else None
+        return {name for param in (command.params if command else ()) for name in getattr(param, "opts", ())}
 
 
 app = typer.Typer(

@@ -30,7 +30,7 @@ def synth(
     Rerunning an interrupted run with the same settings resumes it.
     """
     from quadtk.data.cameras import parse_resolution
-    from quadtk.data.synth import SynthConfig, SynthError, generate_dataset
+    from quadtk.data.synth import SplitExistsError, SynthConfig, SynthError, generate_dataset
 
     try:
         config = SynthConfig(scenes=scenes, seed=seed, split=split, resolution=parse_resolution(resolution),
@@ -42,7 +42,7 @@ def synth(
         with ProgressBar(f"synth {split}", scenes) as bar:
             report = generate_dataset(out, config, force=force, progress=lambda done, total: bar.update(done))
     except SynthError as e:
-        fail(e)
+        fail(f"{e}; use --force to regenerate it" if isinstance(e, SplitExistsError) else e)
     if report.already_complete:
         typer.echo(f"{report.infos_path} is already complete ({report.frames} frames); nothing to do (--force regenerates)")
     else:

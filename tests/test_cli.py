@@ -94,6 +94,22 @@ def test_export_user_errors_are_one_line(tmp_path, args, needle):
     assert sorted(tmp_path.iterdir()) == before  # nothing written, no temporary file left
 
 
+def test_an_existing_output_is_kept_and_the_error_names_force(tmp_path):
+    from quadtk.io.atomic import atomic_path
+
+    src = write_primitives_json(_prims(), tmp_path / "p.json")
+    out = tmp_path / "p.ply"
+    assert _quadtk("export", src, "--out", out).exit_code == 0
+    before = out.read_bytes()
+    res = _quadtk("export", src, "--out", out)
+    assert res.exit_code == 1 and _one_error_line(res) == f"error: {out} exists; use --force to replace it"
+    assert out.read_bytes() == before
+    assert _quadtk("export", src, "--out", out, "--force").exit_code == 0
+    with pytest.raises(FileExistsError) as refused, atomic_path(out):
+        pass
+    assert str(refused.value) == f"{out} exists (use overwrite=True to replace it)"  # names no command-line option
+
+
 # ---------------------------------------------------------------------------------------
 # quadtk render / view
 # ---------------------------------------------------------------------------------------

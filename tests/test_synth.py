@@ -22,7 +22,7 @@ from quadtk.data.cameras import (
     scale_intrinsic,
 )
 from quadtk.data.raycast import RenderStyle, raycast
-from quadtk.data.synth import SynthConfig, SynthError, frame_paths, generate_dataset, synth_frame
+from quadtk.data.synth import SplitExistsError, SynthConfig, SynthError, frame_paths, generate_dataset, synth_frame
 
 RES = (48, 84)  # tiny images keep the suite fast
 GRID = GridSpec.surroundocc()
@@ -269,8 +269,9 @@ def test_interrupted_run_never_looks_complete_and_resumes(tmp_path, monkeypatch)
 
 def test_other_settings_are_refused_without_force(tmp_path):
     generate_dataset(tmp_path, small(1))
-    with pytest.raises(SynthError, match="seed"):
+    with pytest.raises(SplitExistsError, match="seed") as refused:
         generate_dataset(tmp_path, small(1, seed=5))
+    assert "--" not in str(refused.value)  # the library names no option; quadtk synth adds --force
     rep = generate_dataset(tmp_path, small(1, seed=5), force=True)
     assert rep.rendered == 1
     # another split can share the root
@@ -303,5 +304,6 @@ def test_cli_synth(tmp_path):
     assert res.exit_code == 0 and "already complete" in res.output
     res = runner.invoke(app, ["synth", "--out", str(tmp_path), "--scenes", "2", "--resolution", "32x56"])
     assert res.exit_code == 1 and "error:" in res.output and "scenes" in res.output and "Traceback" not in res.output
+    assert res.output.strip().endswith("; use --force to regenerate it")
     res = runner.invoke(app, ["synth", "--out", str(tmp_path), "--scenes", "1", "--resolution", "big"])
     assert res.exit_code == 2 and "HxW" in res.output

@@ -233,3 +233,40 @@ def test_cli_train_eval_predict_and_bad_inputs(small_data, tmp_path):
         assert _one_error_line(res) and match in res.output, (args, res.output)
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == before
     assert not (tmp_path / "run2" / "checkpoints").exists()
+
+
+def test_cli_until_step_and_time_limit_leave_with_a_checkpoint_and_errors_name_the_options(small_data, tmp_path):
+    from quadtk.train import RunError, SettingsDiffer
+
+    cfg = micro_run(small_data, steps=3, val_every=0, ckpt_every=0)
+    cfg.save(tmp_path / "train.toml")
+    run = tmp_path / "run"
+    base = ("train", "--config", tmp_path / "train.toml", "--out", run, "--quiet")
+    last = run / "checkpoints" / "last.pt"
+    res = _cli(*base, "--time-limit", "1e-9")  # past the limit once the first step ends
+    assert res.exit_code == 0 and "left at step 1 of 3" in res.output, res.output
+    assert load_checkpoint(last)["step"] == 1
+    res = _cli(*base, "--until-step", "2")
+    assert res.exit_code == 0 and "left at step 2 of 3" in res.output and "without --until-step" in res.output
+    assert load_checkpoint(last)["step"] == 2
+    res = _cli(*base)
+    assert res.exit_code == 0 and json.loads((run / "summary.json").read_text())["step"] == 3
+    assert [r["step"] for r in _records(run) if "loss" in r] == [1, 2, 3]
+    for args, match in [(("--until-step", "0"), "--until-step must be >= 1"),
+                        (("--time-limit", "0"), "--time-limit must be > 0")]:
+        res = _cli(*base, *args)
+        assert res.exit_code == 2 and _one_error_line(res) and match in res.output, (args, res.output)
+
+    # the library's messages name no options; the command adds the one that gets past the error
+    with pytest.raises(SettingsDiffer) as differ:
+        train(cfg.replace(seed=5), run, log=lambda m: None)
+    assert "--" not in str(differ.value)
+    res = _cli(*base, "--seed", "5")
+    assert _one_error_line(res) and "use another --out folder to start a new run" in res.output
+    bad = tmp_path / "corrupt.pt"
+    bad.write_bytes(last.read_bytes()[:1000])
+    with pytest.raises(RunError) as unusable:
+        train(cfg, run, resume=bad, log=lambda m: None)
+    assert "--" not in str(unusable.value) and unusable.value.older == run / "checkpoints" / "step-000003.pt"
+    res = _cli(*base, "--resume", bad)
+    assert _one_error_line(res) and f"resume from an older one with --resume {unusable.value.older}" in res.output

@@ -80,6 +80,11 @@ class SynthError(RuntimeError):
     """The output folder holds a dataset the requested run may not touch (one line, names it)."""
 
 
+class SplitExistsError(SynthError):
+    """The split's files exist — with other settings, with an unreadable manifest, or not written
+    by quadtk synth — and only regenerating it (``force=True``) replaces them."""
+
+
 @dataclass(frozen=True)
 class SynthConfig:
     """What to generate.
@@ -293,7 +298,7 @@ def _write_json(path: Path, obj) -> None:
 
 
 def read_manifest(path: Path) -> dict | None:
-    """The manifest at ``path``, ``None`` if absent; :class:`SynthError` if unreadable."""
+    """The manifest at ``path``, ``None`` if absent; :class:`SplitExistsError` if unreadable."""
     if not path.exists():
         return None
     try:
@@ -302,7 +307,7 @@ def read_manifest(path: Path) -> dict | None:
             raise ValueError("missing 'status' or 'config'")
         return m
     except (OSError, ValueError) as e:
-        raise SynthError(f"{path}: unreadable manifest ({e}); use --force to regenerate") from None
+        raise SplitExistsError(f"{path}: unreadable manifest ({e})") from None
 
 
 def _diff(a: dict, b: dict) -> list[str]:
@@ -328,8 +333,9 @@ def generate_dataset(
         A :class:`SynthReport`.
 
     Raises:
-        SynthError: the split exists with other settings, or an info pickle exists without a
-            manifest, and ``force`` is false.
+        SplitExistsError: the split exists with other settings, its manifest is unreadable, or an
+            info pickle exists without a manifest, and ``force`` is false.
+        SynthError: ``root`` is not a folder.
     """
     t_start = time.perf_counter()
     root = Path(root)
@@ -343,13 +349,10 @@ def generate_dataset(
     manifest = None if force else read_manifest(manifest_path)
     if not force:
         if manifest is None and infos_path.exists():
-            raise SynthError(f"{infos_path}: exists but was not written by quadtk synth; use --force to replace it")
+            raise SplitExistsError(f"{infos_path}: exists but was not written by quadtk synth")
         if manifest is not None and manifest["config"] != want:
             keys = ", ".join(_diff(manifest["config"], want))
-            raise SynthError(
-                f"{manifest_path}: split {config.split!r} was generated with other settings ({keys}); "
-                "use --force to regenerate it"
-            )
+            raise SplitExistsError(f"{manifest_path}: split {config.split!r} was generated with other settings ({keys})")
         if manifest is not None and manifest["status"] == "complete" and infos_path.exists():
             return SynthReport(root, infos_path, manifest_path, config.scenes, 0, config.scenes,
                                time.perf_counter() - t_start, already_complete=True)
@@ -408,7 +411,7 @@ def generate_dataset(
 
 
 __all__ = [
-    "DEFAULT_RESOLUTION", "IMAGE_FORMATS", "OCC_PATH_KEY", "SYNTH_VERSION", "SynthConfig", "SynthError",
+    "DEFAULT_RESOLUTION", "IMAGE_FORMATS", "OCC_PATH_KEY", "SYNTH_VERSION", "SplitExistsError", "SynthConfig", "SynthError",
     "SynthFrame", "SynthReport", "encode_image", "frame_paths", "frame_stem", "generate_dataset",
     "read_manifest", "scene_seed", "synth_frame",
 ]

@@ -26,6 +26,7 @@ import numpy as np
 from ..core.grid import GridSpec
 from ..io import OccupancyGrid, load_grid, save_grid, save_primitives
 from ..io.atomic import atomic_path
+from ..io.errors import OutputExistsError
 from ..io.infos import load_infos, resolve_path
 from .config import FitConfig
 from .fitter import FitResult, fit
@@ -93,7 +94,7 @@ def fit_one(item: FitInput, out_dir, cfg: FitConfig, *, overwrite: bool = False,
     out_dir = Path(out_dir)
     existing = _existing_outputs(out_dir, save_prediction)
     if existing and not overwrite:
-        raise FileExistsError(f"{existing[0]} exists (use --force to replace it)")
+        raise OutputExistsError(existing[0])
     occ = item.occupancy
     result = fit(occ.labels, occ.grid, cfg, valid=occ.mask, progress=progress)
     summary = write_outputs(out_dir, item, result, cfg, overwrite=overwrite, save_prediction=save_prediction)

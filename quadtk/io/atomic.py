@@ -7,6 +7,8 @@ import os
 import tempfile
 from pathlib import Path
 
+from .errors import OutputExistsError
+
 
 @contextlib.contextmanager
 def atomic_path(path, overwrite: bool = False):
@@ -16,12 +18,12 @@ def atomic_path(path, overwrite: bool = False):
     is removed on any error, so ``path`` is either untouched or complete.
 
     Raises:
-        FileExistsError: ``path`` exists (before or after writing) and ``overwrite`` is false.
+        OutputExistsError: ``path`` exists (before or after writing) and ``overwrite`` is false.
         FileNotFoundError: the folder of ``path`` does not exist.
     """
     path = Path(path)
     if path.exists() and not overwrite:
-        raise FileExistsError(f"{path} exists (use overwrite=True / --force to replace it)")
+        raise OutputExistsError(path)
     folder = path.parent if str(path.parent) else Path(".")
     if not folder.is_dir():
         raise FileNotFoundError(f"folder {folder} does not exist")
@@ -34,7 +36,7 @@ def atomic_path(path, overwrite: bool = False):
             os.fsync(f.fileno())
         os.chmod(tmp, mode)
         if not overwrite and path.exists():  # appeared while we were writing
-            raise FileExistsError(f"{path} exists (use overwrite=True / --force to replace it)")
+            raise OutputExistsError(path)
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):

@@ -15,6 +15,7 @@ from pathlib import Path
 
 from ..io import OccupancyGrid, save_grid, save_primitives
 from ..io.atomic import atomic_path
+from ..io.errors import OutputExistsError
 from ..metrics import occupancy_metrics
 from ..model import QuadricFormer
 
@@ -33,7 +34,7 @@ def predict_frames(model: QuadricFormer, dataset, indices, out_dir, *, device: s
         folder = out_dir / token
         for name in ("primitives.safetensors", "prediction.npy"):
             if (folder / name).exists() and not overwrite:
-                raise FileExistsError(f"{folder / name} exists (use --force to replace it)")
+                raise OutputExistsError(folder / name)
         sq, occ = model.predict(batch["images"].to(device), batch["lidar2img"].to(device))
         labels = occ.labels()[0].cpu()
         folder.mkdir(parents=True, exist_ok=True)
