@@ -56,29 +56,32 @@ class ModelOutput:
         return self.layers[-1]
 
 
+#: Cameras per scene (the nuScenes rig).
+CAMS = 6
+
+
 class QuadricFormer(nn.Module):
-    """The network (module docstring).
+    """The network (module docstring), for :data:`CAMS` cameras per scene and primitives with
+    ``NUM_SEMANTIC`` (17) semantic channels, classes 0..16.
 
     Args:
         cfg: the configuration (:func:`quadtk.model.preset` gives the named ones).
-        cams: cameras per scene.
         pretrained: read ``cfg.backbone.weights`` and the anchors' primitives file. A model that
             will receive a state dict (a checkpoint) is built with ``pretrained=False``: the
             trunk stays random and the anchors uniform (``cfg.anchors.num`` of them) until loaded.
-        num_classes: semantic channels of a primitive (17: classes 0..16).
     """
 
-    def __init__(self, cfg: ModelConfig, cams: int = 6, pretrained: bool = True, num_classes: int = NUM_SEMANTIC):
+    def __init__(self, cfg: ModelConfig, pretrained: bool = True):
         super().__init__()
-        self.cfg, self.cams, self.num_classes = cfg, cams, num_classes
+        self.cfg, self.cams, self.num_classes = cfg, CAMS, NUM_SEMANTIC
         self.backbone = ResNetBackbone(cfg.backbone)
         self.neck = Neck(self.backbone.out_channels, cfg.neck)
         self.proj = nn.Conv2d(cfg.neck.channels, cfg.dim, 1) if cfg.neck.channels != cfg.dim else nn.Identity()
         anchor_cfg = cfg.anchors
         if not pretrained and anchor_cfg.init == "file":
             anchor_cfg = type(anchor_cfg)(num=max(anchor_cfg.num, 1), seed=anchor_cfg.seed)
-        self.anchors = Anchors(anchor_cfg, cfg.head.grid, cfg.head.ranges, cfg.dim, cfg.shape == "gaussian", num_classes)
-        self.blocks = nn.ModuleList(EncoderBlock(cfg, num_classes, cams) for _ in range(cfg.num_blocks))
+        self.anchors = Anchors(anchor_cfg, cfg.head.grid, cfg.head.ranges, cfg.dim, cfg.shape == "gaussian", NUM_SEMANTIC)
+        self.blocks = nn.ModuleList(EncoderBlock(cfg, NUM_SEMANTIC, CAMS) for _ in range(cfg.num_blocks))
         self.head = OccupancyHead(cfg.head)
         self.weights_report = None
         if pretrained and cfg.backbone.weights:

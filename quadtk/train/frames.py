@@ -50,16 +50,16 @@ def resolve_splits(cfg: DataConfig, grid=None, log=print) -> tuple[Path, Path]:
     return train, val
 
 
-def open_dataset(infos: Path, cfg: DataConfig, image_size, transform=None) -> OccupancyDataset:
-    """The frames of ``infos`` with the eval transform (resize / crop to ``image_size``, ImageNet
-    normalisation) unless ``transform`` is given."""
-    if transform is None:
-        transform = MultiViewTransform(ImageAugConfig(size=tuple(image_size), normalize=IMAGENET))
+def open_dataset(infos: Path, cfg: DataConfig, image_size) -> OccupancyDataset:
+    """The frames of ``infos`` (where ``cfg`` says their images and ground truth are) with the eval
+    transform: resize / crop to ``image_size``, ImageNet normalisation."""
+    transform = MultiViewTransform(ImageAugConfig(size=tuple(image_size), normalize=IMAGENET))
     return OccupancyDataset(infos, cfg.data_root, occ_root=cfg.occ_root, occ_format=cfg.occ_format, transform=transform)
 
 
 class SeededAugment(Dataset):
-    """Training frames of ``base`` (opened without a transform) under the training augmentation.
+    """Training frames of ``base`` (from :func:`open_dataset`) under the training augmentation,
+    which replaces ``base``'s transform for every frame it reads.
 
     Indexed by ``(epoch, frame)`` keys (what :class:`FrameOrder` yields); the transform's
     generators are seeded by ``(seed, epoch, frame)``.

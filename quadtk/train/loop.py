@@ -251,8 +251,8 @@ def _open_frames(cfg: TrainConfig, dist: Dist, log) -> tuple[SeededAugment, Occu
         torch.distributed.barrier()
     if not dist.main:
         splits = resolve_splits(cfg.data, cfg.model.head.grid, log=lambda m: None)
-    train_set = SeededAugment(open_dataset(splits[0], cfg.data, cfg.model.image_size, transform=None),
-                              cfg.model.image_size, cfg.seed, cfg.data.augment)
+    train_set = SeededAugment(open_dataset(splits[0], cfg.data, cfg.model.image_size), cfg.model.image_size, cfg.seed,
+                              cfg.data.augment)
     val_set = open_dataset(splits[1], cfg.data, cfg.model.image_size)
     want = cfg.model.head.grid
     for ds, what in ((train_set.base, "training"), (val_set, "validation")):
