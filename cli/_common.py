@@ -16,7 +16,7 @@ SCENE_FILE_HELP = "Primitives file (.json, or quadtk.io.primitives) or voxel gri
 
 #: Errors a user can cause (a bad option, a missing, unreadable or malformed input file, an output
 #: that exists or a folder that does not): the library raises them with a one-line message, and
-#: that message is the whole report.
+#: that message is the whole report (:func:`user_message`: the option that gets past it added).
 USER_ERRORS = (ValueError, OSError)
 
 
@@ -50,14 +50,25 @@ def print_config(settings: dict) -> NoReturn:
     raise typer.Exit(0)
 
 
-def fail_on(error: Exception) -> NoReturn:
+def user_message(error: Exception, options) -> str:
+    """A user error's message, said with the option among ``options`` (the running command's) that
+    gets past it where there is one: the library's messages name no command-line options."""
+    from quadtk.io import OutputExistsError
+
+    if isinstance(error, OutputExistsError) and "--force" in options:
+        return f"{error.path} exists; use --force to replace it"
+    return str(error)
+
+
+def fail_on(error: Exception, options=()) -> NoReturn:
     """Report an exception that a command let out in one line on stderr, and exit 1.
 
-    A user error (:data:`USER_ERRORS`) is reported by its message; anything else is unexpected:
-    its type is named and the line says how to get the traceback.
+    A user error (:data:`USER_ERRORS`) is reported by its message (:func:`user_message`, for the
+    command's ``options``); anything else is unexpected: its type is named and the line says how to
+    get the traceback.
     """
     if isinstance(error, USER_ERRORS):
-        fail(error)
+        fail(user_message(error, options))
     text = str(error).strip()
     what = f"{type(error).__name__}: {text.splitlines()[0]}" if text else type(error).__name__
     fail(f"{what} (`quadtk --debug <command> ...` shows the traceback)")
@@ -80,9 +91,10 @@ class ProgressBar:
             self.task = self.bar.add_task(self.label, total=self.total, info="")
         return self
 
-    def update(self, completed: int, info: str = "") -> None:
+    def update(self, completed: int, info: str = "", total: int | None = None) -> None:
+        """Show ``completed`` (of ``total`` when given: a count known only once the work starts)."""
         if not self.quiet:
-            self.bar.update(self.task, completed=completed, info=info)
+            self.bar.update(self.task, completed=completed, info=info, **({} if total is None else {"total": total}))
 
     def restart(self, total: int, label: str | None = None) -> None:
         """Start over at 0 of ``total`` (a new stage of the same job), optionally relabelled."""

@@ -30,9 +30,7 @@ def predict_command(
     force: Annotated[bool, typer.Option("--force", help="Replace existing outputs.")] = False,
 ) -> None:
     from quadtk.ops.runtime import set_threads
-    from quadtk.train import select_device
-    from quadtk.train.data import open_dataset
-    from quadtk.train.predict import load_model, predict_frames
+    from quadtk.train import load_model, open_dataset, predict_frames, select_device
 
     checked(set_threads, threads)
     dev = checked(select_device, device)

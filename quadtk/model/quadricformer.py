@@ -23,8 +23,7 @@ Example:
 
 from __future__ import annotations
 
-import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
@@ -47,41 +46,42 @@ class ModelOutput:
     Attributes:
         layers: every block's superquadrics ``(B, P)``, in order (the last is the prediction).
         prune_split: ``(source, side)`` of the pruning-and-splitting step (``(B, P)`` each), or None.
-        timings: seconds spent in ``backbone`` (trunk + neck) and ``encoder`` when timing was asked for.
     """
 
     layers: list[Superquadrics]
     prune_split: tuple[torch.Tensor, torch.Tensor] | None = None
-    timings: dict[str, float] = field(default_factory=dict)
 
     @property
     def final(self) -> Superquadrics:
         return self.layers[-1]
 
 
+#: Cameras per scene (the nuScenes rig).
+CAMS = 6
+
+
 class QuadricFormer(nn.Module):
-    """The network (module docstring).
+    """The network (module docstring), for :data:`CAMS` cameras per scene and primitives with
+    ``NUM_SEMANTIC`` (17) semantic channels, classes 0..16.
 
     Args:
         cfg: the configuration (:func:`quadtk.model.preset` gives the named ones).
-        cams: cameras per scene.
         pretrained: read ``cfg.backbone.weights`` and the anchors' primitives file. A model that
             will receive a state dict (a checkpoint) is built with ``pretrained=False``: the
             trunk stays random and the anchors uniform (``cfg.anchors.num`` of them) until loaded.
-        num_classes: semantic channels of a primitive (17: classes 0..16).
     """
 
-    def __init__(self, cfg: ModelConfig, cams: int = 6, pretrained: bool = True, num_classes: int = NUM_SEMANTIC):
+    def __init__(self, cfg: ModelConfig, pretrained: bool = True):
         super().__init__()
-        self.cfg, self.cams, self.num_classes = cfg, cams, num_classes
+        self.cfg, self.cams, self.num_classes = cfg, CAMS, NUM_SEMANTIC
         self.backbone = ResNetBackbone(cfg.backbone)
         self.neck = Neck(self.backbone.out_channels, cfg.neck)
         self.proj = nn.Conv2d(cfg.neck.channels, cfg.dim, 1) if cfg.neck.channels != cfg.dim else nn.Identity()
         anchor_cfg = cfg.anchors
         if not pretrained and anchor_cfg.init == "file":
             anchor_cfg = type(anchor_cfg)(num=max(anchor_cfg.num, 1), seed=anchor_cfg.seed)
-        self.anchors = Anchors(anchor_cfg, cfg.head.grid, cfg.head.ranges, cfg.dim, cfg.shape == "gaussian", num_classes)
-        self.blocks = nn.ModuleList(EncoderBlock(cfg, num_classes, cams) for _ in range(cfg.num_blocks))
+        self.anchors = Anchors(anchor_cfg, cfg.head.grid, cfg.head.ranges, cfg.dim, cfg.shape == "gaussian", NUM_SEMANTIC)
+        self.blocks = nn.ModuleList(EncoderBlock(cfg, NUM_SEMANTIC, CAMS) for _ in range(cfg.num_blocks))
         self.head = OccupancyHead(cfg.head)
         self.weights_report = None
         if pretrained and cfg.backbone.weights:
@@ -98,21 +98,18 @@ class QuadricFormer(nn.Module):
         maps = self.neck(self.backbone(images.flatten(0, 1)))
         return [self.proj(m).unflatten(0, (B, N)) for m in maps]
 
-    def forward(self, images: torch.Tensor, lidar2img: torch.Tensor, timed: bool = False) -> ModelOutput:
+    def forward(self, images: torch.Tensor, lidar2img: torch.Tensor) -> ModelOutput:
         """Superquadrics of every block.
 
         Args:
             images: ``(B, N, 3, H, W)`` normalised; lidar2img: ``(B, N, 4, 4)`` for those images.
-            timed: record the seconds of the trunk and the encoder in ``timings``.
         """
         if images.dim() != 5 or lidar2img.shape[:2] != images.shape[:2] or lidar2img.shape[-2:] != (4, 4):
             raise ValueError(f"need images (B, N, 3, H, W) and lidar2img (B, N, 4, 4), got "
                              f"{tuple(images.shape)} and {tuple(lidar2img.shape)}")
         if images.shape[1] != self.cams:
             raise ValueError(f"the model was built for {self.cams} cameras, got {images.shape[1]}")
-        t0 = time.perf_counter()
         maps = self.image_features(images)
-        t1 = time.perf_counter()
         hw = tuple(images.shape[-2:])
         sq, x = self.anchors(images.shape[0])
         layers, plan = [], None
@@ -121,8 +118,7 @@ class QuadricFormer(nn.Module):
                 sq, x, plan = prune_and_split(sq, x, self.cfg.prune_split.k, self.cfg.prune_split.criterion)
             sq, x = block(sq, x, maps, lidar2img, hw)
             layers.append(sq)
-        timings = {"backbone": t1 - t0, "encoder": time.perf_counter() - t1} if timed else {}
-        return ModelOutput(layers=layers, prune_split=plan, timings=timings)
+        return ModelOutput(layers=layers, prune_split=plan)
 
     def supervised(self, out: ModelOutput) -> list[Superquadrics]:
         return out.layers[-self.cfg.head.supervise_last:]
