@@ -55,6 +55,21 @@ def test_shapes_end_to_end_with_batch_two(shape):
     torch.testing.assert_close(occ.probs.sum(1), torch.ones(2, *GRID.shape))
 
 
+def test_every_parameter_of_the_gaussian_model_gets_a_gradient():
+    # data-parallel training needs every parameter in the graph; the Gaussian shape has no exponents
+    torch.manual_seed(0)
+    model = QuadricFormer(micro("gaussian"))
+    assert not hasattr(model.anchors, "eps") and "anchors.eps" not in model.state_dict()
+    images, l2i = rig_inputs(1)
+    model.loss(model(images, l2i), random_labels(1))["loss"].backward()
+    assert [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None] == []
+    older = {**model.state_dict(), "anchors.eps": torch.zeros(40, 2)}  # a Gaussian state dict that stored them
+    model.load_state_dict(older)
+    sq = QuadricFormer(micro("superquadric"))
+    with pytest.raises(RuntimeError, match="anchors.eps"):
+        sq.load_state_dict({k: v for k, v in sq.state_dict().items() if k != "anchors.eps"})
+
+
 def test_batch_of_two_equals_each_sample_alone():
     torch.manual_seed(1)
     model = QuadricFormer(micro()).eval()

@@ -12,7 +12,10 @@ Two initialisations (:class:`~quadtk.model.config.AnchorConfig`):
 
 The anchors are stored as raw parameters (:func:`quadtk.core.deactivate` with the model's
 ranges; attributes outside the ranges are clamped just inside) and activated on every forward.
-Instance features start at zero; the anchor embedding tells the primitives apart.
+The Gaussian shape (eps1 = eps2 = 1) has no exponent parameters: every parameter of the module
+takes part in the forward, as data-parallel training requires (a stored ``eps`` entry of an
+older Gaussian state dict is ignored on load). Instance features start at zero; the anchor
+embedding tells the primitives apart.
 """
 
 from __future__ import annotations
@@ -82,17 +85,25 @@ class Anchors(nn.Module):
         self.grid, self.ranges, self.gaussian = grid, ranges, gaussian
         init = file_anchors(cfg, grid, num_classes) if cfg.init == "file" else uniform_anchors(cfg, grid, num_classes)
         raw = deactivate(init, grid, ranges)
-        for name in _RAW:
+        self._learned = tuple(name for name in _RAW if not (gaussian and name == "eps"))
+        for name in self._learned:
             self.register_parameter(name, nn.Parameter(getattr(raw, name)[0].detach().clone()))
         self.features = nn.Parameter(torch.zeros(init.num_primitives, dim))
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        if self.gaussian:
+            state_dict.pop(prefix + "eps", None)  # pinned to 1: nothing to load
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     @property
     def num(self) -> int:
         return self.features.shape[0]
 
     def forward(self, batch_size: int) -> tuple[Superquadrics, torch.Tensor]:
-        raw = RawParams(**{name: getattr(self, name)[None].expand(batch_size, *getattr(self, name).shape) for name in _RAW})
-        sq = activate(raw, self.grid, self.ranges)
+        raw = {name: getattr(self, name)[None].expand(batch_size, *getattr(self, name).shape) for name in self._learned}
+        if self.gaussian:
+            raw["eps"] = raw["means"].new_zeros(batch_size, self.num, 2)  # replaced by ones below
+        sq = activate(RawParams(**raw), self.grid, self.ranges)
         if self.gaussian:
             sq = sq.replace(eps1=torch.ones_like(sq.eps1), eps2=torch.ones_like(sq.eps2))
         return sq, self.features[None].expand(batch_size, -1, -1)
