@@ -36,6 +36,14 @@ BACKENDS = ["torch", "taichi"]
 SYNTH = SynthConfig(scenes=2, resolution=(48, 84))
 
 
+@pytest.fixture(autouse=True)
+def taichi_starts_on_the_cpu(monkeypatch):
+    """Taichi starts on the CPU in the test process, whatever device an earlier test chose."""
+    from quadtk.ops import runtime
+
+    monkeypatch.setattr(runtime, "_preferred", "cpu")
+
+
 @pytest.fixture(scope="session")
 def renderer():
     """Skips a test when Open3D's offscreen renderer cannot run here (the reason is in the skip)."""

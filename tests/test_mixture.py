@@ -1,5 +1,6 @@
 """The mixture op: Taichi against the PyTorch twin, gradients, edge cases and bad input."""
 
+import dataclasses
 import inspect
 import math
 
@@ -29,10 +30,11 @@ def run(sq, backend, cot_seed=0, **kw):
     """Forward, then backward of a random linear functional of occupancy and probabilities."""
     sq = requires_grad(sq)
     out = superquadric_mixture(sq, SMALL, backend=backend, **kw)
-    gen = torch.Generator().manual_seed(cot_seed)
-    loss = (out.occupancy * torch.randn(out.occupancy.shape, generator=gen, dtype=sq.dtype)).sum()
+    gen = torch.Generator().manual_seed(cot_seed)  # drawn on the CPU: the same cotangent on every device
+    cot = lambda t: torch.randn(t.shape, generator=gen, dtype=sq.dtype).to(t.device)  # noqa: E731
+    loss = (out.occupancy * cot(out.occupancy)).sum()
     if out.probs is not None:
-        loss = loss + (out.probs * torch.randn(out.probs.shape, generator=gen, dtype=sq.dtype)).sum()
+        loss = loss + (out.probs * cot(out.probs)).sum()
     loss.backward()
     return out, {k: v.grad for k, v in sq.tensors().items()}
 
@@ -259,10 +261,60 @@ def test_bad_input_is_named():
         superquadric_mixture(sq.map(lambda t: t.half()), SMALL)
 
 
+def test_launch_shapes_tiles_and_work_items_follow_the_taichi_architecture(monkeypatch):
+    """Where Taichi runs decides the launch shape, not the tensors' device: kernels for CUDA
+    launch 128 threads per block; here they run (on the CPU) as if Taichi were on CUDA and the
+    tensors on the host, class buffer bounded by the hulls, and agree with the twin."""
+    from quadtk.ops import kernels, runtime, taichi_backend
+
+    assert kernels.launch_shape("cpu") == (16, 2)
+    assert kernels.launch_shape("cuda") == (128, 128)
+    with pytest.raises(ValueError, match="no launch shape for 'metal'"):
+        kernels.launch_shape("metal")
+    sq = scene(torch.float64, scale_range=(0.2, 0.6))  # hulls that leave part of the grid free
+    ref, g_ref = run(sq, "torch")
+    built = []
+    real_build = taichi_backend.build
+    monkeypatch.setattr(taichi_backend, "build", lambda *a: built.append(a[2:]) or real_build(*a))
+    run(sq, "taichi")
+    assert set(built) == {(16, 2)} and runtime.initialized_arch() == "cpu"
+    built.clear()
+    items = []
+    real_items = taichi_backend.work_items
+    monkeypatch.setattr(taichi_backend, "work_items", lambda r, target: items.append(target) or real_items(r, target))
+    rows = []
+    real_rows = taichi_backend.class_rows
+    monkeypatch.setattr(taichi_backend, "class_rows", lambda *a: rows.append(real_rows(*a)) or rows[-1])
+    monkeypatch.setattr(runtime, "initialized_arch", lambda: "cuda")
+    out, g = run(sq, "taichi")
+    assert set(built) == {(128, 128)} and items == [taichi_backend.ITEM_VOXELS["cuda"]]
+    assert out.sem_index.numel() <= rows[0] < 2 * SMALL.num_voxels  # bounded, and room enough
+    torch.testing.assert_close(out.probs, ref.probs, **TOL[torch.float64])
+    for name in g_ref:
+        assert (g[name] - g_ref[name]).abs().max() <= 1e-9 * g_ref[name].abs().max(), name
+
+
+def test_covered_voxels_count_the_union_of_the_hulls():
+    from quadtk.ops.support import covered_voxels
+
+    sq = scene(P=12)
+    plan = plan_support(sq.means, world_to_local(sq.quats), sq.scales, sq.eps1, SMALL, DEFAULT_THRESHOLD)
+    r = plan.ranges.clone()
+    r[0, 3] = torch.tensor([5, 2, 0, 31, 0, 15], dtype=torch.int32)  # an empty hull counts nothing
+    plan = dataclasses.replace(plan, ranges=r)
+    mask = torch.zeros(2, *SMALL.shape, dtype=torch.bool)
+    for b in range(2):
+        for x0, x1, y0, y1, z0, z1 in r[b].tolist():
+            mask[b, x0:x1 + 1, y0:y1 + 1, z0:z1 + 1] = True
+    assert covered_voxels(plan) == int(mask.sum()) > 0
+
+
 @pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs an NVIDIA GPU")
-def test_cuda_matches_cpu_twin(tmp_path):
-    """Taichi keeps one architecture per process, so the CUDA run happens in a fresh one."""
+@pytest.mark.parametrize("shape", ["superquadric", "gaussian"])
+def test_cuda_kernels_match_the_twin(shape):
+    """Taichi's CUDA kernels against the twin on CUDA and on the CPU, values and gradients.
+    Taichi keeps one architecture per process, so the CUDA run happens in a fresh one."""
     import subprocess
     import sys
 
@@ -271,12 +323,17 @@ import torch, quadtk
 from quadtk.ops import runtime
 from tests.test_mixture import scene, SMALL, run
 sq = scene(torch.float32)
+if {shape!r} == "gaussian":
+    sq = sq.replace(eps1=torch.ones_like(sq.eps1), eps2=torch.ones_like(sq.eps2))
 ref, g_ref = run(sq, "torch")
+twin, g_twin = run(sq.to("cuda"), "torch")
 out, g = run(sq.to("cuda"), "taichi")
-assert runtime.initialized_arch() == "cuda"
-torch.testing.assert_close(out.probs.cpu(), ref.probs, atol=3e-5, rtol=1e-4)
-for k in g_ref:
-    assert (g[k].cpu() - g_ref[k]).abs().max() <= 2e-5 * max(g_ref[k].abs().max().item(), 1.0), k
+assert runtime.initialized_arch() == "cuda" and out.occupancy.device.type == "cuda"
+for other, g_other in ((ref, g_ref), (twin, g_twin)):
+    torch.testing.assert_close(out.probs.cpu(), other.probs.cpu(), atol=3e-5, rtol=1e-4)
+    for k in g_other:
+        scale = max(g_other[k].abs().max().item(), 1.0)
+        assert (g[k].cpu() - g_other[k].cpu()).abs().max() <= 2e-5 * scale, k
 print("ok")
 """
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=str(__import__("pathlib").Path(__file__).parents[1]))

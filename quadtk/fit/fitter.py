@@ -46,6 +46,7 @@ from ..core.superquadrics import Superquadrics, deactivate, quat_to_matrix
 from ..losses import LOSSES, LossTarget
 from ..metrics import OccupancyMetrics, occupancy_metrics
 from ..ops import superquadric_mixture
+from ..parallel import select_device
 from .config import FitConfig
 from .init import initialize
 
@@ -321,11 +322,11 @@ def fit(
         A :class:`FitResult`.
     """
     cfg = config or FitConfig()
+    device = torch.device(select_device(cfg.device))  # under torchrun: this rank's GPU
     if cfg.primitives == "auto":
         from .auto import fit_auto
 
         return fit_auto(labels, grid, cfg, valid=valid, init=init, progress=progress)
-    device = torch.device(cfg.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError("device cuda requested but no CUDA GPU is available")
     target = torch.as_tensor(labels).long()

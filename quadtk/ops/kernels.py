@@ -33,7 +33,9 @@ Primitive attributes travel in a packed table ``(B, P, 24)``:
 ``[0:3] mean, [3:12] world-to-local rotation (row-major), [12:15] log scale,
 [15:18] support-box half-extent, [18] eps1, [19] eps2, [20] opacity, [21:24] ellipsoid
 coefficients``; gradients come back in ``(B, P, 21)`` (the first 21 columns); class
-probabilities in ``(B, P, C)``. Kernels are built per (dtype, C) after ``ti.init`` and cached.
+probabilities in ``(B, P, C)``. Kernels are built per (dtype, C, launch shape) after ``ti.init``
+and cached; the launch shape — threads per block of the forward and the backward — depends on
+where Taichi runs (:func:`launch_shape`).
 The numerical constants are the twin's (:mod:`quadtk.ops.constants`): ``T_FLOOR`` and ``Q_CAP``
 arrive as the kernel arguments ``floor`` and ``cap``, ``EXP_MAX`` and ``SEM_EPS`` are compiled in.
 """
@@ -49,10 +51,25 @@ GRAD_WIDTH = 21
 ZC = 16  # voxels per column chunk (static: the size of the thread-local accumulators)
 _FOLD = 1e-30  # the running product of (1 - q) is folded into a logarithm below this
 
+# Threads per block (``ti.loop_config(block_dim=...)``) of the forward and the backward. On the
+# CPU a block is the chunk of loop indices a worker thread takes at a time: 16 column chunks,
+# and 2 work items (an item holds about 2048 hull voxels there). On CUDA a block is what a
+# streaming multiprocessor schedules together: 128 threads (four warps) — two tiles of 64
+# columns in the forward, consecutive work items of neighbouring primitives in the backward.
+LAUNCH_SHAPES = {"cpu": (16, 2), "cuda": (128, 128)}
+
+
+def launch_shape(arch: str) -> tuple[int, int]:
+    """``(block_fwd, block_bwd)`` for kernels running on ``arch`` ("cpu" or "cuda")."""
+    if arch not in LAUNCH_SHAPES:
+        raise ValueError(f"no launch shape for {arch!r}; Taichi runs on {' or '.join(LAUNCH_SHAPES)}")
+    return LAUNCH_SHAPES[arch]
+
 
 @lru_cache(maxsize=None)
 def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int = 2):
-    """Build ``(fwd, prep, bwd)`` for ``dtype_name`` ("f32"/"f64") and ``num_classes`` (0 = none).
+    """Build ``(fwd, prep, bwd)`` for ``dtype_name`` ("f32"/"f64") and ``num_classes`` (0 = none),
+    with ``block_fwd`` / ``block_bwd`` threads per block (:func:`launch_shape`).
 
     ``prep`` and ``bwd`` are dicts keyed by ``sem_grad`` (whether ``probs`` has a gradient).
     """

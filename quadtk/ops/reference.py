@@ -48,11 +48,12 @@ def _candidates(plan: SupportPlan, dense: bool):
         r = plan.ranges.reshape(-1, 6).long()
     n = (r[:, 1::2] - r[:, 0::2] + 1).clamp_min(0)
     counts = n.prod(-1)
+    sizes = counts.tolist()  # one host sync for the chunking, not one per primitive
     start = 0
     while start < B * P:
         stop, acc = start, 0
-        while stop < B * P and (acc == 0 or acc + int(counts[stop]) <= _CHUNK_PAIRS):
-            acc += int(counts[stop])
+        while stop < B * P and (acc == 0 or acc + sizes[stop] <= _CHUNK_PAIRS):
+            acc += sizes[stop]
             stop += 1
         c = counts[start:stop]
         if acc:

@@ -7,9 +7,15 @@ Settings come from :func:`configure` or the environment:
 - ``QUADTK_FAST_MATH``: ``1`` to let Taichi use fast-math (default ``0``: IEEE semantics).
 - ``QUADTK_CACHE``: folder of Taichi's offline kernel cache; default ``~/.cache/quadtk/taichi``.
 
-Taichi runs one architecture per process: the first call picks ``ti.cpu`` or ``ti.cuda`` from
-the device of the tensors, and the architecture obtained is checked (``ti.gpu`` would fall back
-to the CPU silently).
+Taichi runs one architecture per process, chosen when it starts: the process's device when one
+was chosen (:func:`prefer`, which :func:`quadtk.parallel.select_device` calls for training,
+evaluation, prediction and fitting), else the device of the first kernel call's arrays. The
+architecture obtained is checked (``ti.gpu`` would fall back to the CPU silently). Once Taichi
+runs, arrays on the other side are still accepted: Taichi 1.7 copies each array argument to the
+architecture's memory for the launch and back afterwards (torch CUDA tensors to the host when it
+runs on the CPU; host arrays to the GPU when it runs on CUDA), so a mismatch costs copies and
+never fails. The slow direction — CUDA tensors computed on the CPU — is warned about once.
+The CUDA backend runs on the first GPU the process can see (``cuda:0``).
 """
 
 from __future__ import annotations
@@ -28,6 +34,8 @@ class _Settings:
 
 _settings = _Settings()
 _arch: str | None = None  # "cpu" or "cuda" once initialised
+_preferred: str | None = None  # where Taichi starts (the process's device), when one was chosen
+_ARCHS = ("cpu", "cuda")
 
 
 def all_cores() -> int:
@@ -100,23 +108,37 @@ def available() -> bool:
 
 
 def initialized_arch() -> str | None:
+    """``"cpu"`` or ``"cuda"``: where Taichi runs; ``None`` before it starts."""
     return _arch
 
 
+def prefer(device_type: str) -> None:
+    """Start Taichi on ``device_type`` ("cpu" or "cuda") when it starts, whatever the arrays of the
+    first kernel call (the ray caster's host arrays, say); no effect once Taichi runs."""
+    global _preferred
+    if device_type not in _ARCHS:
+        raise ValueError(f"Taichi runs on cpu or cuda, not {device_type!r}")
+    _preferred = device_type
+
+
 def ensure(device_type: str):
-    """Initialise Taichi for ``device_type`` ("cpu" or "cuda") once; returns the taichi module."""
+    """Start Taichi once (module docstring) for arrays on ``device_type`` ("cpu" or "cuda");
+    returns the taichi module. Once it runs, arrays on the other device type are copied by
+    Taichi for each launch (:func:`initialized_arch` says where kernels run)."""
     global _arch
     import taichi as ti
 
-    if _arch is not None:
-        if _arch != device_type:
-            raise RuntimeError(
-                f"Taichi is running on {_arch} in this process; tensors on {device_type} need a new process "
-                f"(or backend='torch')"
-            )
-        return ti
-    if device_type not in ("cpu", "cuda"):
+    if device_type not in _ARCHS:
         raise RuntimeError(f"the Taichi backend supports cpu and cuda tensors, not {device_type}")
+    if _arch is not None:
+        if _arch == "cpu" and device_type == "cuda":
+            import warnings
+
+            warnings.warn("Taichi runs on the CPU in this process, so CUDA tensors are copied to the host for each "
+                          "kernel (slow); choose the device before the first kernel (quadtk.ops.runtime.prefer)",
+                          RuntimeWarning, stacklevel=3)
+        return ti
+    device_type = _preferred or device_type
     fast = _settings.fast_math
     if fast is None:
         fast = os.environ.get("QUADTK_FAST_MATH", "0") not in ("0", "", "false", "off")

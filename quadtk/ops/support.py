@@ -152,6 +152,32 @@ def plan_support(means, rot, scales, eps1, grid: GridSpec, threshold: float, eps
 
 
 @torch.no_grad()
+def covered_voxels(plan: SupportPlan) -> int:
+    """Voxels inside at least one primitive's hull (``plan.ranges``), summed over the scenes.
+
+    Every voxel a primitive contributes to lies in its hull, so this bounds the voxels that get
+    any evidence. Computed with a difference array: +-1 at the 8 corners of each hull box, then
+    a running sum along each axis counts the hulls covering every voxel (one host sync).
+    """
+    X, Y, Z = plan.grid.shape
+    r = plan.ranges.long()
+    B, P = r.shape[:2]
+    dev = r.device
+    keep = (r[..., 0::2] <= r[..., 1::2]).all(-1).reshape(-1)
+    b = torch.arange(B, device=dev).repeat_interleave(P)[keep]
+    r = r.reshape(-1, 6)[keep]
+    diff = torch.zeros(B, X + 1, Y + 1, Z + 1, dtype=torch.int32, device=dev)
+    one = torch.ones(b.shape[0], dtype=torch.int32, device=dev)
+    for cx in (0, 1):
+        for cy in (0, 1):
+            for cz in (0, 1):
+                at = (b, r[:, cx] + cx, r[:, 2 + cy] + cy, r[:, 4 + cz] + cz)
+                diff.index_put_(at, one if (cx + cy + cz) % 2 == 0 else -one, accumulate=True)
+    cover = diff.cumsum(1, dtype=torch.int32).cumsum(2, dtype=torch.int32).cumsum(3, dtype=torch.int32)
+    return int((cover[:, :X, :Y, :Z] > 0).sum())
+
+
+@torch.no_grad()
 def bin_tiles(plan: SupportPlan, tile: tuple[int, int, int] = DEFAULT_TILE):
     """Sort primitives into tiles of the grid, so that each voxel visits only its tile's list.
 

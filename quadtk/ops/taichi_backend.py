@@ -6,6 +6,11 @@
 backward; class distributions are kept only for those *listed* voxels (:func:`listed_voxels`,
 typically 10-20 % of a driving scene's grid), so nothing of size ``(B, C + 1, N)`` is written
 or read unless a caller asks for the dense ``MixtureOutput.probs``.
+
+Launch shapes, tiles and backward work items follow the architecture Taichi runs on
+(:func:`quadtk.ops.runtime.initialized_arch`), which can differ from the tensors' device: Taichi
+then copies the arrays for each launch (:mod:`.runtime`). On CUDA, Taichi runs on the first
+visible GPU; tensors on another GPU are refused with a message.
 """
 
 from __future__ import annotations
@@ -15,9 +20,9 @@ from torch.autograd.function import once_differentiable
 
 from . import runtime
 from .constants import Q_CAP, T_FLOOR
-from .kernels import GRAD_WIDTH, ZC, build
+from .kernels import GRAD_WIDTH, ZC, build, launch_shape
 from .reference import slot_map
-from .support import SupportPlan, bin_tiles, cutoff_level, segments
+from .support import SupportPlan, bin_tiles, covered_voxels, cutoff_level, segments
 
 _DTYPES = {torch.float32: "f32", torch.float64: "f64"}
 TILE_XY = {"cpu": (8, 8), "cuda": (8, 8)}  # columns per tile; a tile is TILE_XY x ZC voxels
@@ -52,9 +57,18 @@ def work_items(ranges: torch.Tensor, target: int) -> torch.Tensor:
     return torch.stack([flat // P, flat % P, x0, x1, y0, y1], dim=-1).to(torch.int32).contiguous()
 
 
-def tile_for(device_type: str, grid_z: int) -> tuple[int, int, int]:
-    tx, ty = TILE_XY.get(device_type, TILE_XY["cpu"])
+def tile_for(arch: str, grid_z: int) -> tuple[int, int, int]:
+    tx, ty = TILE_XY.get(arch, TILE_XY["cpu"])
     return (tx, ty, ZC)
+
+
+def class_rows(plan: SupportPlan, device_type: str, arch: str) -> int:
+    """Rows of the forward's class buffer: a row for every voxel when everything stays on the
+    CPU (only the rows written take memory there: pages are allocated on first touch); else
+    (CUDA memory is allocated whole, and a copy between host and device moves all of it) the
+    voxels inside some hull, which bound the rows written (:func:`covered_voxels`)."""
+    B, N = plan.ranges.shape[0], plan.grid.num_voxels
+    return B * N if device_type == "cpu" and arch == "cpu" else covered_voxels(plan)
 
 
 def _level(plan: SupportPlan) -> float:
@@ -87,7 +101,7 @@ def listed_voxels(rows: torch.Tensor, flat: torch.Tensor, count: torch.Tensor, s
 
 class _MixtureFunction(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, means, rot, log_scales, eps1, eps2, opacity, semantics, plan, tile):
+    def forward(ctx, means, rot, log_scales, eps1, eps2, opacity, semantics, plan, tile, arch):
         B, P = means.shape[:2]
         C = 0 if semantics is None else semantics.shape[-1]
         N = plan.grid.num_voxels
@@ -107,15 +121,14 @@ class _MixtureFunction(torch.autograd.Function):
             dim=-1,
         ).detach().contiguous()
         sem = semantics.detach().contiguous() if C else _dummy(**kw)
-        runtime.ensure(means.device.type)
-        fwd, _, _ = build(_DTYPES[means.dtype], C)
+        fwd, _, _ = build(_DTYPES[means.dtype], C, *launch_shape(arch))
         log_free = torch.empty(B, N, **kw)
         weight = torch.empty(B, N, **kw)
         occ = torch.empty(B, N, **kw)
-        # a row per voxel with weight > SEM_EPS, packed from the start: room for every voxel,
-        # but only the rows written are touched (and take memory)
-        sem_buf = torch.empty(B * N, C, **kw) if C else _dummy(**kw)[0]
-        sem_flat = torch.empty(B * N if C else 1, dtype=torch.int64, device=means.device)
+        # a row per voxel with weight > SEM_EPS, packed from the start (class_rows: room enough)
+        rows = max(class_rows(plan, means.device.type, arch), 1) if C else 1
+        sem_buf = torch.empty(rows, C, **kw) if C else _dummy(**kw)[0]
+        sem_flat = torch.empty(rows, dtype=torch.int64, device=means.device)
         count = torch.zeros(1, dtype=torch.int32, device=means.device)
         tiles, start, prims = bin_tiles(plan, tile)
         ranges = plan.ranges
@@ -135,7 +148,7 @@ class _MixtureFunction(torch.autograd.Function):
             index = torch.zeros(0, dtype=torch.long, device=means.device)
             slot, sem_rows = None, None
         ctx.save_for_backward(table, sem, log_free, weight, sem_rows, index.to(torch.int32), slot)
-        ctx.plan = plan
+        ctx.plan, ctx.arch = plan, arch
         ctx.num_classes = C
         ctx.mark_non_differentiable(index)
         return log_free, weight, occ, sem_rows, index
@@ -154,7 +167,7 @@ class _MixtureFunction(torch.autograd.Function):
         g_sem = torch.zeros(B * P, C, **kw) if C else None
         if P and (g_log_free is not None or g_weight is not None or g_occ is not None or sem_grad):
             zero = lambda g: torch.zeros(B, N, **kw) if g is None else g.contiguous()  # noqa: E731
-            _, prep, bwd = build(_DTYPES[table.dtype], C)
+            _, prep, bwd = build(_DTYPES[table.dtype], C, *launch_shape(ctx.arch))
             G = torch.empty(B, N, 2, **kw)
             Gs = torch.empty(M, C, **kw) if sem_grad else _dummy(**kw)[0]
             prep[sem_grad](
@@ -164,7 +177,7 @@ class _MixtureFunction(torch.autograd.Function):
                 g_sem_rows.contiguous() if sem_grad else _dummy(**kw)[0], G, Gs,
             )
             X, Y, Z = plan.grid.shape
-            items = work_items(plan.ranges, ITEM_VOXELS.get(table.device.type, ITEM_VOXELS["cpu"]))
+            items = work_items(plan.ranges, ITEM_VOXELS[ctx.arch])
             if items.shape[0]:
                 W = items.shape[0]
                 part = torch.empty(W, GRAD_WIDTH, **kw)
@@ -190,6 +203,7 @@ class _MixtureFunction(torch.autograd.Function):
             g_sem,
             None,
             None,
+            None,
         )
 
 
@@ -198,15 +212,20 @@ def mixture(means, rot, log_scales, eps1, eps2, opacity, semantics, plan: Suppor
 
     Arguments and return value as :func:`quadtk.ops.reference.mixture` (float32 or float64);
     differentiable with respect to every attribute. ``tile``: ``(tx, ty, 16)`` voxels per tile
-    of the forward's binning (default :func:`tile_for` the device).
+    of the forward's binning (default :func:`tile_for` the architecture Taichi runs on).
     """
     if means.dtype not in _DTYPES:
         raise ValueError(f"the Taichi backend supports float32 and float64, not {means.dtype}")
+    runtime.ensure(means.device.type)
+    arch = runtime.initialized_arch()
+    if arch == "cuda" and means.device.type == "cuda" and (means.device.index or 0) != 0:
+        raise ValueError(f"Taichi runs on the first visible GPU (cuda:0) but the tensors are on {means.device}; "
+                         "make that GPU the first visible one (CUDA_VISIBLE_DEVICES) or use backend='torch'")
     if tile is None:
-        tile = tile_for(means.device.type, plan.grid.shape[2])
+        tile = tile_for(arch, plan.grid.shape[2])
     if tuple(tile)[2] != ZC:
         raise ValueError(f"the Taichi forward needs tiles {ZC} voxels tall, got {tile}")
     args = [t.contiguous() for t in (means, rot, log_scales, eps1, eps2, opacity)]
     sem = None if semantics is None else semantics.contiguous()
-    log_free, weight, occ, sem_rows, index = _MixtureFunction.apply(*args, sem, plan, tuple(tile))
+    log_free, weight, occ, sem_rows, index = _MixtureFunction.apply(*args, sem, plan, tuple(tile), arch)
     return log_free, weight, occ, (None if sem is None else index), sem_rows

@@ -1,25 +1,35 @@
 """Data-parallel set-up from ``torchrun``'s environment (one process per GPU, or several on a CPU).
 
 ``torchrun`` sets ``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK`` (and ``MASTER_ADDR`` / ``MASTER_PORT``)
-for every process; the same command works on one node or many (``torchrun --nnodes N
---nproc-per-node G --rdzv-backend c10d --rdzv-endpoint HOST:PORT -m quadtk_cli train ...``).
+for every process (read by :func:`quadtk.parallel.ranks`); the same command works on one node or
+many (``torchrun --nnodes N --nproc-per-node G --rdzv-backend c10d --rdzv-endpoint HOST:PORT -m
+quadtk_cli train ...``).
 
-**One GPU per process, chosen before CUDA starts.** Taichi's CUDA backend runs on the first GPU
-its process can see and has no device argument, so each rank must *see* only its own GPU:
-:func:`select_device` narrows ``CUDA_VISIBLE_DEVICES`` to the ``LOCAL_RANK``-th visible GPU
-before torch or Taichi touch CUDA; inside the process that GPU is then ``cuda:0`` for both.
-It refuses to run once CUDA is initialised (the narrowing would come too late).
+**One GPU per process, chosen before CUDA starts**: :func:`select_device`
+(:func:`quadtk.parallel.select_device`) narrows ``CUDA_VISIBLE_DEVICES`` to the rank's GPU and
+only then resolves ``auto``; inside the process that GPU is ``cuda:0`` for torch and Taichi.
 
 Process groups use NCCL on GPUs and gloo on CPUs; ranks hold the same parameters (DDP broadcasts
-rank 0's at the start and averages gradients), rank 0 alone writes checkpoints and logs.
+rank 0's at the start and averages gradients), rank 0 alone writes checkpoints and logs. While
+rank 0 prepares the data (generating the synthetic dataset can take many minutes) the others
+wait in :func:`wait_for_main`, a barrier of a gloo group with a timeout of
+:data:`DATA_WAIT`, so the NCCL group keeps its default timeout for the training collectives.
 """
 
 from __future__ import annotations
 
-import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from datetime import timedelta
 
 import torch
+
+from ..parallel import ranks, select_device
+
+__all__ = ["DATA_WAIT", "Dist", "all_reduce_sum", "parameter_checksum", "ranks_agree", "select_device", "setup",
+           "teardown", "wait_for_main"]
+
+#: How long the other ranks wait for rank 0 to prepare the data.
+DATA_WAIT = timedelta(hours=2)
 
 
 @dataclass(frozen=True)
@@ -30,6 +40,7 @@ class Dist:
     world_size: int = 1
     local_rank: int = 0
     device: str = "cpu"
+    wait_group: object = field(default=None, compare=False, repr=False)  # gloo group of wait_for_main
 
     @property
     def enabled(self) -> bool:
@@ -40,52 +51,27 @@ class Dist:
         return self.rank == 0
 
 
-def _env_int(env, key: str, default: int) -> int:
-    try:
-        return int(env.get(key, default))
-    except ValueError:
-        raise ValueError(f"environment variable {key} must be an integer, got {env.get(key)!r}") from None
-
-
-def select_device(device: str, env=None) -> str:
-    """Resolve ``auto`` / ``cpu`` / ``cuda`` for this process; for CUDA under torchrun, narrow
-    ``CUDA_VISIBLE_DEVICES`` in ``env`` (default ``os.environ``) to this rank's GPU.
-
-    Returns ``"cpu"`` or ``"cuda"`` (the process's own GPU is then ``cuda:0``).
-    """
-    env = os.environ if env is None else env
-    world = _env_int(env, "WORLD_SIZE", 1)
-    local = _env_int(env, "LOCAL_RANK", 0)
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    if device not in ("cpu", "cuda"):
-        raise ValueError(f"device must be auto, cpu or cuda, got {device!r}")
-    if device == "cuda" and world > 1 and env.get("QUADTK_GPU_SELECTED") != "1":
-        if torch.cuda.is_initialized():
-            raise RuntimeError("CUDA was initialised before the rank set-up; each rank must choose its GPU first")
-        visible = env.get("CUDA_VISIBLE_DEVICES")
-        ids = [v.strip() for v in visible.split(",") if v.strip()] if visible else None
-        if ids is None:
-            ids = [str(i) for i in range(max(1, torch.cuda.device_count()))]
-        if local >= len(ids):
-            raise ValueError(f"LOCAL_RANK {local} but only {len(ids)} GPU(s) are visible ({','.join(ids)})")
-        env["CUDA_VISIBLE_DEVICES"] = ids[local]
-        env["QUADTK_GPU_SELECTED"] = "1"
-    return device
-
-
 def setup(device: str = "auto") -> Dist:
     """Choose the device (:func:`select_device`) and, under torchrun, join the process group."""
     device = select_device(device)
-    world = _env_int(os.environ, "WORLD_SIZE", 1)
-    rank = _env_int(os.environ, "RANK", 0)
-    local = _env_int(os.environ, "LOCAL_RANK", 0)
-    if world > 1:
+    r = ranks()
+    group = None
+    if r.world_size > 1:
         import torch.distributed as dist
 
         if not dist.is_initialized():
             dist.init_process_group(backend="nccl" if device == "cuda" else "gloo")
-    return Dist(rank=rank, world_size=world, local_rank=local, device=device)
+        group = dist.new_group(backend="gloo", timeout=DATA_WAIT)
+    return Dist(rank=r.rank, world_size=r.world_size, local_rank=r.local_rank, device=device, wait_group=group)
+
+
+def wait_for_main(d: Dist) -> None:
+    """Every rank waits here until all have arrived — the others for rank 0 to prepare the data —
+    for up to :data:`DATA_WAIT` (nothing in one process)."""
+    if d.enabled:
+        import torch.distributed as dist
+
+        dist.barrier(group=d.wait_group)
 
 
 def teardown(d: Dist) -> None:

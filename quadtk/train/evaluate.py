@@ -5,7 +5,8 @@ voxel-prior baseline.
 over the whole set (:mod:`quadtk.metrics`; the Occ3D camera mask restricts it when the data
 has one) and times each prediction; under torchrun each rank takes every ``world``-th frame
 and the matrices are summed over the ranks. The latency is the median over the frames after
-the first (warm), the model's forward and the mixture head, without data loading.
+the first (warm), the model's forward and the mixture head, without data loading. The peak
+memory is :func:`peak_memory_mb`'s.
 
 :class:`VoxelPrior` is the baseline that sees no image: every voxel gets the label it has most
 often in the training ground truth.
@@ -41,8 +42,23 @@ class EvalResult:
                 "peak_memory_mb": self.peak_memory_mb}
 
 
+def reset_peak_memory(device: str) -> None:
+    """Start :func:`peak_memory_mb`'s count afresh (on a GPU; the CPU's cannot be reset)."""
+    if device == "cuda" and torch.cuda.is_available():
+        torch.cuda.reset_peak_memory_stats()
+
+
 def peak_memory_mb(device: str) -> float:
-    """Peak memory of this process: CUDA allocations on a GPU, else the resident-set high-water mark."""
+    """Peak memory in MiB.
+
+    On a GPU: the most CUDA memory torch had allocated at once since :func:`reset_peak_memory`
+    (:func:`evaluate` resets it when it starts) — the network's tensors and every buffer of the
+    mixture kernels, which are torch tensors. Not in it: the CUDA context, torch's cached but
+    unused blocks, and Taichi's own device memory (its runtime, allocated once when it starts,
+    and the device copies of host arrays handed to it), which torch cannot see.
+    On the CPU: the process's resident-set high-water mark since it started (everything,
+    Taichi included).
+    """
     if device == "cuda" and torch.cuda.is_available():
         return torch.cuda.max_memory_allocated() / 2 ** 20
     import resource
@@ -70,6 +86,7 @@ def evaluate(predict: Callable[[dict], torch.Tensor], dataset, *, dist: Dist = D
     mine = list(range(dist.rank, n, dist.world_size))
     cm = torch.zeros(NUM_CLASSES, NUM_CLASSES, dtype=torch.int64)
     times = []
+    reset_peak_memory(device)
     for k, i in enumerate(mine):
         batch = collate_occupancy([dataset[i]])
         if batch["labels"] is None:

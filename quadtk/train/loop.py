@@ -43,7 +43,7 @@ from .checkpoint import (CheckpointError, check_config, latest, load_checkpoint,
                          rng_state, save_checkpoint, set_rng_state)
 from .config import TrainConfig
 from .data import FrameOrder, SeededAugment, open_dataset, resolve_splits
-from .distributed import Dist, parameter_checksum, ranks_agree, setup, teardown
+from .distributed import Dist, parameter_checksum, ranks_agree, setup, teardown, wait_for_main
 from .evaluate import evaluate, model_predictor
 
 
@@ -229,8 +229,7 @@ def _train(cfg, run_dir, dist, resume, stop_after, until_step, time_limit_s, on_
     # data: rank 0 generates the synthetic dataset if needed, the others wait for it
     if dist.main:
         splits = resolve_splits(cfg.data, cfg.model.head.grid, log=log)
-    if dist.enabled:
-        torch.distributed.barrier()
+    wait_for_main(dist)
     if not dist.main:
         splits = resolve_splits(cfg.data, cfg.model.head.grid, log=lambda m: None)
     train_set = SeededAugment(open_dataset(splits[0], cfg.data, cfg.model.image_size, transform=None),
