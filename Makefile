@@ -1,10 +1,11 @@
 # quadtk — the two commands of the README:
 #   make fit    set up (once) and fit superquadrics to the built-in default scene
 #   make test   set up (once) and run the test suite
+#   make gpu-check   on a machine with an NVIDIA GPU: the GPU acceptance check (scripts/gpu_check.sh)
 VENV ?= .venv
 export QUADTK_THREADS ?= 2
 
-.PHONY: setup fit test bench
+.PHONY: setup fit test bench gpu-check
 
 setup:
 	@bash scripts/setup.sh
@@ -17,3 +18,6 @@ test: setup
 
 bench: setup
 	$(VENV)/bin/python benchmarks/bench_mixture.py $(ARGS)
+
+gpu-check: setup
+	@QUADTK_VENV=$(VENV) bash scripts/gpu_check.sh $(ARGS)

@@ -12,6 +12,13 @@ For each case (preset, batch size, mode), in a fresh subprocess:
 - peak RSS (``ru_maxrss`` of the subprocess, runtime included) and the RSS after building the
   model; a case whose RSS passes ``--mem-limit`` GB is stopped and reported as such.
 
+``--device cuda`` runs the cases on the GPU (model, inputs and Taichi's kernels there; every
+timing point waits for the GPU) and adds the peak of torch's CUDA allocations
+(``torch.cuda.max_memory_allocated``: tensors of the network and of the mixture kernels; not the
+CUDA context or Taichi's own runtime memory) and the inference latency next to the paper's
+162 ms on an RTX 4090; its section of BENCHMARKS.md is ``bench_model_cuda``. ``--json FILE``
+also writes the results as JSON.
+
 Inputs: random normalised images at the preset's size, the nuScenes-like rig's ``lidar2img``
 (:func:`quadtk.data.cameras.nuscenes_rig`) and the labels of the procedural scene seed 0 on the
 preset's grid (so the Lovász term sees a real scene). Threads: ``QUADTK_THREADS`` (default 2)
@@ -35,7 +42,6 @@ if str(ROOT) not in sys.path:  # run as a script: make the project importable
 import benchmarks._env  # noqa: E402,F401  (thread defaults before torch)
 from benchmarks._report import command_line, machine, machine_line, markers, maxrss_mb, run_worker, write_section  # noqa: E402
 
-MARK_START, MARK_END = markers("bench_model")
 PARTS = ("backbone", "encoder", "head", "loss", "backward", "optimizer")
 DEFAULT_CASES = (("tiny", 1, "infer"), ("tiny", 1, "train"), ("tiny", 2, "infer"), ("tiny", 2, "train"),
                  ("nuscenes-1600", 1, "infer"), ("nuscenes-1600", 1, "train"))
@@ -77,12 +83,15 @@ def worker(task: dict) -> dict:
     from quadtk.model import QuadricFormer, from_overrides
     from quadtk.ops import runtime
 
+    device = task.get("device", "cpu")
     runtime.configure(threads=task["threads"])
+    runtime.prefer(device)
     torch.set_num_threads(task["threads"])
     torch.manual_seed(0)
     cfg = from_overrides({"preset": task["preset"], **task.get("overrides", {})})
-    model = QuadricFormer(cfg)
-    images, l2i, labels = _inputs(cfg, task["batch"])
+    model = QuadricFormer(cfg).to(device)
+    images, l2i, labels = (t.to(device) for t in _inputs(cfg, task["batch"]))
+    sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
     res = {"params": model.parameter_counts(), "primitives": model.num_primitives, "image_size": list(cfg.image_size),
            "model_rss_mb": maxrss_mb()}
     train = task["mode"] == "train"
@@ -97,15 +106,19 @@ def worker(task: dict) -> dict:
             t0 = time.perf_counter()
             layers = model.supervised(out) if train else [out.final]
             occs = [model.head(sq) for sq in layers]
+            sync()
             t1 = time.perf_counter()
             t["head"] = t1 - t0
             if train:
                 loss = torch.stack([model.head.loss(o, labels) for o in occs]).sum()
+                sync()
                 t2 = time.perf_counter()
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
+                sync()
                 t3 = time.perf_counter()
                 opt.step()
+                sync()
                 t.update(loss=t2 - t1, backward=t3 - t2, optimizer=time.perf_counter() - t3)
         t["total"] = sum(t.values())
         return t
@@ -114,6 +127,10 @@ def worker(task: dict) -> dict:
     runs = [once() for _ in range(task["repeats"])]
     res["median"] = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
     res["peak_rss_mb"] = maxrss_mb()
+    if device == "cuda":
+        res["peak_cuda_mb"] = torch.cuda.max_memory_allocated() / 2 ** 20
+        res["gpu"] = torch.cuda.get_device_name(0)
+        res["taichi_arch"] = runtime.initialized_arch()
     return res
 
 
@@ -126,19 +143,41 @@ def _fmt(x) -> str:
 
 
 HEADERS = ["preset", "B", "mode", "P", "images", *[f"{p} s" for p in PARTS], "total s", "s / frame", "peak RSS MB"]
+PAPER_LATENCY_S = 0.162  # QuadricFormer's inference latency in the paper, RTX 4090
 
 
-def table_rows(results) -> list[list[str]]:
+def headers(device: str = "cpu") -> list[str]:
+    return HEADERS + (["peak CUDA MB"] if device == "cuda" else [])
+
+
+def table_rows(results, device: str = "cpu") -> list[list[str]]:
     rows = []
+    extra = 1 if device == "cuda" else 0
     for (preset, batch, mode), res in results:
         if "error" in res:
-            rows.append([preset, str(batch), mode, "—", "—", *["—"] * len(PARTS), "stopped: " + res["error"], "—", "—"])
+            rows.append([preset, str(batch), mode, "—", "—", *["—"] * len(PARTS), "stopped: " + res["error"], "—", "—",
+                         *["—"] * extra])
             continue
         m = res["median"]
         rows.append([preset, str(batch), mode, str(res["primitives"]), "x".join(map(str, res["image_size"])),
                      *[_fmt(m.get(p)) for p in PARTS], _fmt(m["total"]), _fmt(m["total"] / batch),
-                     f"{res['peak_rss_mb']:.0f}"])
+                     f"{res['peak_rss_mb']:.0f}", *([f"{res['peak_cuda_mb']:.0f}"] if extra else [])])
     return rows
+
+
+def gpu_lines(results) -> list[str]:
+    """The GPU, and each inference case's latency next to the paper's."""
+    lines = []
+    for (preset, batch, mode), res in results:
+        if "error" in res:
+            continue
+        if not lines:
+            lines.append(f"- GPU: {res['gpu']} (Taichi on {res['taichi_arch']}).")
+        if mode == "infer":
+            ms = 1000 * res["median"]["total"] / batch
+            lines.append(f"- `{preset}` B={batch} inference: {ms:.0f} ms per frame (paper: "
+                         f"{1000 * PAPER_LATENCY_S:.0f} ms on an RTX 4090); peak CUDA allocations {res['peak_cuda_mb']:.0f} MB.")
+    return lines
 
 
 def param_lines(results) -> list[str]:
@@ -164,6 +203,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds after which a case is stopped")
     ap.add_argument("--gpu-note", default="no GPU was available: the GPU latency (paper: 162 ms on an RTX 4090) is missing",
                     help="line about the GPU figure for the report")
+    ap.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where the cases run (default cpu)")
+    ap.add_argument("--json", type=Path, default=None, help="also write the results to this JSON file")
     ap.add_argument("--no-write", action="store_true", help="do not update BENCHMARKS.md")
     ap.add_argument("--output", type=Path, default=ROOT / "BENCHMARKS.md")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
@@ -187,41 +228,46 @@ def main(argv=None) -> dict:
     for preset, batch, mode in cases:
         console.print(f"[dim]{preset} B={batch} {mode} …[/dim]")
         task = {"preset": preset, "batch": batch, "mode": mode, "threads": info["threads"], "repeats": repeats,
-                "overrides": QUICK_OVERRIDES if args.quick else {}}
+                "overrides": QUICK_OVERRIDES if args.quick else {}, "device": args.device}
         results.append(((preset, batch, mode), run_worker("benchmarks.bench_model", task,
                                                           mem_limit_mb=args.mem_limit * 1024, timeout=args.timeout)))
-    table = Table(title=f"QuadricFormer, {info['threads']} threads, {info['model']}")
-    for h in HEADERS:
+    cuda = args.device == "cuda"
+    table = Table(title=f"QuadricFormer on {args.device}, {info['threads']} threads, {info['model']}")
+    for h in headers(args.device):
         table.add_column(h, justify="right")
-    rows = table_rows(results)
+    rows = table_rows(results, args.device)
     for r in rows:
         table.add_row(*r)
     console.print(table)
-    lines = param_lines(results) + [f"- GPU: {args.gpu_note}."]
+    lines = param_lines(results) + (gpu_lines(results) if cuda else [f"- GPU: {args.gpu_note}."])
     for line in lines:
         console.print(line)
     date = _dt.datetime.now().strftime("%Y-%m-%d %H:%M")
     cmd = command_line("benchmarks.bench_model", argv, info["threads"])
+    name = "bench_model_cuda" if cuda else "bench_model"
     md = [
-        MARK_START,
-        f"## The network (`benchmarks/bench_model.py`, {date})",
+        markers(name)[0],
+        f"## The network{' on a GPU' if cuda else ''} (`benchmarks/bench_model.py`, {date})",
         "",
         machine_line(info) + f" Wall-clock medians of {repeats} after one warm-up, seconds per call for the whole batch. train = forward, "
         "mixture head on each supervised block, loss, backward, AdamW step; infer = eval mode without gradients, "
         "head on the final block. Inputs: random images, the rig's lidar2img, scene seed 0 as labels. "
-        "Peak RSS = `ru_maxrss` of a fresh subprocess per row (runtime included).",
+        "Peak RSS = `ru_maxrss` of a fresh subprocess per row (runtime included)."
+        + (" Peak CUDA = `torch.cuda.max_memory_allocated` (not the CUDA context or Taichi's runtime)." if cuda else ""),
         "",
         f"Command: `{cmd}`",
         "",
-        "| " + " | ".join(HEADERS) + " |\n|" + "---|" * len(HEADERS),
+        "| " + " | ".join(headers(args.device)) + " |\n|" + "---|" * len(headers(args.device)),
         *("| " + " | ".join(r) + " |" for r in rows),
         "",
         *lines,
-        MARK_END,
+        markers(name)[1],
     ]
     section = "\n".join(md)
+    if args.json:
+        args.json.write_text(json.dumps({"device": args.device, "results": [[list(c), r] for c, r in results]}, indent=1))
     if not args.no_write:
-        write_section(args.output, "bench_model", section)
+        write_section(args.output, name, section)
         console.print(f"wrote {args.output}")
     return {"results": results, "table": rows, "markdown": section}
 

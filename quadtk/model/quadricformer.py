@@ -103,15 +103,19 @@ class QuadricFormer(nn.Module):
 
         Args:
             images: ``(B, N, 3, H, W)`` normalised; lidar2img: ``(B, N, 4, 4)`` for those images.
-            timed: record the seconds of the trunk and the encoder in ``timings``.
+            timed: record the seconds of the trunk and the encoder in ``timings`` (on a GPU each
+                time point waits for the GPU's queued work).
         """
         if images.dim() != 5 or lidar2img.shape[:2] != images.shape[:2] or lidar2img.shape[-2:] != (4, 4):
             raise ValueError(f"need images (B, N, 3, H, W) and lidar2img (B, N, 4, 4), got "
                              f"{tuple(images.shape)} and {tuple(lidar2img.shape)}")
         if images.shape[1] != self.cams:
             raise ValueError(f"the model was built for {self.cams} cameras, got {images.shape[1]}")
+        sync = torch.cuda.synchronize if timed and images.is_cuda else (lambda: None)
+        sync()
         t0 = time.perf_counter()
         maps = self.image_features(images)
+        sync()
         t1 = time.perf_counter()
         hw = tuple(images.shape[-2:])
         sq, x = self.anchors(images.shape[0])
@@ -121,6 +125,7 @@ class QuadricFormer(nn.Module):
                 sq, x, plan = prune_and_split(sq, x, self.cfg.prune_split.k, self.cfg.prune_split.criterion)
             sq, x = block(sq, x, maps, lidar2img, hw)
             layers.append(sq)
+        sync()
         timings = {"backbone": t1 - t0, "encoder": time.perf_counter() - t1} if timed else {}
         return ModelOutput(layers=layers, prune_split=plan, timings=timings)
 
