@@ -338,3 +338,17 @@ print("ok")
 """
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=str(__import__("pathlib").Path(__file__).parents[1]))
     assert res.returncode == 0 and "ok" in res.stdout, res.stderr[-2000:]
+
+
+def test_tensors_on_another_gpu_than_taichis_are_refused(monkeypatch):
+    """Taichi's CUDA backend runs on the first visible GPU; a tensor on cuda:1 is named, not
+    handed to kernels running on another device."""
+    from types import SimpleNamespace
+
+    from quadtk.ops import runtime, taichi_backend
+
+    monkeypatch.setattr(runtime, "ensure", lambda device_type: None)
+    monkeypatch.setattr(runtime, "initialized_arch", lambda: "cuda")
+    on_gpu1 = SimpleNamespace(dtype=torch.float32, device=torch.device("cuda", 1))
+    with pytest.raises(ValueError, match=r"first visible GPU \(cuda:0\) but the tensors are on cuda:1; .*CUDA_VISIBLE"):
+        taichi_backend.mixture(on_gpu1, None, None, None, None, None, None, None)

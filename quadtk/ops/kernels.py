@@ -25,8 +25,8 @@ item*, a block of x rows and y columns of one primitive's hull (``items``: ``b, 
 y1``; :func:`quadtk.ops.taichi_backend.work_items` cuts large hulls into items of similar size,
 so one large primitive is not one long serial thread). A thread re-evaluates its pairs column by
 column, accumulates the gradients of the primitive's attributes in registers and stores them once
-into the item's row; the rows of a primitive are summed in a fixed order afterwards
-(deterministic, no atomics). Without an upstream
+into the item's row; the rows of a primitive are summed afterwards (``index_add_``: in a fixed
+order on the CPU, deterministic; with atomics on CUDA). Without an upstream
 gradient on the class distributions the class part is compiled out (no 17 reads per pair).
 
 Primitive attributes travel in a packed table ``(B, P, 24)``:
