@@ -237,3 +237,21 @@ def test_cli_train_eval_predict_and_bad_inputs(small_data, tmp_path):
         assert _one_error_line(res) and match in res.output, (args, res.output)
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == before
     assert not (tmp_path / "run2" / "checkpoints").exists()
+
+
+def test_a_checkpoint_whose_optimizer_does_not_fit_the_model_is_one_error(small_data, tmp_path):
+    # e.g. a Gaussian run written while the anchors still had exponent parameters (one more in
+    # the optimizer's first group; the model itself ignores a stored anchors.eps)
+    from quadtk.train import RunError
+
+    cfg = micro_run(small_data, model=micro("gaussian", head={"grid": GRID.to_dict()}), steps=2, val_every=0,
+                    ckpt_every=0)
+    train(cfg, tmp_path / "run", stop_after=1, log=lambda m: None)
+    path = tmp_path / "run" / "checkpoints" / "last.pt"
+    ckpt = load_checkpoint(path)
+    ckpt["model"]["anchors.eps"] = torch.zeros(40, 2)
+    groups = ckpt["optimizer"]["param_groups"]
+    groups[0]["params"].append(1 + max(i for g in groups for i in g["params"]))
+    save_checkpoint(path, {k: v for k, v in ckpt.items() if k not in ("format", "version", "quadtk_version", "train_config")})
+    with pytest.raises(RunError, match="last.pt: its optimizer state does not fit the model's parameters"):
+        train(cfg, tmp_path / "run", log=lambda m: None)

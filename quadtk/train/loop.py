@@ -251,7 +251,11 @@ def _train(cfg, run_dir, dist, resume, stop_after, until_step, time_limit_s, on_
     step, epoch, pos, best = 0, 0, 0, None
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
-        opt.load_state_dict(ckpt["optimizer"])
+        try:
+            opt.load_state_dict(ckpt["optimizer"])
+        except ValueError as e:  # parameter groups of another size: written by another model layout
+            raise RunError(f"{ckpt_path}: its optimizer state does not fit the model's parameters ({e}); "
+                           "use another --out folder to start a new run") from None
         sched.load_state_dict(ckpt["scheduler"])
         set_rng_state(ckpt["rng"])
         step, epoch, pos, best = ckpt["step"], ckpt["epoch"], ckpt["position"], ckpt.get("best")
