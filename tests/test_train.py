@@ -129,11 +129,14 @@ def test_sigterm_finishes_the_step_writes_a_checkpoint_and_the_run_continues(sma
     assert [r["step"] for r in _records(run)] == list(range(1, n + 3))
 
 
-def test_two_process_torchrun_on_cpu_keeps_ranks_in_sync(small_data, tmp_path):
-    cfg = micro_run(small_data, steps=2, batch_size=1, val_every=0, ckpt_every=0)
+@pytest.mark.parametrize("shape, port", [("superquadric", 29517), ("gaussian", 29518)])
+def test_two_process_torchrun_on_cpu_keeps_ranks_in_sync(small_data, tmp_path, shape, port):
+    # every parameter takes part in the graph, or DDP stops at step 2 waiting for its gradient
+    cfg = micro_run(small_data, model=micro(shape, head={"grid": GRID.to_dict()}), steps=2, batch_size=1, val_every=0,
+                    ckpt_every=0)
     cfg.save(tmp_path / "train.json")
     env = dict(os.environ, QUADTK_THREADS="1", OMP_NUM_THREADS="1")
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29517",
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", str(port),
            "-m", "quadtk_cli", "train", "--config", str(tmp_path / "train.json"), "--out", str(tmp_path / "run"), "--quiet"]
     res = subprocess.run(cmd, cwd=str(ROOT), env=env, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
@@ -271,3 +274,21 @@ def test_cli_until_step_and_time_limit_leave_with_a_checkpoint_and_errors_name_t
     assert "--" not in str(unusable.value) and unusable.value.older == run / "checkpoints" / "step-000003.pt"
     res = _cli(*base, "--resume", bad)
     assert _one_error_line(res) and f"resume from an older one with --resume {unusable.value.older}" in res.output
+
+
+def test_a_checkpoint_whose_optimizer_does_not_fit_the_model_is_one_error(small_data, tmp_path):
+    # e.g. a Gaussian run written while the anchors still had exponent parameters (one more in
+    # the optimizer's first group; the model itself ignores a stored anchors.eps)
+    from quadtk.train import RunError
+
+    cfg = micro_run(small_data, model=micro("gaussian", head={"grid": GRID.to_dict()}), steps=2, val_every=0,
+                    ckpt_every=0)
+    train(cfg, tmp_path / "run", until_step=1, log=lambda m: None)
+    path = tmp_path / "run" / "checkpoints" / "last.pt"
+    ckpt = load_checkpoint(path)
+    ckpt["model"]["anchors.eps"] = torch.zeros(40, 2)
+    groups = ckpt["optimizer"]["param_groups"]
+    groups[0]["params"].append(1 + max(i for g in groups for i in g["params"]))
+    save_checkpoint(path, {k: v for k, v in ckpt.items() if k not in ("format", "version", "quadtk_version", "train_config")})
+    with pytest.raises(RunError, match="last.pt: its optimizer state does not fit the model's parameters"):
+        train(cfg, tmp_path / "run", log=lambda m: None)

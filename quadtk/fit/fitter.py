@@ -42,13 +42,15 @@ from typing import Callable
 
 import torch
 
-from ..core.device import resolve_device
 from ..core.grid import GridSpec
 from ..core.superquadrics import Superquadrics, deactivate
 from ..losses import LOSSES, LossTarget
 from ..metrics import OccupancyMetrics, occupancy_metrics
 from ..ops import superquadric_mixture
 from .auto import fit_auto
+
+
+from ..parallel import select_device
 from .config import FitConfig
 from .edits import coverage, leave_one_out_worth, mispredicted, reseed, split_halves
 from .init import initialize
@@ -249,9 +251,9 @@ def fit(
         A :class:`FitResult`.
     """
     cfg = config or FitConfig()
+    device = torch.device(select_device(cfg.device))  # under torchrun: this rank's GPU
     if cfg.primitives == "auto":
         return fit_auto(labels, grid, cfg, fit, valid=valid, init=init, progress=progress)
-    device = torch.device(resolve_device(cfg.device))
     target = torch.as_tensor(labels).long()
     if tuple(target.shape) != grid.shape:
         raise ValueError(f"labels have shape {tuple(target.shape)}, grid expects {grid.shape}")

@@ -208,10 +208,19 @@ class Checkpointer:
                            f"{self.dist.world_size}; the data order would change")
         return ckpt, path
 
-    def restore(self, ckpt: dict, parts: dict) -> Progress:
-        """Load ``parts`` and every random generator from ``ckpt``; returns where the run stood."""
+    def restore(self, ckpt: dict, parts: dict, path: Path | None = None) -> Progress:
+        """Load ``parts`` and every random generator from ``ckpt`` (read from ``path``); returns
+        where the run stood.
+
+        Raises:
+            RunError: an optimizer state whose parameter groups do not fit the model's (a
+                checkpoint of another model layout).
+        """
         for name, part in parts.items():
-            part.load_state_dict(ckpt[name])
+            try:
+                part.load_state_dict(ckpt[name])
+            except ValueError as e:  # torch.optim: groups or parameters of another size
+                raise RunError(f"{path or 'the checkpoint'}: its {name} state does not fit the model's parameters ({e})") from None
         set_rng_state(ckpt["rng"])
         return Progress(ckpt["step"], ckpt["epoch"], ckpt["position"], ckpt.get("best"))
 

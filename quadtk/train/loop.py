@@ -47,7 +47,7 @@ from ..io.atomic import atomic_path
 from ..model import QuadricFormer
 from .checkpoint import Checkpointer, Progress, RunError, check_config
 from .config import TrainConfig
-from .distributed import Dist, parameter_checksum, ranks_agree, setup, teardown
+from .distributed import Dist, parameter_checksum, ranks_agree, setup, teardown, wait_for_main
 from .evaluate import EvalResult, evaluate, model_predictor
 from .frames import FrameOrder, SeededAugment, open_dataset, resolve_splits
 from .step import StepResult, TrainStep, build_optimizer
@@ -247,8 +247,7 @@ def _open_frames(cfg: TrainConfig, dist: Dist, log) -> tuple[SeededAugment, Occu
     dataset if needed while the others wait. Refuses frames on another grid than the model's."""
     if dist.main:
         splits = resolve_splits(cfg.data, cfg.model.head.grid, log=log)
-    if dist.enabled:
-        torch.distributed.barrier()
+    wait_for_main(dist)
     if not dist.main:
         splits = resolve_splits(cfg.data, cfg.model.head.grid, log=lambda m: None)
     train_set = SeededAugment(open_dataset(splits[0], cfg.data, cfg.model.image_size), cfg.model.image_size, cfg.seed,
@@ -287,7 +286,7 @@ class _Trainer:
         self.parts = {"model": self.model, "optimizer": optimizer, "scheduler": scheduler}
         self.progress = Progress()
         if found is not None:
-            self.progress = self.checkpointer.restore(found[0], self.parts)
+            self.progress = self.checkpointer.restore(found[0], self.parts, found[1])
             log(f"continuing {run_dir} from {found[1].name} at step {self.progress.step}")
         self.train_step = TrainStep(self.model, optimizer, scheduler, cfg, dist)
         self.validation = Validation(val_set, cfg, dist)
