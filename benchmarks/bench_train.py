@@ -46,7 +46,7 @@ VARIANTS = {
     "superquadric": {},
     "gaussian": {"shape": "gaussian"},
     "no-prune-split": {"prune_split": {"k": 0}},
-    "fit-loss": {"head": {"loss": "fit"}},
+    "fit-loss": {"head": {"loss_kind": "fit"}},
     "rays": {"ray_head": {"enabled": True}},
     "rays-placed": {"ray_head": {"enabled": True}, "anchors": {"num": 168, "placed": [6, 12]}},
 }
@@ -162,30 +162,23 @@ def train_variant(name: str, args, deadline: float, log) -> dict:
 
 def evaluate_variant(name: str, args, log) -> dict:
     """Score the variant's last checkpoint on every validation frame (cached in bench_state.json)."""
-    from quadtk.train import evaluate, mean_colour, model_predictor
-    from quadtk.train.data import open_dataset, resolve_splits
-    from quadtk.train.predict import load_model
+    from quadtk.train import evaluate_checkpoint
 
     run = args.runs / name
     state = _state(run)
-    ckpt_path = run / "checkpoints" / "last.pt"
     if "eval" in state and state["eval"].get("step") == state.get("step") and "miou_mean_colour" in state["eval"]:
         return state["eval"]
-    model, cfg, ckpt = load_model(ckpt_path)
-    _, val = resolve_splits(cfg.data, cfg.model.head.grid, log=log)
-    ds = open_dataset(val, cfg.data, cfg.model.image_size)
-    log(f"{name}: evaluating step {ckpt['step']} on {len(ds)} frames")
-    res = evaluate(model_predictor(model, "cpu"), ds, visible=True)
-    flat = evaluate(mean_colour(model_predictor(model, "cpu")), ds)
-    state["eval"] = {"step": ckpt["step"], **res.to_dict(), "miou_mean_colour": flat.metrics.miou,
-                     "iou_mean_colour": flat.metrics.iou}
+    log(f"{name}: evaluating step {state.get('step')} on every validation frame")
+    scored = evaluate_checkpoint(run / "checkpoints" / "last.pt", log=log, visible=True, mean_colour_images=True)
+    flat = scored.mean_colour.metrics
+    state["eval"] = {"step": scored.step, **scored.result.to_dict(), "miou_mean_colour": flat.miou,
+                     "iou_mean_colour": flat.iou}
     _save_state(run, state)
     return state["eval"]
 
 
 def prior_baseline(args, log) -> dict:
-    from quadtk.train import VoxelPrior, evaluate
-    from quadtk.train.data import open_dataset, resolve_splits
+    from quadtk.train import VoxelPrior, evaluate, open_dataset, resolve_splits
 
     cfg = variant_config("superquadric", args)
     path = args.results / "prior.json"
@@ -218,7 +211,7 @@ def _other_loss(name: str) -> bool:
     another scale)."""
     from quadtk.model.config import HeadConfig
 
-    return VARIANTS[name].get("head", {}).get("loss", HeadConfig.loss) != HeadConfig.loss
+    return VARIANTS[name].get("head", {}).get("loss_kind", HeadConfig.loss_kind) != HeadConfig.loss_kind
 
 
 def run_curve(run: Path) -> dict | None:

@@ -1,9 +1,10 @@
-"""Shared bits of the command modules: the console, the one-line error exit, and the report of an
-error that a command let out."""
+"""Shared bits of the command modules: the console, the one-line error exit, bad option values,
+``--print-config``, and the report of an error that a command let out."""
 
 from __future__ import annotations
 
-from typing import NoReturn
+import json
+from typing import Callable, NoReturn, TypeVar
 
 import typer
 from rich.console import Console
@@ -15,7 +16,7 @@ SCENE_FILE_HELP = "Primitives file (.json, or quadtk.io.primitives) or voxel gri
 
 #: Errors a user can cause (a bad option, a missing, unreadable or malformed input file, an output
 #: that exists or a folder that does not): the library raises them with a one-line message, and
-#: that message is the whole report.
+#: that message is the whole report (:func:`user_message`: the option that gets past it added).
 USER_ERRORS = (ValueError, OSError)
 
 
@@ -26,14 +27,48 @@ def fail(message, code: int = 1) -> NoReturn:
     raise typer.Exit(code)
 
 
-def fail_on(error: Exception) -> NoReturn:
+T = TypeVar("T")
+
+#: Help of ``--print-config``.
+PRINT_CONFIG_HELP = "Print the resolved settings as JSON and exit, doing nothing else."
+
+
+def checked(check: Callable[..., T], *args, **kwargs) -> T:
+    """``check(*args, **kwargs)`` on option values (e.g. :func:`quadtk.ops.runtime.set_threads`,
+    :func:`quadtk.train.select_device`): a ``ValueError`` it raises is a bad option, reported in
+    one line with exit code 2 before the command does any work."""
+    try:
+        return check(*args, **kwargs)
+    except ValueError as e:
+        fail(e, code=2)
+
+
+def print_config(settings: dict) -> NoReturn:
+    """``--print-config``: the settings as JSON on stdout (a settings file ``--config`` reads
+    back), then exit 0."""
+    typer.echo(json.dumps(settings, indent=2))
+    raise typer.Exit(0)
+
+
+def user_message(error: Exception, options) -> str:
+    """A user error's message, said with the option among ``options`` (the running command's) that
+    gets past it where there is one: the library's messages name no command-line options."""
+    from quadtk.io import OutputExistsError
+
+    if isinstance(error, OutputExistsError) and "--force" in options:
+        return f"{error.path} exists; use --force to replace it"
+    return str(error)
+
+
+def fail_on(error: Exception, options=()) -> NoReturn:
     """Report an exception that a command let out in one line on stderr, and exit 1.
 
-    A user error (:data:`USER_ERRORS`) is reported by its message; anything else is unexpected:
-    its type is named and the line says how to get the traceback.
+    A user error (:data:`USER_ERRORS`) is reported by its message (:func:`user_message`, for the
+    command's ``options``); anything else is unexpected: its type is named and the line says how to
+    get the traceback.
     """
     if isinstance(error, USER_ERRORS):
-        fail(error)
+        fail(user_message(error, options))
     text = str(error).strip()
     what = f"{type(error).__name__}: {text.splitlines()[0]}" if text else type(error).__name__
     fail(f"{what} (`quadtk --debug <command> ...` shows the traceback)")
@@ -56,9 +91,10 @@ class ProgressBar:
             self.task = self.bar.add_task(self.label, total=self.total, info="")
         return self
 
-    def update(self, completed: int, info: str = "") -> None:
+    def update(self, completed: int, info: str = "", total: int | None = None) -> None:
+        """Show ``completed`` (of ``total`` when given: a count known only once the work starts)."""
         if not self.quiet:
-            self.bar.update(self.task, completed=completed, info=info)
+            self.bar.update(self.task, completed=completed, info=info, **({} if total is None else {"total": total}))
 
     def restart(self, total: int, label: str | None = None) -> None:
         """Start over at 0 of ``total`` (a new stage of the same job), optionally relabelled."""

@@ -18,8 +18,8 @@ class ImageFormat(str, Enum):
 
 def synth(
     out: Annotated[Path, typer.Option("--out", "-o", help="Dataset root folder (created if needed).")],
-    scenes: Annotated[int, typer.Option("--scenes", "-n", help="Number of frames (one procedural scene each).")] = 10,
-    seed: Annotated[int, typer.Option(help="Base seed; frame i uses a seed derived from (seed, i).")] = 0,
+    scenes: Annotated[int, typer.Option("--scenes", "-n", help="Number of frames (one procedural scene each; at least 1).")] = 10,
+    seed: Annotated[int, typer.Option(help="Base seed (>= 0); frame i uses a seed derived from (seed, i).")] = 0,
     split: Annotated[str, typer.Option(help="Split name: writes synth_infos_<split>.pkl; splits can share a root.")] = "train",
     resolution: Annotated[str, typer.Option(help="Image size HxW; intrinsics are scaled from nuScenes 1600x900.")] = "224x400",
     image_format: Annotated[ImageFormat, typer.Option("--image-format", help="jpg or png.")] = ImageFormat.jpg,
@@ -30,7 +30,7 @@ def synth(
     Rerunning an interrupted run with the same settings resumes it.
     """
     from quadtk.data.cameras import parse_resolution
-    from quadtk.data.synth import SynthConfig, SynthError, generate_dataset
+    from quadtk.data.synth import SplitExistsError, SynthConfig, SynthError, generate_dataset
 
     try:
         config = SynthConfig(scenes=scenes, seed=seed, split=split, resolution=parse_resolution(resolution),
@@ -42,7 +42,7 @@ def synth(
         with ProgressBar(f"synth {split}", scenes) as bar:
             report = generate_dataset(out, config, force=force, progress=lambda done, total: bar.update(done))
     except SynthError as e:
-        fail(e)
+        fail(f"{e}; use --force to regenerate it" if isinstance(e, SplitExistsError) else e)
     if report.already_complete:
         typer.echo(f"{report.infos_path} is already complete ({report.frames} frames); nothing to do (--force regenerates)")
     else:

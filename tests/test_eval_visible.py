@@ -11,7 +11,7 @@ def test_visible_metrics_are_the_confusion_matrix_restricted_to_what_the_cameras
     from quadtk.data import collate_occupancy
     from quadtk.data.raycast import camera_visibility
     from quadtk.metrics import occupancy_metrics
-    from quadtk.train.data import open_dataset
+    from quadtk.train import open_dataset
 
     ds = open_dataset(small_data / "synth_infos_val.pkl", DataConfig(), (48, 96))
     guess = torch.full(GRID.shape, 17, dtype=torch.long)
@@ -32,7 +32,7 @@ def test_visible_metrics_are_the_confusion_matrix_restricted_to_what_the_cameras
 
 
 def test_mean_colour_gives_the_predictor_flat_images(small_data):  # noqa: F811
-    from quadtk.train.data import open_dataset
+    from quadtk.train import open_dataset
 
     ds = open_dataset(small_data / "synth_infos_val.pkl", DataConfig(), (48, 96))
     seen = []

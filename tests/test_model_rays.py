@@ -6,6 +6,7 @@ from quadtk.core.rays import ray_grid
 from quadtk.model import ModelConfig, QuadricFormer
 from quadtk.model.rays import depth_bins
 from tests.test_model_quadricformer import GRID, H, W, micro, random_labels, rig_inputs
+from tests.test_train import small_data  # noqa: F401  (the session's small dataset)
 
 RAYS = {"enabled": True, "bins": 12, "depth_max": 30.0}
 
@@ -86,3 +87,23 @@ def test_state_dict_round_trip_with_the_ray_head():
     b.load_state_dict(a.state_dict())
     images, l2i = rig_inputs(1)
     torch.testing.assert_close(a(images, l2i).final.means, b(images, l2i).final.means)
+
+
+def test_a_run_with_the_ray_head_and_placed_anchors_resumes_exactly(small_data, tmp_path):  # noqa: F811
+    from quadtk.train import DataConfig, train
+    from quadtk.train.checkpoint import load_checkpoint
+    from tests.test_train import GRID as TRAIN_GRID, _records, micro_run
+
+    model = micro(head={"grid": TRAIN_GRID.to_dict()}, ray_head=RAYS, anchors={"num": 20, "scale": 1.0, "placed": [2, 3]})
+    cfg = micro_run(small_data, model=model, steps=4, ckpt_every=0, val_every=0,
+                    data=DataConfig(train=str(small_data), augment=True))
+    whole = train(cfg, tmp_path / "whole", log=lambda m: None)
+    first = train(cfg, tmp_path / "split", until_step=2, log=lambda m: None)
+    torch.manual_seed(7)
+    rest = train(cfg, tmp_path / "split", log=lambda m: None)
+    assert first.losses + rest.losses == whole.losses
+    a = load_checkpoint(tmp_path / "whole" / "checkpoints" / "last.pt")["model"]
+    b = load_checkpoint(tmp_path / "split" / "checkpoints" / "last.pt")["model"]
+    assert any(k.startswith("ray_head.") for k in a) and all(torch.equal(a[k], b[k]) for k in a)
+    records = [r for r in _records(tmp_path / "split") if "loss" in r]
+    assert all(set(r["rays"]) == {"depth", "class"} for r in records)

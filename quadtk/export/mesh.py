@@ -59,7 +59,7 @@ _PALETTE01 = np.asarray(PALETTE, dtype=np.float64) / 255.0
 __all__ = [
     "ISO_F", "DEFAULT_RESOLUTION", "Mesh", "PrimitiveMesh", "iso_semi_axes", "unit_quarter_angles",
     "superquadric_mesh", "superquadrics_to_arrays", "scene_mesh", "primitive_meshes", "voxel_mesh",
-    "voxel_points", "superquadric_volume", "inside_outside", "primitives_to_labels", "palette_colors",
+    "voxel_points", "inside_outside", "primitives_to_labels", "palette_colors",
 ]
 
 
@@ -202,20 +202,6 @@ def inside_outside(t: np.ndarray, scales: np.ndarray, eps1, eps2) -> np.ndarray:
     return np.exp(e2 / e1 * lxy) + np.exp(2.0 / e1 * lr[..., 2])
 
 
-def superquadric_volume(semi_axes, eps1: float, eps2: float) -> float:
-    """Analytic volume of the superquadric with semi-axes ``a`` (3) and exponents ``eps1, eps2``.
-
-    ``V = 2 a1 a2 a3 eps1 eps2 B(eps1/2 + 1, eps1) B(eps2/2, eps2/2)`` with the beta function
-    ``B(x, y) = Gamma(x) Gamma(y) / Gamma(x + y)`` (evaluated with ``math.lgamma``).
-    """
-
-    def beta(x: float, y: float) -> float:
-        return math.exp(math.lgamma(x) + math.lgamma(y) - math.lgamma(x + y))
-
-    a1, a2, a3 = (float(v) for v in semi_axes)
-    return 2.0 * a1 * a2 * a3 * eps1 * eps2 * beta(eps1 / 2.0 + 1.0, eps1) * beta(eps2 / 2.0, eps2 / 2.0)
-
-
 _EPS_TABLE = np.exp(np.linspace(math.log(0.02), math.log(8.0), 385))
 
 
@@ -288,7 +274,8 @@ def _template_triangles(resolution: int) -> np.ndarray:
     return np.concatenate(tris).astype(np.int64)
 
 
-def _check_resolution(resolution: int) -> int:
+def check_resolution(resolution: int) -> int:
+    """``resolution`` as an int; ``ValueError`` unless it is a multiple of 4 and at least 8."""
     resolution = int(resolution)
     if resolution < 8 or resolution % 4:
         raise ValueError(f"resolution must be a multiple of 4 and at least 8, got {resolution}")
@@ -361,7 +348,7 @@ def superquadric_mesh(
 
 def _mesh_arrays(means, scales, quats, eps1, eps2, resolution, level=0.5, chunk: int = 2048):
     """World vertices ``(N, V, 3)`` and the shared template triangles ``(F, 3)``."""
-    resolution = _check_resolution(resolution)
+    resolution = check_resolution(resolution)
     if np.any(scales <= 0) or np.any(eps1 <= 0) or np.any(eps2 <= 0):
         raise ValueError("scales and exponents must be positive")
     n = len(means)

@@ -6,7 +6,8 @@ cross-attention), :mod:`.sparse_conv`, :mod:`.blocks` (embedding, FFN, refine, t
 block), :mod:`.prune_split`, :mod:`.head` (mixture-op decoder and loss), :mod:`.quadricformer`.
 
 The network imports the geometry core (:mod:`quadtk.core`, :mod:`quadtk.ops`), the losses and
-the primitives file reader; it never imports :mod:`quadtk.data`, :mod:`quadtk.fit` or the CLI.
+:mod:`quadtk.io` (settings files, the primitives file reader); it never imports
+:mod:`quadtk.data`, :mod:`quadtk.fit` or the CLI.
 
 The design (shapes, key points, masking, pooling, the pruning-and-splitting rule, presets) is in
 docs/design.md §10.
@@ -26,11 +27,11 @@ from .config import (
     from_overrides,
     preset,
 )
-from .prune_split import prune_and_split, superquadric_volume
+from .prune_split import prune_and_split
 from .quadricformer import ModelOutput, QuadricFormer
 
 __all__ = [
     "PRESETS", "AnchorConfig", "AttentionConfig", "BackboneConfig", "HeadConfig", "LoadReport", "ModelConfig",
     "ModelOutput", "NeckConfig", "PruneSplitConfig", "QuadricFormer", "SparseConvConfig", "WeightsError",
-    "from_overrides", "load_backbone_weights", "preset", "prune_and_split", "superquadric_volume",
+    "from_overrides", "load_backbone_weights", "preset", "prune_and_split",
 ]

@@ -1,11 +1,16 @@
 """Evaluation: SurroundOcc IoU / mIoU over a dataset, inference latency and memory, and the
 voxel-prior baseline.
 
+:func:`evaluate_checkpoint` scores a checkpoint on its run's validation (or training) frames or
+on an info pickle: the network rebuilt from the checkpoint, the frames found and opened as the
+run's settings say, then :func:`evaluate`.
+
 :func:`evaluate` runs a predictor frame by frame (batch 1), adds up one 18x18 confusion matrix
 over the whole set (:mod:`quadtk.metrics`; the Occ3D camera mask restricts it when the data
 has one) and times each prediction; under torchrun each rank takes every ``world``-th frame
 and the matrices are summed over the ranks. The latency is the median over the frames after
-the first (warm), the model's forward and the mixture head, without data loading.
+the first (warm), the model's forward and the mixture head, without data loading. The peak
+memory is :func:`peak_memory_mb`'s.
 
 With ``visible=True`` the metrics are computed a second time over the voxels the cameras see
 (:func:`quadtk.data.raycast.camera_visibility`: a voxel some camera ray reaches at or before its
@@ -26,6 +31,7 @@ from __future__ import annotations
 import statistics
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -33,7 +39,9 @@ import torch
 
 from ..core.classes import NUM_CLASSES
 from ..metrics import OccupancyMetrics, confusion_matrix
+from .checkpoint import load_model
 from .distributed import Dist, all_reduce_sum
+from .frames import open_dataset, resolve_splits
 
 
 @dataclass
@@ -56,8 +64,23 @@ class EvalResult:
         return d
 
 
+def reset_peak_memory(device: str) -> None:
+    """Start :func:`peak_memory_mb`'s count afresh (on a GPU; the CPU's cannot be reset)."""
+    if device == "cuda" and torch.cuda.is_available():
+        torch.cuda.reset_peak_memory_stats()
+
+
 def peak_memory_mb(device: str) -> float:
-    """Peak memory of this process: CUDA allocations on a GPU, else the resident-set high-water mark."""
+    """Peak memory in MiB.
+
+    On a GPU: the most CUDA memory torch had allocated at once since :func:`reset_peak_memory`
+    (:func:`evaluate` resets it when it starts) — the network's tensors and every buffer of the
+    mixture kernels, which are torch tensors. Not in it: the CUDA context, torch's cached but
+    unused blocks, and Taichi's own device memory (its runtime, allocated once when it starts,
+    and the device copies of host arrays handed to it), which torch cannot see.
+    On the CPU: the process's resident-set high-water mark since it started (everything,
+    Taichi included).
+    """
     if device == "cuda" and torch.cuda.is_available():
         return torch.cuda.max_memory_allocated() / 2 ** 20
     import resource
@@ -107,6 +130,7 @@ def evaluate(predict: Callable[[dict], torch.Tensor], dataset, *, dist: Dist = D
     cm_vis = torch.zeros_like(cm) if visible else None
     seen = total = 0
     times = []
+    reset_peak_memory(device)
     for k, i in enumerate(mine):
         batch = collate_occupancy([dataset[i]])
         if batch["labels"] is None:
@@ -138,6 +162,45 @@ def evaluate(predict: Callable[[dict], torch.Tensor], dataset, *, dist: Dist = D
     warm = times[1:] if len(times) > 1 else times
     return EvalResult(OccupancyMetrics(cm), n, statistics.median(warm) if warm else None, peak_memory_mb(device), times,
                       vis_metrics, share)
+
+
+@dataclass
+class CheckpointEval:
+    """What :func:`evaluate_checkpoint` returns: the scores of ``checkpoint`` (at ``step``) on ``data``."""
+
+    checkpoint: Path
+    step: int
+    data: Path
+    result: EvalResult
+    mean_colour: EvalResult | None = None  # the scores with mean-colour images (``mean_colour_images``)
+
+
+def evaluate_checkpoint(path, data=None, *, split: str = "val", frames: int = 0, device: str = "cpu",
+                        progress: Callable[[int, int], None] | None = None,
+                        log: Callable[[str], None] = print, visible: bool = False,
+                        mean_colour_images: bool = False) -> CheckpointEval:
+    """Score the network of checkpoint ``path`` (module docstring).
+
+    Args:
+        data: an info pickle to evaluate on; None: the ``split`` (``"val"`` or ``"train"``) of the
+            run's data settings (the synthetic dataset is generated if it is missing).
+        frames: the first N frames only (0 = all); device: ``"cpu"`` or ``"cuda"``;
+        progress: called as ``progress(done, total)`` after each frame; log: one-line messages.
+        visible: also score the camera-visible voxels (:func:`evaluate`).
+        mean_colour_images: score a second time with every image replaced by its mean colour
+            (:func:`mean_colour`), into ``CheckpointEval.mean_colour``.
+    Raises:
+        CheckpointError: the checkpoint cannot be used; FileNotFoundError: the frames are missing.
+    """
+    if split not in ("val", "train"):
+        raise ValueError(f"split must be val or train, got {split!r}")
+    model, cfg, ckpt = load_model(path, device)
+    infos = Path(data) if data is not None else resolve_splits(cfg.data, cfg.model.head.grid, log=log)[split == "val"]
+    dataset = open_dataset(infos, cfg.data, cfg.model.image_size)
+    predictor = model_predictor(model, device)
+    res = evaluate(predictor, dataset, frames=frames, device=device, progress=progress, visible=visible)
+    flat = evaluate(mean_colour(predictor), dataset, frames=frames, device=device) if mean_colour_images else None
+    return CheckpointEval(Path(path), ckpt["step"], infos, res, flat)
 
 
 class VoxelPrior:
