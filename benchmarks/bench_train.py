@@ -7,7 +7,11 @@ Variants, all the ``tiny`` preset with the same P, steps and wall budget:
 - ``superquadric``: the preset (head loss, pruning-and-splitting k = 100);
 - ``gaussian``: eps1 = eps2 = 1 (the GaussianFormer-style baseline on the same code);
 - ``no-prune-split``: superquadrics with k = 0 (the blocks after the step still run);
-- ``fit-loss``: superquadrics trained with the fitting loss instead of the head loss.
+- ``fit-loss``: superquadrics trained with the fitting loss instead of the head loss;
+- ``rays``: the ray head's dense image-plane supervision (design §10.9) added to the loss;
+- ``rays-placed``: that, and 432 of the 600 anchors placed per frame on camera rays (6 x 12 per
+  camera) at the ray head's depths, the other 168 learned;
+- ``visible-loss``: the occupancy loss on camera-visible voxels only.
 
 Each variant trains in its own run folder (``--runs``, default ``out/bench_train``) until
 ``--steps`` steps (or only to step ``--stop-step`` of that schedule, so that variants trained on a
@@ -42,38 +46,35 @@ import benchmarks._env  # noqa: E402,F401  (thread defaults before torch)
 from benchmarks._report import command_line, machine, machine_line, markers, write_section  # noqa: E402
 
 MARK_START, MARK_END = markers("bench_train")
+#: Each variant's settings over the common ones (``variant_config``): a ``model`` table over the
+#: ``tiny`` preset, and run settings (``seed``, ``visible_loss``, ...).
 VARIANTS = {
     "superquadric": {},
-    "gaussian": {"shape": "gaussian"},
-    "no-prune-split": {"prune_split": {"k": 0}},
-    "fit-loss": {"head": {"loss_kind": "fit"}},
-    "rays": {"ray_head": {"enabled": True}},
-    "rays-placed": {"ray_head": {"enabled": True}, "anchors": {"num": 168, "placed": [6, 12]}},
+    "gaussian": {"model": {"shape": "gaussian"}},
+    "no-prune-split": {"model": {"prune_split": {"k": 0}}},
+    "fit-loss": {"model": {"head": {"loss_kind": "fit"}}},
+    "rays": {"model": {"ray_head": {"enabled": True}}},
+    "rays-placed": {"model": {"ray_head": {"enabled": True}, "anchors": {"num": 168, "placed": [6, 12]}}},
+    "visible-loss": {"visible_loss": True},
 }
 QUICK_MODEL = {"image_size": [48, 96], "dim": 16, "ffn_dim": 32, "blocks": 1, "neck": {"channels": 16},
                "anchors": {"num": 40}, "attention": {"groups": 2}, "prune_split": {"k": 6, "extra_blocks": 1},
                "head": {"grid": {"origin": [-12.0, -12.0, -5.0], "voxel_size": [0.5, 0.5, 0.5], "shape": [48, 48, 16]}}}
 
 
-def _merge(a: dict, b: dict) -> dict:
-    out = dict(a)
-    for k, v in b.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
 def variant_config(name: str, args):
+    from quadtk.io.settings import merge_settings
     from quadtk.train import TrainConfig
 
-    model = _merge({"preset": "tiny", **(QUICK_MODEL if args.quick else {})}, VARIANTS[name])
+    model = {"preset": "tiny", **(QUICK_MODEL if args.quick else {})}
     data = {"synth_root": str(args.data), "val_frames": args.val_frames}
     if args.quick:
         data.update(synth_train=4, synth_val=2)
-    return TrainConfig.from_dict({
+    return TrainConfig.from_dict(merge_settings({
         "model": model, "data": data, "steps": args.steps, "seed": 0, "device": "cpu",
         "val_every": args.val_every, "ckpt_every": args.ckpt_every, "log_every": 10,
         "optim": {"warmup": min(500, max(1, args.steps // 10))},
-    })
+    }, VARIANTS[name]))
 
 
 def _state(run: Path) -> dict:
@@ -211,7 +212,7 @@ def _other_loss(name: str) -> bool:
     another scale)."""
     from quadtk.model.config import HeadConfig
 
-    return VARIANTS[name].get("head", {}).get("loss_kind", HeadConfig.loss_kind) != HeadConfig.loss_kind
+    return VARIANTS[name].get("model", {}).get("head", {}).get("loss_kind", HeadConfig.loss_kind) != HeadConfig.loss_kind
 
 
 def run_curve(run: Path) -> dict | None:

@@ -49,3 +49,28 @@ def test_mean_colour_gives_the_predictor_flat_images(small_data):  # noqa: F811
 
     real = collate_occupancy([ds[0]])["images"]
     torch.testing.assert_close(flat[..., 0], real.mean(dim=(-2, -1)))
+
+
+def test_visible_loss_scores_the_head_loss_on_what_the_cameras_see(small_data):  # noqa: F811
+    from quadtk.data import collate_occupancy
+    from quadtk.data.raycast import camera_visibility
+    from quadtk.model import QuadricFormer
+    from quadtk.train import Dist, open_dataset
+    from quadtk.train.step import TrainStep, build_optimizer
+    from tests.test_train import micro_run
+
+    cfg = micro_run(small_data, visible_loss=True)
+    torch.manual_seed(0)
+    model = QuadricFormer(cfg.model)
+    opt, sched = build_optimizer(model, cfg)
+    step = TrainStep(model, opt, sched, cfg, Dist())
+    ds = open_dataset(small_data / "synth_infos_val.pkl", cfg.data, cfg.model.image_size)
+    batch = collate_occupancy([ds[0]])
+    out = model(batch["images"], batch["lidar2img"])
+    got = step.loss(out, batch)["loss"]
+    seen = torch.from_numpy(camera_visibility(batch["labels"], GRID, batch["lidar2img"], tuple(batch["images"].shape[-2:])))
+    assert 0 < seen.float().mean() < 1
+    torch.testing.assert_close(got, model.loss(out, batch["labels"], seen)["loss"])
+    assert not torch.isclose(got, model.loss(out, batch["labels"])["loss"])
+    assert TrainStep(model, opt, sched, cfg.replace(visible_loss=False), Dist()).loss(out, batch)["loss"] == \
+        model.loss(out, batch["labels"])["loss"]

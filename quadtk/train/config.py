@@ -115,6 +115,9 @@ class TrainConfig:
         ckpt_every: steps between checkpoints (and one at the end).
         log_every: steps between log lines (``metrics.jsonl``, TensorBoard).
         keep_checkpoints: numbered checkpoints kept besides ``last.pt`` and ``best.pt``.
+        visible_loss: score the occupancy loss only on the voxels the cameras see (traced for each
+            training frame through its ground truth with the cameras of its augmented images,
+            :func:`quadtk.data.raycast.camera_visibility`; inside the dataset's own mask, if any).
     """
 
     model: ModelConfig = field(default_factory=lambda: preset(DEFAULT_PRESET))
@@ -128,6 +131,7 @@ class TrainConfig:
     ckpt_every: int = 100
     log_every: int = 10
     keep_checkpoints: int = 2
+    visible_loss: bool = False
 
     def __post_init__(self) -> None:
         require(self.steps >= 1, f"steps must be >= 1, got {self.steps}")

@@ -75,6 +75,7 @@ class TrainStep:
         self.model, self.optimizer, self.scheduler = model, optimizer, scheduler
         self.dist, self.device = dist, dist.device
         self.accumulate, self.grad_clip = cfg.optim.accumulate, cfg.optim.grad_clip
+        self.visible_loss, self.grid = cfg.visible_loss, cfg.model.head.grid
         self.ddp = model
         if dist.enabled:
             from torch.nn.parallel import DistributedDataParallel
@@ -84,8 +85,16 @@ class TrainStep:
     def loss(self, out: ModelOutput, batch: dict) -> dict:
         """The loss of one micro-batch: ``{"loss": total (scalar tensor), "layers": [per supervised
         block, detached]}``; today the head loss of the last supervised blocks
-        (:meth:`QuadricFormer.loss`). A new term is added to ``"loss"`` here."""
-        mask = None if batch["mask"] is None else batch["mask"].to(self.device)
+        (:meth:`QuadricFormer.loss`), on the camera-visible voxels only with ``visible_loss``. A new
+        term is added to ``"loss"`` here."""
+        mask = batch["mask"]
+        if self.visible_loss:
+            from ..data.raycast import camera_visibility
+
+            seen = torch.from_numpy(camera_visibility(batch["labels"], self.grid, batch["lidar2img"],
+                                                      tuple(batch["images"].shape[-2:])))
+            mask = seen if mask is None else seen & mask.bool()
+        mask = None if mask is None else mask.to(self.device)
         return self.model.loss(out, batch["labels"].to(self.device), mask)
 
     def __call__(self, micro_batches: Iterator[dict], step: int) -> StepResult:
