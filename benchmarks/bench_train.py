@@ -264,6 +264,35 @@ def plot(curve: dict, prior: dict | None, path: Path, val_frames: int = 0, all_f
     plt.close(fig)
 
 
+def bev_figure(args, names: list[str], path: Path, frame: int = 0) -> Path | None:
+    """Bird's-eye views of one held-out frame: its ground truth beside each named variant's
+    prediction from its last checkpoint (variants without a run folder are left out)."""
+    import torch
+
+    from quadtk.data import collate_occupancy
+    from quadtk.export.render import bev_image, compose_side_by_side, save_png
+    from quadtk.train import load_model, open_dataset, resolve_splits
+
+    images, titles, ds = [], [], None
+    for name in names:
+        ckpt = args.runs / name / "checkpoints" / "last.pt"
+        if not ckpt.exists():
+            continue
+        model, cfg, meta = load_model(ckpt, "cpu")
+        if ds is None:
+            ds = open_dataset(resolve_splits(cfg.data, cfg.model.head.grid, log=lambda m: None)[1], cfg.data, cfg.model.image_size)
+            batch = collate_occupancy([ds[frame]])
+            images.append(bev_image(batch["labels"][0].numpy(), scale=2))
+            titles.append(f"ground truth (held-out frame {frame})")
+        with torch.no_grad():
+            _, occ = model.predict(batch["images"], batch["lidar2img"])
+        images.append(bev_image(occ.labels()[0].numpy(), scale=2))
+        titles.append(f"{name}, step {meta['step']}")
+    if len(images) < 2:
+        return None
+    return save_png(compose_side_by_side(images, titles), path, overwrite=True)
+
+
 def _f(x, nd=4):
     return "—" if x is None else f"{x:.{nd}f}"
 
@@ -352,6 +381,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--no-write", action="store_true", help="do not update BENCHMARKS.md or the plot")
     ap.add_argument("--output", type=Path, default=ROOT / "BENCHMARKS.md")
     ap.add_argument("--note", action="append", default=[], help="a line added to the section (how the run went)")
+    ap.add_argument("--bev", default="", help="variants whose prediction of held-out frame 0 docs/train_bev.png shows "
+                                              "beside its ground truth (bird's-eye view), e.g. superquadric,rays-placed")
     args = ap.parse_args(argv)
     names = [v for v in args.variants.split(",") if v]
     for n in names:
@@ -395,6 +426,8 @@ def main(argv=None) -> dict:
         plot(curve, prior, ROOT / "docs" / "train_curves.png", args.val_frames, args.val_frames_total)
         write_section(args.output, "bench_train", md)
         console.print(f"wrote {args.output} and docs/train_curves.png")
+        if args.bev and bev_figure(args, [n for n in args.bev.split(",") if n], ROOT / "docs" / "train_bev.png"):
+            console.print("wrote docs/train_bev.png")
     return {"rows": rows, "markdown": md, "states": states, "evals": evals, "prior": prior}
 
 
