@@ -48,7 +48,7 @@ DEFAULT_CASES = (("tiny", 1, "infer"), ("tiny", 1, "train"), ("tiny", 2, "infer"
 #: a smoke-test size: the tiny preset on a 24 x 24 m crop with 40 primitives and 48x96 images
 QUICK_OVERRIDES = {"image_size": [48, 96], "dim": 16, "ffn_dim": 32, "blocks": 1, "neck": {"channels": 16},
                    "anchors": {"num": 40}, "attention": {"groups": 2}, "prune_split": {"k": 6, "extra_blocks": 1},
-                   "head": {"grid": {"origin": [-12.0, -12.0, -5.0], "voxel_size": [0.5, 0.5, 0.5], "shape": [48, 48, 16]}}}
+                   "grid": {"origin": [-12.0, -12.0, -5.0], "voxel_size": [0.5, 0.5, 0.5], "shape": [48, 48, 16]}}
 
 
 # --------------------------------------------------------------------------------------------
@@ -68,10 +68,10 @@ def _inputs(cfg, batch: int):
     l2i = torch.stack([torch.as_tensor(c.lidar2img, dtype=torch.float32) for c in nuscenes_rig(H, W)])
     from quadtk import GridSpec
 
-    full, grid = GridSpec.surroundocc(), cfg.head.grid  # scene 0 of the nuScenes grid, cropped to the head's
+    full, grid = GridSpec.surroundocc(), cfg.grid  # scene 0 of the nuScenes grid, cropped to the model's
     lo = [round((o - fo) / v) for o, fo, v in zip(grid.origin, full.origin, full.voxel_size)]
     if full.crop(lo, grid.shape) != grid:
-        raise ValueError(f"the head grid {grid} is not a crop of the SurroundOcc grid")
+        raise ValueError(f"the model grid {grid} is not a crop of the SurroundOcc grid")
     scene = generate_scene(0, full)[lo[0]:lo[0] + grid.shape[0], lo[1]:lo[1] + grid.shape[1], lo[2]:lo[2] + grid.shape[2]]
     labels = torch.from_numpy(np.ascontiguousarray(scene).astype(np.int64))
     return images, l2i.expand(batch, 6, 4, 4).contiguous(), labels.expand(batch, *labels.shape).contiguous()

@@ -52,7 +52,7 @@ VARIANTS = {
 }
 QUICK_MODEL = {"image_size": [48, 96], "dim": 16, "ffn_dim": 32, "blocks": 1, "neck": {"channels": 16},
                "anchors": {"num": 40}, "attention": {"groups": 2}, "prune_split": {"k": 6, "extra_blocks": 1},
-               "head": {"grid": {"origin": [-12.0, -12.0, -5.0], "voxel_size": [0.5, 0.5, 0.5], "shape": [48, 48, 16]}}}
+               "grid": {"origin": [-12.0, -12.0, -5.0], "voxel_size": [0.5, 0.5, 0.5], "shape": [48, 48, 16]}}
 
 
 def _merge(a: dict, b: dict) -> dict:
@@ -184,7 +184,7 @@ def prior_baseline(args, log) -> dict:
     path = args.results / "prior.json"
     if path.exists() and "visible" in (kept := json.loads(path.read_text())):
         return kept
-    train_infos, val_infos = resolve_splits(cfg.data, cfg.model.head.grid, log=log)
+    train_infos, val_infos = resolve_splits(cfg.data, cfg.model.grid, log=log)
     log("voxel prior: counting the training labels")
     prior = VoxelPrior.fit(open_dataset(train_infos, cfg.data, cfg.model.image_size))
     res = evaluate(prior, open_dataset(val_infos, cfg.data, cfg.model.image_size), visible=True)

@@ -17,7 +17,7 @@ from pathlib import Path
 
 SMALL_MODEL = {"image_size": [48, 96], "dim": 16, "ffn_dim": 32, "blocks": 1, "neck": {"channels": 16},
                "anchors": {"num": 40}, "attention": {"groups": 2}, "prune_split": {"k": 6, "extra_blocks": 1},
-               "head": {"grid": {"origin": [-12.0, -12.0, -5.0], "voxel_size": [0.5, 0.5, 0.5], "shape": [48, 48, 16]}}}
+               "grid": {"origin": [-12.0, -12.0, -5.0], "voxel_size": [0.5, 0.5, 0.5], "shape": [48, 48, 16]}}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -212,7 +212,7 @@ def checkpoint(tmp_path_factory):
     root = tmp_path_factory.mktemp("eval_data")
     generate_dataset(root, SynthConfig(scenes=3, seed=0, split="train", resolution=(48, 84), grid=GRID))
     generate_dataset(root, SynthConfig(scenes=2, seed=1, split="val", resolution=(48, 84), grid=GRID))
-    cfg = TrainConfig(model=micro(head={"grid": GRID.to_dict()}), data=DataConfig(train=str(root), val_frames=1),
+    cfg = TrainConfig(model=micro(grid=GRID.to_dict()), data=DataConfig(train=str(root), val_frames=1),
                       device="cpu")
     torch.manual_seed(0)
     model = QuadricFormer(cfg.model, pretrained=False)

@@ -24,8 +24,8 @@ def test_paper_presets():
         cfg = preset(f"nuscenes-{p}")
         assert cfg.anchors.num == p and cfg.image_size == (864, 1600) and cfg.backbone.depth == 101
         assert cfg.backbone.dcn_stages == (3, 4) and cfg.neck.channels == 128 and cfg.neck.levels == 4
-        assert cfg.blocks == 4 and cfg.prune_split.extra_blocks == 2 and cfg.head.grid == GridSpec.surroundocc()
-    assert preset("nuscenes-12800").head.ranges.scale_max == 2.5
+        assert cfg.blocks == 4 and cfg.prune_split.extra_blocks == 2 and cfg.grid == GridSpec.surroundocc()
+    assert preset("nuscenes-12800").ranges.scale_max == 2.5
 
 
 def test_overrides_on_a_preset_and_a_file_with_a_preset_key(tmp_path):
@@ -42,7 +42,8 @@ def test_overrides_on_a_preset_and_a_file_with_a_preset_key(tmp_path):
     ({"shape": "cube"}, "shape must be one of"),
     ({"dim": 30, "attention": {"groups": 4}}, "divisible"),
     ({"preset": "huge"}, "unknown preset"),
-    ({"head": {"grid": {"origin": [0, 0]}}}, "head.grid"),
+    ({"grid": {"origin": [0, 0]}}, "^grid: "),
+    ({"refine": {"position_bound": [1, 1]}}, "refine.position_bound must be 3 positive numbers"),
 ])
 def test_bad_settings_name_the_problem(data, match):
     with pytest.raises(ValueError, match=match):
@@ -80,3 +81,36 @@ def test_the_earlier_name_of_the_loss_kind_is_read_with_a_warning(tmp_path):
         from_overrides({"head": {"loss": "fit", "loss_kind": "head"}})
     with pytest.raises(ValueError, match="head.loss_kind must be one of"):
         from_overrides({"head": {"loss_kind": "l2"}})
+
+
+def _earlier_layout(d: dict) -> dict:
+    """Model settings as earlier versions wrote them: the grid, the ranges and the position bound
+    in ``head``, the loss kind as ``head.loss``."""
+    d = {k: dict(v) if isinstance(v, dict) else v for k, v in d.items()}
+    d["head"]["grid"], d["head"]["ranges"] = d.pop("grid"), d.pop("ranges")
+    d["head"]["position_bound"] = d.pop("refine")["position_bound"]
+    d["head"]["loss"] = d["head"].pop("loss_kind")
+    return d
+
+
+def test_the_grid_ranges_and_position_bound_of_earlier_versions_are_read_under_their_new_names(tmp_path):
+    """``head.grid``, ``head.ranges`` and ``head.position_bound`` are ``grid``, ``ranges`` and
+    ``refine.position_bound`` now: files, stored run settings and overrides of earlier versions
+    read as the same settings, with one warning each; both names at once are an error."""
+    cfg = preset("nuscenes-12800").replace(grid=GridSpec((-40.0, -40.0, -1.0), 0.4, (200, 200, 16)))
+    old = _earlier_layout(cfg.to_dict())
+    with pytest.warns(FutureWarning) as got:
+        assert ModelConfig.from_dict(old) == cfg
+    assert sorted(str(w.message) for w in got) == [
+        "model setting 'head.grid' is now 'grid'", "model setting 'head.loss' is now 'head.loss_kind'",
+        "model setting 'head.position_bound' is now 'refine.position_bound'",
+        "model setting 'head.ranges' is now 'ranges'"]
+    f = tmp_path / "occ3d.toml"
+    f.write_text('[train.model]\npreset = "tiny"\n[train.model.head.grid]\norigin = [-40, -40, -1]\n'
+                 'voxel_size = [0.4, 0.4, 0.4]\nshape = [200, 200, 16]\n[train.model.head]\nposition_bound = [2, 2, 0.5]\n')
+    with pytest.warns(FutureWarning) as warned:
+        got = TrainConfig.from_file(f).model
+    assert sorted(str(w.message).split("'")[1] for w in warned) == ["head.grid", "head.position_bound"]
+    assert got.grid == cfg.grid and got.refine.position_bound == (2, 2, 0.5) and got.ranges == preset("tiny").ranges
+    with pytest.raises(ConfigError, match="'head.grid' given twice"):
+        from_overrides({"grid": cfg.grid.to_dict(), "head": {"grid": cfg.grid.to_dict()}})

@@ -94,7 +94,7 @@ def test_a_run_with_the_ray_head_and_placed_anchors_resumes_exactly(small_data, 
     from quadtk.train.checkpoint import load_checkpoint
     from tests.test_train import GRID as TRAIN_GRID, _records, micro_run
 
-    model = micro(head={"grid": TRAIN_GRID.to_dict()}, ray_head=RAYS, anchors={"num": 20, "scale": 1.0, "placed": [2, 3]})
+    model = micro(grid=TRAIN_GRID.to_dict(), ray_head=RAYS, anchors={"num": 20, "scale": 1.0, "placed": [2, 3]})
     cfg = micro_run(small_data, model=model, steps=4, ckpt_every=0, val_every=0,
                     data=DataConfig(train=str(small_data), augment=True))
     whole = train(cfg, tmp_path / "whole", log=lambda m: None)

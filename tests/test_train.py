@@ -33,7 +33,7 @@ def small_data(tmp_path_factory):
 
 
 def micro_run(root, **over) -> TrainConfig:
-    d = dict(model=micro(head={"grid": GRID.to_dict()}), data=DataConfig(train=str(root)), optim=OptimConfig(warmup=2),
+    d = dict(model=micro(grid=GRID.to_dict()), data=DataConfig(train=str(root)), optim=OptimConfig(warmup=2),
              steps=4, batch_size=2, val_every=2, ckpt_every=2, log_every=1, device="cpu")
     d.update(over)
     return TrainConfig(**d)
@@ -69,6 +69,34 @@ def test_resumed_run_repeats_the_uninterrupted_losses(small_data, tmp_path):
     b = load_checkpoint(tmp_path / "split" / "checkpoints" / "last.pt")["model"]
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert [r["step"] for r in _records(tmp_path / "split") if "loss" in r] == [1, 2, 3, 4, 5]
+
+
+def test_a_run_stored_with_earlier_setting_names_continues_exactly_and_evaluates(small_data, tmp_path):
+    """A run folder and checkpoints whose settings hold the grid, ranges and position bound under
+    ``head`` (earlier versions) are today's settings: the run continues as if uninterrupted, and
+    such a checkpoint evaluates."""
+    from quadtk.train import evaluate_checkpoint
+    from tests.test_model_config import _earlier_layout
+
+    cfg = micro_run(small_data, steps=3, ckpt_every=0, val_every=0)
+    whole = train(cfg, tmp_path / "whole", log=lambda m: None)
+    run = tmp_path / "split"
+    first = train(cfg, run, until_step=2, log=lambda m: None)
+    stored = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({**stored, "model": _earlier_layout(stored["model"])}))
+    for name in ("last.pt", "step-000002.pt"):
+        ckpt = torch.load(run / "checkpoints" / name, weights_only=True)
+        ckpt["config"]["model"] = _earlier_layout(ckpt["config"]["model"])
+        torch.save(ckpt, run / "checkpoints" / name)
+    moved = {"head.grid", "head.ranges", "head.position_bound", "head.loss"}
+    with pytest.warns(FutureWarning) as warned:
+        rest = train(cfg, run, log=lambda m: None)
+    assert {str(w.message).split("'")[1] for w in warned} == moved
+    assert first.losses + rest.losses == whole.losses
+    with pytest.warns(FutureWarning) as warned:
+        res = evaluate_checkpoint(run / "checkpoints" / "step-000002.pt", frames=1, log=lambda m: None)
+    assert {str(w.message).split("'")[1] for w in warned} == moved
+    assert res.step == 2 and res.result.frames == 1
 
 
 def test_until_step_stops_inside_the_schedule_and_continues_it(small_data, tmp_path):
@@ -132,7 +160,7 @@ def test_sigterm_finishes_the_step_writes_a_checkpoint_and_the_run_continues(sma
 @pytest.mark.parametrize("shape, port", [("superquadric", 29517), ("gaussian", 29518)])
 def test_two_process_torchrun_on_cpu_keeps_ranks_in_sync(small_data, tmp_path, shape, port):
     # every parameter takes part in the graph, or DDP stops at step 2 waiting for its gradient
-    cfg = micro_run(small_data, model=micro(shape, head={"grid": GRID.to_dict()}), steps=2, batch_size=1, val_every=0,
+    cfg = micro_run(small_data, model=micro(shape, grid=GRID.to_dict()), steps=2, batch_size=1, val_every=0,
                     ckpt_every=0)
     cfg.save(tmp_path / "train.json")
     env = dict(os.environ, QUADTK_THREADS="1", OMP_NUM_THREADS="1")
@@ -281,7 +309,7 @@ def test_a_checkpoint_whose_optimizer_does_not_fit_the_model_is_one_error(small_
     # the optimizer's first group; the model itself ignores a stored anchors.eps)
     from quadtk.train import RunError
 
-    cfg = micro_run(small_data, model=micro("gaussian", head={"grid": GRID.to_dict()}), steps=2, val_every=0,
+    cfg = micro_run(small_data, model=micro("gaussian", grid=GRID.to_dict()), steps=2, val_every=0,
                     ckpt_every=0)
     train(cfg, tmp_path / "run", until_step=1, log=lambda m: None)
     path = tmp_path / "run" / "checkpoints" / "last.pt"

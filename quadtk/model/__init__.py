@@ -23,6 +23,7 @@ from .config import (
     ModelConfig,
     NeckConfig,
     PruneSplitConfig,
+    RefineConfig,
     SparseConvConfig,
     from_overrides,
     preset,
@@ -32,6 +33,6 @@ from .quadricformer import ModelOutput, QuadricFormer
 
 __all__ = [
     "PRESETS", "AnchorConfig", "AttentionConfig", "BackboneConfig", "HeadConfig", "LoadReport", "ModelConfig",
-    "ModelOutput", "NeckConfig", "PruneSplitConfig", "QuadricFormer", "SparseConvConfig", "WeightsError",
+    "ModelOutput", "NeckConfig", "PruneSplitConfig", "QuadricFormer", "RefineConfig", "SparseConvConfig", "WeightsError",
     "from_overrides", "load_backbone_weights", "preset", "prune_and_split",
 ]

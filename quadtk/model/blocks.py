@@ -99,13 +99,12 @@ class EncoderBlock(nn.Module):
     def __init__(self, cfg: ModelConfig, num_classes: int, cams: int):
         super().__init__()
         d = cfg.dim
-        self.embed = QuadricEmbedding(num_classes, d, cfg.head.grid)
+        self.embed = QuadricEmbedding(num_classes, d, cfg.grid)
         self.attn = DeformableCrossAttention(d, cfg.neck.levels, cams, cfg.attention)
         self.ffn1, self.ffn2 = FFN(d, cfg.ffn_dim), FFN(d, cfg.ffn_dim)
-        self.sparse = SparseConv3d(d, cfg.sparse_conv.kernel, cfg.sparse_conv.cell, cfg.head.grid, cfg.sparse_conv.impl)
+        self.sparse = SparseConv3d(d, cfg.sparse_conv.kernel, cfg.sparse_conv.cell, cfg.grid, cfg.sparse_conv.impl)
         self.norms = nn.ModuleList(nn.LayerNorm(d) for _ in range(4))
-        self.refine = Refine(d, num_classes, cfg.head.grid, cfg.head.ranges, cfg.head.position_bound,
-                             cfg.shape == "gaussian")
+        self.refine = Refine(d, num_classes, cfg.grid, cfg.ranges, cfg.refine.position_bound, cfg.shape == "gaussian")
 
     def forward(self, sq: Superquadrics, x: torch.Tensor, features: list[torch.Tensor], lidar2img: torch.Tensor,
                 image_hw: tuple[int, int]) -> tuple[Superquadrics, torch.Tensor]:

@@ -1,7 +1,8 @@
 """Settings of the QuadricFormer network: small typed dataclasses and named presets.
 
-A :class:`ModelConfig` groups one dataclass per part (backbone, neck, anchors, attention,
-sparse convolution, pruning-and-splitting, head). Presets (:data:`PRESETS`, :func:`preset`):
+A :class:`ModelConfig` holds the scene the whole network works in (the voxel ``grid`` and the
+activation ``ranges`` of the primitives' attributes) and one dataclass per part (backbone, neck,
+anchors, attention, sparse convolution, refine, pruning-and-splitting, head, ray head). Presets (:data:`PRESETS`, :func:`preset`):
 
 - ``tiny``: ResNet-18 trunk, 112x200 images, 600 primitives, 64 channels, 2 + 2 blocks — trains
   on 2 CPU threads on the synthetic dataset (see BENCHMARKS.md, ``bench_model``).
@@ -33,7 +34,8 @@ DEPTH_SPACINGS = ("uniform", "increasing")
 
 
 #: Settings of earlier versions, read under their new names with a warning each.
-RENAMED = {"head.loss": "head.loss_kind"}
+RENAMED = {"head.loss": "head.loss_kind", "head.grid": "grid", "head.ranges": "ranges",
+           "head.position_bound": "refine.position_bound"}
 
 
 @dataclass(frozen=True)
@@ -176,6 +178,21 @@ class SparseConvConfig:
 
 
 @dataclass(frozen=True)
+class RefineConfig:
+    """The refine layer at the end of each block.
+
+    Attributes:
+        position_bound: bound of the per-block mean residual in metres (x, y, z). Files of
+            earlier versions name it ``head.position_bound`` (read with a warning).
+    """
+
+    position_bound: tuple[float, float, float] = (4.0, 4.0, 1.0)
+
+    def __post_init__(self) -> None:
+        require(len(self.position_bound) == 3 and min(self.position_bound) > 0, "refine.position_bound must be 3 positive numbers")
+
+
+@dataclass(frozen=True)
 class PruneSplitConfig:
     """Pruning-and-splitting between the first ``blocks`` blocks and the ``extra_blocks``.
 
@@ -233,32 +250,25 @@ class RayHeadConfig:
 
 @dataclass(frozen=True)
 class HeadConfig:
-    """The decoder: the mixture op on a voxel grid, and the training loss.
+    """The decoder: the mixture op on the model's grid (:attr:`ModelConfig.grid`), and the training loss.
 
     Attributes:
-        grid: the occupancy grid (default SurroundOcc 200x200x16).
-        ranges: activation ranges of scales and exponents.
         threshold: the mixture's contribution threshold tau.
         backend: ``auto``, ``taichi`` or ``torch`` (:func:`quadtk.superquadric_mixture`).
-        position_bound: bound of the per-block position residual in metres (x, y, z).
         loss_kind: the loss kind (:data:`quadtk.losses.LOSS_KINDS`, as the fitter's
             ``loss.kind``): ``head`` (reference: 10 x weighted NLL + Lovász on occupied voxels)
             or ``fit``. Files of earlier versions name it ``loss`` (read with a warning).
         supervise_last: how many of the last blocks' outputs are supervised.
     """
 
-    grid: GridSpec = field(default_factory=GridSpec.surroundocc)
-    ranges: ParamRanges = field(default_factory=lambda: ParamRanges(0.01, 3.2, 0.1, 2.0))
     threshold: float = 0.01
     backend: str = "auto"
-    position_bound: tuple[float, float, float] = (4.0, 4.0, 1.0)
     loss_kind: str = "head"
     supervise_last: int = 2
 
     def __post_init__(self) -> None:
         require(self.loss_kind in LOSS_KINDS, f"head.loss_kind must be one of {LOSS_KINDS}, got {self.loss_kind!r}")
         require(self.backend in BACKENDS, f"head.backend must be one of {BACKENDS}, got {self.backend!r}")
-        require(len(self.position_bound) == 3 and min(self.position_bound) > 0, "head.position_bound must be 3 positive numbers")
         require(self.supervise_last >= 1, f"head.supervise_last must be >= 1, got {self.supervise_last}")
 
 
@@ -269,12 +279,20 @@ class ModelConfig:
     Attributes:
         shape: ``superquadric``, or ``gaussian`` (eps1 = eps2 = 1: the GaussianFormer-style baseline).
         image_size: (height, width) the cameras' images are resized / cropped to.
+        grid: the voxel grid of the scene (default SurroundOcc 200x200x16): where the anchors are
+            placed, the embedding normalises the means, the sparse convolution bins them, the
+            refine layer clamps them, and the head decodes; the frames must come on this grid.
+        ranges: activation ranges of the primitives' scales and exponents (anchors, refine).
+            Files of earlier versions name these two ``head.grid`` and ``head.ranges`` (read
+            with a warning).
         dim: width of the instance features; ffn_dim: hidden width of the FFNs.
         blocks: encoder blocks before pruning-and-splitting (see :class:`PruneSplitConfig`).
     """
 
     shape: str = "superquadric"
     image_size: tuple[int, int] = (864, 1600)
+    grid: GridSpec = field(default_factory=GridSpec.surroundocc)
+    ranges: ParamRanges = field(default_factory=lambda: ParamRanges(0.01, 3.2, 0.1, 2.0))
     dim: int = 128
     ffn_dim: int = 512
     blocks: int = 4
@@ -283,6 +301,7 @@ class ModelConfig:
     anchors: AnchorConfig = field(default_factory=AnchorConfig)
     attention: AttentionConfig = field(default_factory=AttentionConfig)
     sparse_conv: SparseConvConfig = field(default_factory=SparseConvConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
     prune_split: PruneSplitConfig = field(default_factory=PruneSplitConfig)
     head: HeadConfig = field(default_factory=HeadConfig)
     ray_head: RayHeadConfig = field(default_factory=RayHeadConfig)
@@ -357,7 +376,7 @@ def _nuscenes(p: int) -> ModelConfig:
     return ModelConfig(
         anchors=AnchorConfig(num=p),
         prune_split=PruneSplitConfig(k=p // 2, extra_blocks=2),
-        head=HeadConfig(ranges=ParamRanges(0.01, scale_max, 0.1, 2.0)),
+        ranges=ParamRanges(0.01, scale_max, 0.1, 2.0),
     )
 
 
@@ -388,5 +407,5 @@ def from_overrides(d: dict, base: ModelConfig | None = None) -> ModelConfig:
 
 __all__ = [
     "AnchorConfig", "AttentionConfig", "BackboneConfig", "HeadConfig", "ModelConfig", "NeckConfig",
-    "PRESETS", "PruneSplitConfig", "RayHeadConfig", "SparseConvConfig", "from_overrides", "preset",
+    "PRESETS", "PruneSplitConfig", "RayHeadConfig", "RefineConfig", "SparseConvConfig", "from_overrides", "preset",
 ]

@@ -1,7 +1,7 @@
 """The decoder and the loss: superquadrics → occupancy through the mixture op, supervised per block.
 
 The head has no parameters of its own: it is :func:`quadtk.superquadric_mixture` on the
-configured grid (batched; Taichi on CPU or CUDA, or the PyTorch twin), the same op ``quadtk
+model's grid (batched; Taichi on CPU or CUDA, or the PyTorch twin), the same op ``quadtk
 fit`` uses. The loss sums one term per supervised block output (the last ``supervise_last``):
 
 - ``head``: :func:`quadtk.losses.head_loss` — the reference's ``10 x`` class-weighted NLL
@@ -17,6 +17,7 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
+from ..core.grid import GridSpec
 from ..core.superquadrics import Superquadrics
 from ..losses import LOSSES
 from ..ops import MixtureOutput, superquadric_mixture
@@ -24,14 +25,14 @@ from .config import HeadConfig
 
 
 class OccupancyHead(nn.Module):
-    """``forward(sq)`` → :class:`quadtk.ops.MixtureOutput` on ``cfg.grid``; :meth:`loss` scores it."""
+    """``forward(sq)`` → :class:`quadtk.ops.MixtureOutput` on ``grid``; :meth:`loss` scores it."""
 
-    def __init__(self, cfg: HeadConfig):
+    def __init__(self, cfg: HeadConfig, grid: GridSpec):
         super().__init__()
-        self.cfg = cfg
+        self.cfg, self.grid = cfg, grid
 
     def forward(self, sq: Superquadrics) -> MixtureOutput:
-        return superquadric_mixture(sq, self.cfg.grid, threshold=self.cfg.threshold, backend=self.cfg.backend)
+        return superquadric_mixture(sq, self.grid, threshold=self.cfg.threshold, backend=self.cfg.backend)
 
     def loss(self, out: MixtureOutput, labels: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """Mean over the batch of the configured loss; labels ``(B, X, Y, Z)``, mask bool or None."""

@@ -85,11 +85,11 @@ class QuadricFormer(nn.Module):
         anchor_cfg = cfg.anchors
         if not pretrained and anchor_cfg.init == "file":
             anchor_cfg = type(anchor_cfg)(num=max(anchor_cfg.num, 1), seed=anchor_cfg.seed)
-        self.anchors = Anchors(anchor_cfg, cfg.head.grid, cfg.head.ranges, cfg.dim, cfg.shape == "gaussian", NUM_SEMANTIC)
+        self.anchors = Anchors(anchor_cfg, cfg.grid, cfg.ranges, cfg.dim, cfg.shape == "gaussian", NUM_SEMANTIC)
         self.blocks = nn.ModuleList(EncoderBlock(cfg, NUM_SEMANTIC, CAMS) for _ in range(cfg.num_blocks))
-        self.head = OccupancyHead(cfg.head)
+        self.head = OccupancyHead(cfg.head, cfg.grid)
         self.ray_head = RayHead(cfg.dim, cfg.ray_head, NUM_SEMANTIC) if cfg.ray_head.enabled else None
-        self.placed = (PlacedAnchors(cfg.dim, cfg.anchors, cfg.ray_head, cfg.head.grid, cfg.shape == "gaussian")
+        self.placed = (PlacedAnchors(cfg.dim, cfg.anchors, cfg.ray_head, cfg.grid, cfg.shape == "gaussian")
                        if max(cfg.anchors.placed) > 0 else None)
         self.weights_report = None
         if pretrained and cfg.backbone.weights:
@@ -150,7 +150,7 @@ class QuadricFormer(nn.Module):
         total, rays = torch.stack(terms).sum(), None
         if out.rays is not None:
             c = self.cfg.ray_head
-            r = ray_loss(out.rays, labels, self.cfg.head.grid, out.lidar2img, c)
+            r = ray_loss(out.rays, labels, self.cfg.grid, out.lidar2img, c)
             total = total + c.depth_weight * r["depth"] + c.class_weight * r["class"]
             rays = {k: v.detach() for k, v in r.items()}
         return {"loss": total, "layers": [t.detach() for t in terms], "occupancy": occ, "rays": rays}

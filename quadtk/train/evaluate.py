@@ -195,7 +195,7 @@ def evaluate_checkpoint(path, data=None, *, split: str = "val", frames: int = 0,
     if split not in ("val", "train"):
         raise ValueError(f"split must be val or train, got {split!r}")
     model, cfg, ckpt = load_model(path, device)
-    infos = Path(data) if data is not None else resolve_splits(cfg.data, cfg.model.head.grid, log=log)[split == "val"]
+    infos = Path(data) if data is not None else resolve_splits(cfg.data, cfg.model.grid, log=log)[split == "val"]
     dataset = open_dataset(infos, cfg.data, cfg.model.image_size)
     predictor = model_predictor(model, device)
     res = evaluate(predictor, dataset, frames=frames, device=device, progress=progress, visible=visible)

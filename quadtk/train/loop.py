@@ -247,19 +247,19 @@ def _open_frames(cfg: TrainConfig, dist: Dist, log) -> tuple[SeededAugment, Occu
     """The training frames (augmented) and the validation frames; rank 0 generates the synthetic
     dataset if needed while the others wait. Refuses frames on another grid than the model's."""
     if dist.main:
-        splits = resolve_splits(cfg.data, cfg.model.head.grid, log=log)
+        splits = resolve_splits(cfg.data, cfg.model.grid, log=log)
     wait_for_main(dist)
     if not dist.main:
-        splits = resolve_splits(cfg.data, cfg.model.head.grid, log=lambda m: None)
+        splits = resolve_splits(cfg.data, cfg.model.grid, log=lambda m: None)
     train_set = SeededAugment(open_dataset(splits[0], cfg.data, cfg.model.image_size), cfg.model.image_size, cfg.seed,
                               cfg.data.augment)
     val_set = open_dataset(splits[1], cfg.data, cfg.model.image_size)
-    want = cfg.model.head.grid
+    want = cfg.model.grid
     for ds, what in ((train_set.base, "training"), (val_set, "validation")):
         grid = ds.ground_truth(0).grid
         if grid != want:
             raise RunError(f"{ds.infos_path}: the {what} frames' grid {grid.shape} at {grid.origin} differs from the "
-                           f"model's head grid {want.shape} at {want.origin}; set model.head.grid")
+                           f"model's grid {want.shape} at {want.origin}; set model.grid")
     return train_set, val_set
 
 

@@ -26,7 +26,7 @@ def predict_frames(model: QuadricFormer, dataset, indices, out_dir, *, device: s
     from ..data import collate_occupancy
 
     out_dir = Path(out_dir)
-    grid = model.cfg.head.grid
+    grid = model.cfg.grid
     written = []
     for k, i in enumerate(indices):
         batch = collate_occupancy([dataset[i]])
