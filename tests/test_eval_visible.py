@@ -8,6 +8,7 @@ from tests.test_train import GRID, small_data  # noqa: F401  (the session's smal
 
 
 def test_visible_metrics_are_the_confusion_matrix_restricted_to_what_the_cameras_see(small_data):  # noqa: F811
+    from quadtk.core.views import Views
     from quadtk.data import collate_occupancy
     from quadtk.data.raycast import camera_visibility
     from quadtk.metrics import occupancy_metrics
@@ -20,7 +21,7 @@ def test_visible_metrics_are_the_confusion_matrix_restricted_to_what_the_cameras
     preds, gts, masks = [], [], []
     for i in range(len(ds)):
         b = collate_occupancy([ds[i]])
-        vis = torch.from_numpy(camera_visibility(b["labels"], GRID, b["lidar2img"], (48, 96)))
+        vis = torch.from_numpy(camera_visibility(b["labels"], GRID, Views(b["lidar2img"], (48, 96))))
         preds.append(guess[None]), gts.append(b["labels"]), masks.append(vis)
     want = occupancy_metrics(torch.cat(preds), torch.cat(gts), torch.cat(masks))
     assert res.visible.iou == pytest.approx(want.iou) and res.visible.miou == pytest.approx(want.miou)

@@ -3,6 +3,7 @@
 import torch
 
 from quadtk import Superquadrics
+from quadtk.core.views import Views
 from quadtk.model.attention import DeformableCrossAttention, fixed_key_points, key_points_world, project
 from quadtk.model.config import AttentionConfig
 
@@ -16,6 +17,11 @@ def _camera(f=50.0):
     return K @ R
 
 
+def _views(*cams) -> Views:
+    """One scene seen by ``cams`` (lidar2img each) in ``(H, W)`` images."""
+    return Views(torch.stack(cams)[None], (H, W))
+
+
 def test_fixed_key_points_follow_scale_and_rotation():
     c, s = 2 ** -0.5, 2 ** -0.5
     sq = Superquadrics.create([[1.0, 2.0, 3.0]], [[2.0, 1.0, 0.5]], quats=[[c, 0, 0, s]])  # 90 deg about z
@@ -26,9 +32,8 @@ def test_fixed_key_points_follow_scale_and_rotation():
 
 
 def test_projection_of_a_known_point_and_invalid_ones():
-    l2i = _camera()[None, None]
     pts = torch.tensor([[[[10.0, 0.0, 0.0], [10.0, -2.0, 1.0], [-10.0, 0.0, 0.0], [10.0, 30.0, 0.0]]]])
-    uv, valid = project(pts, l2i, (H, W))
+    uv, valid = project(pts, _views(_camera()))
     torch.testing.assert_close(uv[0, 0, 0, 0], torch.tensor([0.5, 0.5]))
     torch.testing.assert_close(uv[0, 0, 0, 1] * torch.tensor([W, H]), torch.tensor([W / 2 + 10.0, H / 2 - 5.0]))
     assert valid[0, 0, 0].tolist() == [True, True, False, False]  # behind the camera; outside the image
@@ -44,19 +49,19 @@ def _attention(camera_embed=True):
 
 def test_invalid_points_get_zero_weight_and_unseen_primitives_zero_output():
     att = _attention()
-    l2i = torch.stack([_camera(), _camera()])[None]  # two identical cameras
+    views = _views(_camera(), _camera())  # two identical cameras
     sq = Superquadrics.create([[10.0, 0.0, 0.0], [-10.0, 0.0, 0.0]], [[1.0, 20.0, 1.0], [1.0, 1.0, 1.0]])
     feat, embed = torch.randn(1, 2, 8), torch.randn(1, 2, 8)
     pts = att.key_points(sq, feat)
-    _, valid = project(pts, l2i, (H, W))
-    w = att.attention_weights(feat, embed, l2i, (H, W), valid)  # (B, P, N, L, K, G)
+    _, valid = project(pts, views)
+    w = att.attention_weights(feat, embed, views, valid)  # (B, P, N, L, K, G)
     v = valid.permute(0, 2, 1, 3)[:, :, :, None, :, None].expand_as(w)
     assert (w[~v] == 0).all() and (w[v] > 0).all()
     torch.testing.assert_close(w[0, 0].sum(dim=(0, 1, 2)), torch.ones(2))  # softmax over cams x levels x points
     assert not valid[0, :, 0].all()  # the long primitive pokes out of the image: some points invalid
     assert (w[0, 1] == 0).all()  # the primitive behind the cameras
     maps = [torch.randn(1, 2, 8, 10, 20)]
-    out = att(sq, feat, embed, maps, l2i, (H, W))
+    out = att(sq, feat, embed, maps, views)
     assert torch.isfinite(out).all()
     torch.testing.assert_close(out[0, 1], att.output.bias)  # nothing sampled: only the projection's bias
 
@@ -69,9 +74,9 @@ def test_a_point_at_a_known_pixel_samples_the_feature_there():
     fmap = torch.zeros(1, 1, 4, H, W)
     u, v = 50, 12  # the point (10, -2, 1) m projects to pixel centre (50, 15) -> rows/cols below
     sq = Superquadrics.create([[10.0, -2.0 - 0.5 * 10 / 50, 1.0 + 2.5 * 10 / 50]], [[1.0, 1.0, 1.0]])
-    uv, valid = project(sq.means[:, :, None], _camera()[None, None], (H, W))
+    uv, valid = project(sq.means[:, :, None], _views(_camera()))
     col, row = int(uv[0, 0, 0, 0, 0] * W), int(uv[0, 0, 0, 0, 1] * H)
     assert (col, row) == (u, v) and valid.all()
     fmap[0, 0, :, row, col] = torch.tensor([1.0, 2.0, 3.0, 4.0])
-    out = att(sq, torch.zeros(1, 1, 4), torch.zeros(1, 1, 4), [fmap], _camera()[None, None], (H, W))
+    out = att(sq, torch.zeros(1, 1, 4), torch.zeros(1, 1, 4), [fmap], _views(_camera()))
     torch.testing.assert_close(out[0, 0], torch.tensor([1.0, 2.0, 3.0, 4.0]), atol=1e-5, rtol=0)

@@ -3,6 +3,7 @@
 import torch
 
 from quadtk.core.rays import ray_grid
+from quadtk.core.views import Views
 from quadtk.model import ModelConfig, QuadricFormer
 from quadtk.model.rays import depth_bins
 from tests.test_model_quadricformer import GRID, H, W, micro, random_labels, rig_inputs
@@ -46,8 +47,9 @@ def test_placed_anchors_lie_on_their_rays_at_the_predicted_depth():
     out = model(images, l2i)
     rays = out.rays
     assert rays.depth.shape[2] == model.cfg.ray_head.bins + 1
-    sq, _ = model.placed(rays, model.image_features(images)[0], l2i)
-    c, d = ray_grid(l2i, (H, W), (3, 4))
+    assert out.views.lidar2img is l2i and out.views.image_hw == (H, W)
+    sq, _ = model.placed(rays, model.image_features(images)[0], out.views)
+    c, d = ray_grid(Views(l2i, (H, W)), (3, 4))
     want = (c[:, :, None, None] + float(bins.centres()[j]) * d).reshape(1, -1, 3)
     lo, hi = torch.tensor(GRID.origin), torch.tensor(GRID.upper)
     inside = ((want > lo + 1e-3) & (want < hi - 1e-3)).all(-1)

@@ -9,18 +9,19 @@ import torch
 
 from quadtk import GridSpec
 from quadtk.core.rays import DepthBins, first_hits, ray_grid, visibility_mask
+from quadtk.core.views import Views
 from quadtk.data.cameras import Camera
 
 GRID = GridSpec((0.0, -8.0, -2.0), 0.5, (40, 32, 8))  # x 0..20, y -8..8, z -2..2 m
 H, W = 24, 32
 
 
-def forward_camera(x0=0.25) -> torch.Tensor:
-    """``(1, 1, 4, 4)``: a camera at (x0, 0, 0) looking along +x (image x = -y, image y = -z)."""
+def forward_camera(x0=0.25) -> Views:
+    """One scene's one camera at (x0, 0, 0) looking along +x (image x = -y, image y = -z), images of (H, W)."""
     rot = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # camera axes -> LiDAR
     K = np.array([[20.0, 0.0, W / 2], [0.0, 20.0, H / 2], [0.0, 0.0, 1.0]])
     cam = Camera("front", K, rot, np.array([x0, 0.0, 0.0]), H, W)
-    return torch.from_numpy(cam.lidar2img).float()[None, None]
+    return Views(torch.from_numpy(cam.lidar2img).float()[None, None], (H, W))
 
 
 def wall_grid(x_index=20, label=15, z_top=6):
@@ -31,15 +32,15 @@ def wall_grid(x_index=20, label=15, z_top=6):
 
 
 def test_rays_start_at_the_camera_and_reach_depth_along_the_axis():
-    L = forward_camera(0.25)
-    c, d = ray_grid(L, (H, W), (H, W))
+    views = forward_camera(0.25)
+    c, d = ray_grid(views, (H, W))
     torch.testing.assert_close(c[0, 0], torch.tensor([0.25, 0.0, 0.0]))
     # every ray advances one metre along the optical axis (+x) per unit of depth
     torch.testing.assert_close(d[..., 0], torch.ones_like(d[..., 0]))
     # the point at depth 5 of each ray projects back to its pixel centre at depth 5
     p = c[:, :, None, None] + 5.0 * d
     hom = torch.cat([p, torch.ones_like(p[..., :1])], -1)
-    img = torch.einsum("ij,hwj->hwi", L[0, 0], hom[0, 0])
+    img = torch.einsum("ij,hwj->hwi", views.lidar2img[0, 0], hom[0, 0])
     torch.testing.assert_close(img[..., 2], torch.full((H, W), 5.0))
     u = img[..., 0] / img[..., 2]
     torch.testing.assert_close(u[0], torch.arange(W, dtype=torch.float32) + 0.5, atol=1e-4, rtol=0)
@@ -47,9 +48,9 @@ def test_rays_start_at_the_camera_and_reach_depth_along_the_axis():
 
 def test_a_wall_at_a_known_depth_gives_that_depth_and_class_where_it_is_seen():
     lab = wall_grid(x_index=20, label=15, z_top=6)  # wall face at x = 10 m, top at z = 1 m
-    hits = first_hits(lab, GRID, forward_camera(0.25), (H, W), (H, W), step=0.1)
+    hits = first_hits(lab, GRID, forward_camera(0.25), (H, W), step=0.1)
     face = 10.0 - 0.25  # depth of the wall's face from the camera
-    c, d = ray_grid(forward_camera(0.25), (H, W), (H, W))
+    c, d = ray_grid(forward_camera(0.25), (H, W))
     at_wall = (c[:, :, None, None] + face * d)[0, 0]  # (H, W, 3): where each ray meets the face's plane
     z_at_wall = at_wall[..., 2]
     inside = (at_wall[..., 1].abs() < 8.0 - 0.05) & (z_at_wall > -2.0 + 0.05)
@@ -65,14 +66,14 @@ def test_a_wall_at_a_known_depth_gives_that_depth_and_class_where_it_is_seen():
     assert not hits.hit[0, 0][over].any()
 
 
-def _torch_visibility(lab, L):
-    return visibility_mask(lab, GRID, L, (H, W), step=0.1)
+def _torch_visibility(lab, views):
+    return visibility_mask(lab, GRID, views, step=0.1)
 
 
-def _taichi_visibility(lab, L):
+def _taichi_visibility(lab, views):
     from quadtk.data.raycast import camera_visibility
 
-    return torch.from_numpy(camera_visibility(lab, GRID, L, (H, W)))
+    return torch.from_numpy(camera_visibility(lab, GRID, views))
 
 
 @pytest.mark.parametrize("impl", [_torch_visibility, _taichi_visibility], ids=["torch", "taichi"])
@@ -105,9 +106,13 @@ def test_depth_bins_cover_the_range_and_mark_misses():
 
 def test_rays_check_their_inputs():
     with pytest.raises(ValueError, match="labels must be"):
-        first_hits(torch.zeros(1, 3, 3, 3, dtype=torch.long), GRID, forward_camera(), (H, W), (2, 2))
-    with pytest.raises(ValueError, match="lidar2img must be"):
-        first_hits(wall_grid(), GRID, torch.eye(4)[None], (H, W), (2, 2))
+        first_hits(torch.zeros(1, 3, 3, 3, dtype=torch.long), GRID, forward_camera(), (2, 2))
+    with pytest.raises(ValueError, match="views of 2 scenes for labels of 1"):
+        first_hits(wall_grid(), GRID, Views(torch.eye(4).expand(2, 1, 4, 4), (H, W)), (2, 2))
+    with pytest.raises(ValueError, match=r"lidar2img must be a \(B, N, 4, 4\) tensor, got \(1, 4, 4\)"):
+        Views(torch.eye(4)[None], (H, W))
+    with pytest.raises(ValueError, match="image_hw must be"):
+        Views(torch.eye(4)[None, None], (H, 0))
 
 
 def test_the_exact_tracer_and_the_marcher_agree_on_first_hits():
@@ -115,9 +120,9 @@ def test_the_exact_tracer_and_the_marcher_agree_on_first_hits():
 
     lab = wall_grid(x_index=20, label=15, z_top=6)
     lab[0, 8:12, 10:16, 0:5] = 4
-    L = forward_camera(0.25)
-    hits = first_hits(lab, GRID, L, (H, W), (H, W), step=0.05)
-    c, d = ray_grid(L, (H, W), (H, W))
+    views = forward_camera(0.25)
+    hits = first_hits(lab, GRID, views, (H, W), step=0.05)
+    c, d = ray_grid(views, (H, W))
     cls, depth, vis = trace_rays(lab[0].numpy(), GRID, c[0].expand(H * W, 3).numpy(), d[0].reshape(-1, 3).numpy())
     assert vis is None
     same = torch.from_numpy(cls.astype(np.int64)) == hits.classes.reshape(-1)

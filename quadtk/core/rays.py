@@ -1,8 +1,9 @@
 """Camera rays through a voxel ground truth: first-hit depth and class, and camera visibility.
 
-Everything here works on torch tensors on any device, batched, from the projection matrices
-the network sees (``lidar2img`` after resizing and cropping, :mod:`quadtk.data.cameras`), so the
-same code serves the training step (targets of augmented images), evaluation and tests.
+Everything here works on torch tensors on any device, batched, from the camera views the
+network sees (:class:`~quadtk.core.views.Views`: ``lidar2img`` after resizing and cropping,
+:mod:`quadtk.data.cameras`, and the image size), so the same code serves the training step
+(targets of augmented images), evaluation and tests.
 
 **Rays.** The ray of the image point ``(u, v)`` is ``p(d) = c + d r`` with ``c`` the camera
 centre and ``r = M^-1 [u, v, 1, 0]`` (``M = lidar2img``): ``d`` is the depth along the optical
@@ -32,6 +33,7 @@ import torch
 
 from .classes import EMPTY
 from .grid import GridSpec
+from .views import Views
 
 @dataclass(frozen=True)
 class DepthBins:
@@ -103,20 +105,19 @@ class RayHits:
         return self.classes >= 0
 
 
-def ray_grid(lidar2img: torch.Tensor, image_hw: tuple[int, int], ray_hw: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
-    """Camera centres and ray directions for ``(h, w)`` ray cells over ``(H, W)`` images.
+def ray_grid(views: Views, ray_hw: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Camera centres and ray directions for ``(h, w)`` ray cells over the views' ``(H, W)`` images.
 
     Args:
-        lidar2img: ``(B, N, 4, 4)`` projections of the images.
-        image_hw: ``(H, W)`` image size in pixels; ray_hw: ``(h, w)`` rays per camera.
+        views: the ``(B, N)`` cameras and their image size; ray_hw: ``(h, w)`` rays per camera.
     Returns:
         ``centres (B, N, 3)`` and ``dirs (B, N, h, w, 3)`` in the grid (LiDAR) frame, in float32;
         ``centres + d * dirs`` is the point at depth ``d`` (module docstring).
     """
-    H, W = image_hw
+    H, W = views.image_hw
     h, w = ray_hw
-    inv = torch.linalg.inv(lidar2img.double())
-    dev = lidar2img.device
+    inv = torch.linalg.inv(views.lidar2img.double())
+    dev = views.lidar2img.device
     u = (torch.arange(w, device=dev, dtype=torch.float64) + 0.5) * (W / w)
     v = (torch.arange(h, device=dev, dtype=torch.float64) + 0.5) * (H / h)
     vv, uu = torch.meshgrid(v, u, indexing="ij")
@@ -195,42 +196,43 @@ def _march(labels: torch.Tensor, grid: GridSpec, centres: torch.Tensor, dirs: to
     return RayHits(hit_depth.reshape(B, N, h, w), hit_class.reshape(B, N, h, w))
 
 
-def _check(labels: torch.Tensor, grid: GridSpec, lidar2img: torch.Tensor) -> None:
+def _check(labels: torch.Tensor, grid: GridSpec, views: Views) -> None:
     if labels.dim() != 4 or tuple(labels.shape[1:]) != grid.shape:
         raise ValueError(f"labels must be (B, {', '.join(map(str, grid.shape))}), got {tuple(labels.shape)}")
-    if lidar2img.dim() != 4 or lidar2img.shape[0] != labels.shape[0] or lidar2img.shape[-2:] != (4, 4):
-        raise ValueError(f"lidar2img must be (B, N, 4, 4) for {labels.shape[0]} scenes, got {tuple(lidar2img.shape)}")
+    if views.batch_size != labels.shape[0]:
+        raise ValueError(f"views of {views.batch_size} scenes for labels of {labels.shape[0]}")
 
 
-def first_hits(labels: torch.Tensor, grid: GridSpec, lidar2img: torch.Tensor, image_hw: tuple[int, int],
-               ray_hw: tuple[int, int], step: float = 0.25) -> RayHits:
+def first_hits(labels: torch.Tensor, grid: GridSpec, views: Views, ray_hw: tuple[int, int],
+               step: float = 0.25) -> RayHits:
     """Depth and class of the first occupied voxel along each ray of a ``(h, w)`` grid per camera.
 
     Args:
         labels: ``(B, X, Y, Z)`` int labels (17 = empty) on ``grid``.
-        lidar2img: ``(B, N, 4, 4)`` for images of ``image_hw``; ray_hw: rays per camera.
+        views: the scenes' ``(B, N)`` cameras and image size; ray_hw: rays per camera.
         step: sampling step along the optical axis, metres.
     Returns:
         :class:`RayHits` with ``(B, N, h, w)`` tensors.
 
     Example:
-        >>> hits = first_hits(batch["labels"], grid, batch["lidar2img"], (112, 200), (14, 25))  # doctest: +SKIP
+        >>> views = Views(batch["lidar2img"], (112, 200))  # doctest: +SKIP
+        >>> hits = first_hits(batch["labels"], grid, views, (14, 25))  # doctest: +SKIP
     """
-    _check(labels, grid, lidar2img)
-    centres, dirs = ray_grid(lidar2img.to(labels.device), image_hw, ray_hw)
+    _check(labels, grid, views)
+    centres, dirs = ray_grid(views.to(labels.device), ray_hw)
     return _march(labels, grid, centres, dirs, step, None)
 
 
-def visibility_mask(labels: torch.Tensor, grid: GridSpec, lidar2img: torch.Tensor, image_hw: tuple[int, int],
-                    ray_hw: tuple[int, int] | None = None, step: float = 0.25) -> torch.Tensor:
+def visibility_mask(labels: torch.Tensor, grid: GridSpec, views: Views, ray_hw: tuple[int, int] | None = None,
+                    step: float = 0.25) -> torch.Tensor:
     """``(B, X, Y, Z)`` bool: the voxels some camera ray reaches at or before its first hit.
 
     Args:
-        labels, grid, lidar2img, image_hw, step: as :func:`first_hits`.
-        ray_hw: rays per camera; default one per pixel of ``image_hw``.
+        labels, grid, views, step: as :func:`first_hits`.
+        ray_hw: rays per camera; default one per pixel of the views' images.
     """
-    _check(labels, grid, lidar2img)
-    centres, dirs = ray_grid(lidar2img.to(labels.device), image_hw, ray_hw or tuple(image_hw))
+    _check(labels, grid, views)
+    centres, dirs = ray_grid(views.to(labels.device), ray_hw or views.image_hw)
     visible = torch.zeros(labels.shape, dtype=torch.bool, device=labels.device)
     _march(labels, grid, centres, dirs, step, visible)
     return visible

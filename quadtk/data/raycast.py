@@ -31,13 +31,16 @@ deterministic (bit-identical for identical inputs on one machine).
 import math
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
 from ..core.classes import EMPTY, NUM_CLASSES, PALETTE
 from ..core.grid import GridSpec
 from .cameras import Camera
+
+if TYPE_CHECKING:
+    from ..core.views import Views
 
 #: Rays per pixel row of the DDA are bounded by this many voxel steps beyond X + Y + Z.
 _STEP_SLACK = 4
@@ -451,23 +454,22 @@ def trace_rays(labels: np.ndarray, grid: GridSpec, origins: np.ndarray, dirs: np
     return classes, depth, (visible.astype(bool) if visibility else None)
 
 
-def camera_visibility(labels, grid: GridSpec, lidar2img, image_hw: tuple[int, int],
-                      ray_hw: tuple[int, int] | None = None) -> np.ndarray:
+def camera_visibility(labels, grid: GridSpec, views: "Views", ray_hw: tuple[int, int] | None = None) -> np.ndarray:
     """``bool (B, X, Y, Z)``: voxels some camera ray reaches at or before its first hit
     (:func:`quadtk.core.rays.visibility_mask`, traced with the exact DDA of :func:`trace_rays`).
 
     Args:
         labels: ``(B, X, Y, Z)`` labels (array or tensor) on ``grid``.
-        lidar2img: ``(B, N, 4, 4)`` for images of ``image_hw``; ray_hw: rays per camera (default
-            one per pixel).
+        views: the scenes' cameras and image size (:class:`quadtk.core.views.Views`); ray_hw:
+            rays per camera (default one per pixel).
     """
     import torch
 
     from ..core.rays import ray_grid
 
     lab = np.asarray(labels.cpu() if isinstance(labels, torch.Tensor) else labels)
-    L = torch.as_tensor(np.asarray(lidar2img.cpu() if isinstance(lidar2img, torch.Tensor) else lidar2img))
-    centres, dirs = ray_grid(L, image_hw, ray_hw or tuple(image_hw))
+    views = views.to("cpu")
+    centres, dirs = ray_grid(views, ray_hw or views.image_hw)
     out = np.zeros(lab.shape, dtype=bool)
     for b in range(lab.shape[0]):
         o = centres[b][:, None, None, :].expand_as(dirs[b]).reshape(-1, 3).numpy()

@@ -4,8 +4,9 @@ For each primitive, ``7 + n`` **key points** are placed in its own frame and sca
 semi-axes: the centre and ``±fixed_scale`` on each local axis (fixed), and ``n`` points that the
 network places from the instance feature within ``±learned_range`` (tanh-bounded); they are
 turned into the world by the primitive's rotation and mean. Every key point is **projected**
-into every camera with ``lidar2img`` (homogeneous pixel ``[u d, v d, d, 1]``): a point with depth
-``d <= 1e-5`` (behind the camera) or outside the image is invalid.
+into every camera of the :class:`~quadtk.core.views.Views` with its ``lidar2img`` (homogeneous
+pixel ``[u d, v d, d, 1]``): a point with depth ``d <= 1e-5`` (behind the camera) or outside the
+image is invalid.
 
 **Weights** come from a linear layer on the instance feature plus the anchor embedding (plus,
 with ``camera_embed``, an embedding of each camera's projection matrix, normalised to the image
@@ -27,6 +28,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ..core.superquadrics import Superquadrics, quat_to_matrix
+from ..core.views import Views
 from .config import AttentionConfig
 
 DEPTH_EPS = 1e-5
@@ -53,18 +55,18 @@ def key_points_world(sq: Superquadrics, unit: torch.Tensor) -> torch.Tensor:
     return sq.means[:, :, None, :] + torch.einsum("bpij,bpkj->bpki", rot, local.expand(*sq.means.shape[:2], *local.shape[-2:]))
 
 
-def project(points: torch.Tensor, lidar2img: torch.Tensor, image_hw: tuple[int, int]):
+def project(points: torch.Tensor, views: Views):
     """Project world points into every camera.
 
     Args:
-        points: ``(B, P, K, 3)``; lidar2img: ``(B, N, 4, 4)``; image_hw: ``(H, W)`` in pixels.
+        points: ``(B, P, K, 3)``; views: the ``(B, N)`` cameras and their ``(H, W)`` images.
     Returns:
         ``uv (B, N, P, K, 2)`` normalised to ``[0, 1]`` over the image (``u / W, v / H``) and
         ``valid (B, N, P, K)`` bool: in front of the camera and inside the image.
     """
-    H, W = image_hw
+    H, W = views.image_hw
     hom = torch.cat([points, torch.ones_like(points[..., :1])], -1)  # (B, P, K, 4)
-    cam = torch.einsum("bnij,bpkj->bnpki", lidar2img.to(points.dtype), hom)
+    cam = torch.einsum("bnij,bpkj->bnpki", views.lidar2img.to(points.dtype), hom)
     depth = cam[..., 2]
     uv = cam[..., :2] / depth.clamp_min(DEPTH_EPS)[..., None]
     uv = uv / torch.tensor([W, H], dtype=uv.dtype, device=uv.device)
@@ -72,9 +74,10 @@ def project(points: torch.Tensor, lidar2img: torch.Tensor, image_hw: tuple[int, 
     return uv, valid
 
 
-def normalized_projection(lidar2img: torch.Tensor, image_hw: tuple[int, int]) -> torch.Tensor:
+def normalized_projection(views: Views) -> torch.Tensor:
     """``(B, N, 12)``: the top 3x4 of each projection with its pixel rows divided by W and H."""
-    H, W = image_hw
+    H, W = views.image_hw
+    lidar2img = views.lidar2img
     scale = torch.tensor([1.0 / W, 1.0 / H, 1.0], dtype=lidar2img.dtype, device=lidar2img.device)
     return (lidar2img[..., :3, :4] * scale[:, None]).flatten(-2)
 
@@ -123,14 +126,14 @@ class DeformableCrossAttention(nn.Module):
             unit = torch.cat([unit, learned], dim=2)
         return key_points_world(sq, unit)
 
-    def attention_weights(self, feat: torch.Tensor, embed: torch.Tensor, lidar2img: torch.Tensor,
-                          image_hw: tuple[int, int], valid: torch.Tensor) -> torch.Tensor:
+    def attention_weights(self, feat: torch.Tensor, embed: torch.Tensor, views: Views,
+                          valid: torch.Tensor) -> torch.Tensor:
         """``(B, P, N, L, K, G)`` weights, zero exactly where ``valid (B, N, P, K)`` is False."""
         B, P = feat.shape[:2]
-        N, L, K, G = lidar2img.shape[1], self.levels, self.num_points, self.groups
+        N, L, K, G = views.cams, self.levels, self.num_points, self.groups
         x = feat + embed
         if self.camera_encoder is not None:
-            cam = self.camera_encoder(normalized_projection(lidar2img, image_hw).to(x.dtype))  # (B, N, D)
+            cam = self.camera_encoder(normalized_projection(views).to(x.dtype))  # (B, N, D)
             logits = self.weights(x[:, :, None] + cam[:, None]).reshape(B, P, N, L, K, G)
         else:
             logits = self.weights(x).reshape(B, P, N, L, K, G)
@@ -143,21 +146,21 @@ class DeformableCrossAttention(nn.Module):
         return w.reshape(B, P, G, N, L, K).permute(0, 1, 3, 4, 5, 2)
 
     def forward(self, sq: Superquadrics, feat: torch.Tensor, embed: torch.Tensor, features: list[torch.Tensor],
-                lidar2img: torch.Tensor, image_hw: tuple[int, int]) -> torch.Tensor:
+                views: Views) -> torch.Tensor:
         """Attend.
 
         Args:
             sq: ``(B, P)`` current primitives; feat, embed: ``(B, P, D)`` instance features and
-            anchor embedding; features: L maps ``(B, N, D, h_l, w_l)``; lidar2img: ``(B, N, 4, 4)``
-            for images of ``image_hw = (H, W)`` pixels.
+            anchor embedding; features: L maps ``(B, N, D, h_l, w_l)`` of the ``(B, N)`` cameras
+            of ``views``.
         Returns:
             ``(B, P, D)``.
         """
         B, P, D = feat.shape
-        N, G = lidar2img.shape[1], self.groups
+        N, G = views.cams, self.groups
         pts = self.key_points(sq, feat)  # (B, P, K, 3)
-        uv, valid = project(pts, lidar2img, image_hw)  # (B, N, P, K, 2), (B, N, P, K)
-        w = self.attention_weights(feat, embed, lidar2img, image_hw, valid)  # (B, P, N, L, K, G)
+        uv, valid = project(pts, views)  # (B, N, P, K, 2), (B, N, P, K)
+        w = self.attention_weights(feat, embed, views, valid)  # (B, P, N, L, K, G)
         grid = (uv * 2.0 - 1.0).reshape(B * N, P, -1, 2).to(feat.dtype)
         out = feat.new_zeros(B, P, G, D // G)
         for level, fmap in enumerate(features):

@@ -21,6 +21,7 @@ import torch.nn as nn
 
 from ..core.grid import GridSpec, grid_bounds
 from ..core.superquadrics import ParamRanges, RawParams, Superquadrics, activate
+from ..core.views import Views
 from .attention import DeformableCrossAttention
 from .config import ModelConfig
 from .sparse_conv import SparseConv3d
@@ -106,10 +107,10 @@ class EncoderBlock(nn.Module):
         self.norms = nn.ModuleList(nn.LayerNorm(d) for _ in range(4))
         self.refine = Refine(d, num_classes, cfg.grid, cfg.ranges, cfg.refine.position_bound, cfg.shape == "gaussian")
 
-    def forward(self, sq: Superquadrics, x: torch.Tensor, features: list[torch.Tensor], lidar2img: torch.Tensor,
-                image_hw: tuple[int, int]) -> tuple[Superquadrics, torch.Tensor]:
+    def forward(self, sq: Superquadrics, x: torch.Tensor, features: list[torch.Tensor],
+                views: Views) -> tuple[Superquadrics, torch.Tensor]:
         e = self.embed(sq)
-        x = self.norms[0](x + self.attn(sq, x, e, features, lidar2img, image_hw))
+        x = self.norms[0](x + self.attn(sq, x, e, features, views))
         x = self.norms[1](x + self.ffn1(x))
         x = self.norms[2](x + self.sparse(sq.means, x))
         x = self.norms[3](x + self.ffn2(x))

@@ -4,13 +4,14 @@ Pipeline (shapes for B scenes, N cameras, P primitives, D channels)::
 
     images (B, N, 3, H, W) ─ ResNetBackbone ─ Neck ─> L maps (B, N, D, H/s, W/s)
     Anchors ─> sq (B, P), x (B, P, D)
-    blocks 1..n:      (sq, x) = EncoderBlock(sq, x, maps, lidar2img)
+    blocks 1..n:      (sq, x) = EncoderBlock(sq, x, maps, views)
     prune_and_split   (k > 0: the k least contributing replaced by halves of the k largest)
     blocks n+1..n+m:  (sq, x) = EncoderBlock(...)
     OccupancyHead:    superquadric_mixture(sq, grid) -> P18 (B, 18, X, Y, Z)
 
 Images are expected normalised with the ImageNet mean and std, ``lidar2img`` for the images as
-given (after any resize / crop, as :class:`quadtk.data.OccupancyDataset` provides it). The last
+given (after any resize / crop, as :class:`quadtk.data.OccupancyDataset` provides it); inside the
+network the projections and the images' size travel as one :class:`~quadtk.core.views.Views`. The last
 ``head.supervise_last`` block outputs are supervised (:meth:`QuadricFormer.loss`).
 
 Example:
@@ -30,6 +31,7 @@ import torch.nn as nn
 
 from ..core.classes import NUM_SEMANTIC
 from ..core.superquadrics import Superquadrics
+from ..core.views import Views
 from ..ops import MixtureOutput
 from .anchors import Anchors
 from .backbone import Neck, ResNetBackbone, load_backbone_weights
@@ -48,13 +50,13 @@ class ModelOutput:
         layers: every block's superquadrics ``(B, P)``, in order (the last is the prediction).
         prune_split: ``(source, side)`` of the pruning-and-splitting step (``(B, P)`` each), or None.
         rays: the ray head's prediction (``ray_head.enabled``), else None.
-        lidar2img: the projections the output was computed for (the ray loss marches them).
+        views: the cameras and image size the output was computed for (the ray loss marches them).
     """
 
     layers: list[Superquadrics]
     prune_split: tuple[torch.Tensor, torch.Tensor] | None = None
     rays: RayPrediction | None = None
-    lidar2img: torch.Tensor | None = None
+    views: Views | None = None
 
     @property
     def final(self) -> Superquadrics:
@@ -119,23 +121,23 @@ class QuadricFormer(nn.Module):
         if images.shape[1] != self.cams:
             raise ValueError(f"the model was built for {self.cams} cameras, got {images.shape[1]}")
         maps = self.image_features(images)
-        hw = tuple(images.shape[-2:])
+        views = Views.of_images(images, lidar2img)
         sq, x = self.anchors(images.shape[0])
         rays = None
         if self.ray_head is not None:
             level = maps[self.cfg.ray_head.level]
-            rays = self.ray_head(level, hw)
+            rays = self.ray_head(level)
             if self.placed is not None:
-                placed_sq, placed_x = self.placed(rays, level, lidar2img)
+                placed_sq, placed_x = self.placed(rays, level, views)
                 sq = Superquadrics(**{k: torch.cat([v, placed_sq.tensors()[k].to(v.dtype)], 1) for k, v in sq.tensors().items()})
                 x = torch.cat([x, placed_x], 1)
         layers, plan = [], None
         for i, block in enumerate(self.blocks):
             if i == self.cfg.blocks and self.cfg.prune_split.k > 0:
                 sq, x, plan = prune_and_split(sq, x, self.cfg.prune_split.k, self.cfg.prune_split.criterion)
-            sq, x = block(sq, x, maps, lidar2img, hw)
+            sq, x = block(sq, x, maps, views)
             layers.append(sq)
-        return ModelOutput(layers=layers, prune_split=plan, rays=rays, lidar2img=lidar2img)
+        return ModelOutput(layers=layers, prune_split=plan, rays=rays, views=views)
 
     def supervised(self, out: ModelOutput) -> list[Superquadrics]:
         return out.layers[-self.cfg.head.supervise_last:]
@@ -150,7 +152,7 @@ class QuadricFormer(nn.Module):
         total, rays = torch.stack(terms).sum(), None
         if out.rays is not None:
             c = self.cfg.ray_head
-            r = ray_loss(out.rays, labels, self.cfg.grid, out.lidar2img, c)
+            r = ray_loss(out.rays, labels, self.cfg.grid, out.views, c)
             total = total + c.depth_weight * r["depth"] + c.class_weight * r["class"]
             rays = {k: v.detach() for k, v in r.items()}
         return {"loss": total, "layers": [t.detach() for t in terms], "occupancy": occ, "rays": rays}

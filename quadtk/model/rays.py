@@ -5,7 +5,7 @@ pyramid level, a 3x3 convolution, ReLU and a 1x1 convolution predict for every f
 one camera ray through the pixel's centre — a distribution over ``K`` depth bins plus a "no hit"
 bin (:class:`quadtk.core.rays.DepthBins`) and the class (0..16) of the first occupied voxel.
 Its targets come from the ground-truth grid itself (:func:`quadtk.core.rays.first_hits`, marched
-from the same ``lidar2img`` the network sees), so the trunk gets a dense, per-pixel signal from the
+through the same views the network sees), so the trunk gets a dense, per-pixel signal from the
 first step without LiDAR or extra labels; :func:`ray_loss` scores it (cross-entropy on the bins;
 cross-entropy on the class where the ray hit something that is not noise).
 
@@ -31,6 +31,7 @@ from ..core.classes import NOISE, NUM_SEMANTIC
 from ..core.grid import GridSpec
 from ..core.rays import DepthBins, first_hits, ray_grid
 from ..core.superquadrics import Superquadrics
+from ..core.views import Views
 from .config import AnchorConfig, RayHeadConfig
 
 
@@ -40,17 +41,16 @@ def depth_bins(cfg: RayHeadConfig) -> DepthBins:
 
 @dataclass
 class RayPrediction:
-    """What the ray head predicts for ``(h, w)`` rays per camera.
+    """What the ray head predicts for ``(h, w)`` rays per camera (through the centres of an
+    ``(h, w)`` grid of cells over each image).
 
     Attributes:
         depth: ``(B, N, K + 1, h, w)`` logits over the depth bins and "no hit" (last).
         classes: ``(B, N, C, h, w)`` logits of the first hit's class.
-        image_hw: ``(H, W)`` of the images the rays go through.
     """
 
     depth: torch.Tensor
     classes: torch.Tensor
-    image_hw: tuple[int, int]
 
 
 class RayHead(nn.Module):
@@ -62,24 +62,24 @@ class RayHead(nn.Module):
         self.net = nn.Sequential(nn.Conv2d(dim, dim, 3, padding=1), nn.ReLU(inplace=True),
                                  nn.Conv2d(dim, cfg.bins + 1 + num_classes, 1))
 
-    def forward(self, fmap: torch.Tensor, image_hw: tuple[int, int]) -> RayPrediction:
+    def forward(self, fmap: torch.Tensor) -> RayPrediction:
         B, N = fmap.shape[:2]
         out = self.net(fmap.flatten(0, 1)).unflatten(0, (B, N))
         k = self.cfg.bins + 1
-        return RayPrediction(out[:, :, :k], out[:, :, k:], tuple(image_hw))
+        return RayPrediction(out[:, :, :k], out[:, :, k:])
 
 
-def ray_loss(pred: RayPrediction, labels: torch.Tensor, grid: GridSpec, lidar2img: torch.Tensor,
+def ray_loss(pred: RayPrediction, labels: torch.Tensor, grid: GridSpec, views: Views,
              cfg: RayHeadConfig) -> dict[str, torch.Tensor]:
     """``{"depth", "class"}`` losses of the ray head against the first hits in ``labels``.
 
     Args:
-        pred: the head's output for the images of ``lidar2img (B, N, 4, 4)``.
+        pred: the head's output for the images of ``views``.
         labels: ``(B, X, Y, Z)`` ground truth on ``grid``.
     """
     h, w = pred.depth.shape[-2:]
     with torch.no_grad():
-        hits = first_hits(labels, grid, lidar2img, pred.image_hw, (h, w), step=cfg.step)
+        hits = first_hits(labels, grid, views, (h, w), step=cfg.step)
         target_bin = depth_bins(cfg).index(hits.depth)  # (B, N, h, w), K = no hit
     depth = F.cross_entropy(pred.depth.flatten(0, 1).float(), target_bin.flatten(0, 1))
     cls_target = torch.where(hits.hit & (hits.classes != NOISE), hits.classes, torch.full_like(hits.classes, -100))
@@ -115,17 +115,17 @@ class PlacedAnchors(nn.Module):
     def count(self, cams: int) -> int:
         return cams * self.cfg.placed[0] * self.cfg.placed[1]
 
-    def forward(self, pred: RayPrediction, fmap: torch.Tensor, lidar2img: torch.Tensor) -> tuple[Superquadrics, torch.Tensor]:
+    def forward(self, pred: RayPrediction, fmap: torch.Tensor, views: Views) -> tuple[Superquadrics, torch.Tensor]:
         """``(Superquadrics (B, M), features (B, M, D))`` with ``M = N h w``, from the ray head's
-        prediction and the ``(B, N, D, h_l, w_l)`` features it was made from."""
-        B, N = lidar2img.shape[:2]
+        prediction for ``views`` and the ``(B, N, D, h_l, w_l)`` features it was made from."""
+        B, N = views.batch_size, views.cams
         hw = tuple(self.cfg.placed)
         with torch.no_grad():
             depth_p = torch.softmax(_sample(pred.depth.float(), hw), dim=2)  # (B, N, K + 1, h, w)
             cls_p = torch.softmax(_sample(pred.classes.float(), hw), dim=2)  # (B, N, C, h, w)
             centres = torch.cat([self.bins.centres(depth_p.device), self.bins.edges(depth_p.device)[-1:]])
             depth = centres[depth_p.argmax(2)]  # (B, N, h, w)
-            origin, dirs = ray_grid(lidar2img, pred.image_hw, hw)
+            origin, dirs = ray_grid(views, hw)
             means = origin[:, :, None, None, :] + depth[..., None] * dirs  # (B, N, h, w, 3)
             lo = torch.tensor(self.grid.origin, device=means.device)
             hi = torch.tensor(self.grid.upper, device=means.device)

@@ -38,6 +38,7 @@ import numpy as np
 import torch
 
 from ..core.classes import NUM_CLASSES
+from ..core.views import Views
 from ..metrics import OccupancyMetrics, confusion_matrix
 from .checkpoint import load_model
 from .distributed import Dist, all_reduce_sum
@@ -114,7 +115,7 @@ def _visible(batch: dict, dataset, frame: int) -> torch.Tensor:
     from ..data.raycast import camera_visibility
 
     grid = getattr(dataset, "grid", None) or dataset.ground_truth(frame).grid
-    vis = torch.from_numpy(camera_visibility(batch["labels"], grid, batch["lidar2img"], tuple(batch["images"].shape[-2:])))
+    vis = torch.from_numpy(camera_visibility(batch["labels"], grid, Views.of_images(batch["images"], batch["lidar2img"])))
     return vis if batch["mask"] is None else vis & batch["mask"].bool()
 
 
