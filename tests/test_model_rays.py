@@ -3,6 +3,7 @@
 import torch
 
 from quadtk.core.rays import ray_grid
+from quadtk.core.views import Views
 from quadtk.model import ModelConfig, QuadricFormer
 from quadtk.model.rays import depth_bins
 from tests.test_model_quadricformer import GRID, H, W, micro, random_labels, rig_inputs
@@ -46,8 +47,9 @@ def test_placed_anchors_lie_on_their_rays_at_the_predicted_depth():
     out = model(images, l2i)
     rays = out.rays
     assert rays.depth.shape[2] == model.cfg.ray_head.bins + 1
-    sq, _ = model.placed(rays, model.image_features(images)[0], l2i)
-    c, d = ray_grid(l2i, (H, W), (3, 4))
+    assert out.views.lidar2img is l2i and out.views.image_hw == (H, W)
+    sq, _ = model.placed(rays, model.image_features(images)[0], out.views)
+    c, d = ray_grid(Views(l2i, (H, W)), (3, 4))
     want = (c[:, :, None, None] + float(bins.centres()[j]) * d).reshape(1, -1, 3)
     lo, hi = torch.tensor(GRID.origin), torch.tensor(GRID.upper)
     inside = ((want > lo + 1e-3) & (want < hi - 1e-3)).all(-1)
@@ -94,7 +96,7 @@ def test_a_run_with_the_ray_head_and_placed_anchors_resumes_exactly(small_data, 
     from quadtk.train.checkpoint import load_checkpoint
     from tests.test_train import GRID as TRAIN_GRID, _records, micro_run
 
-    model = micro(head={"grid": TRAIN_GRID.to_dict()}, ray_head=RAYS, anchors={"num": 20, "scale": 1.0, "placed": [2, 3]})
+    model = micro(grid=TRAIN_GRID.to_dict(), ray_head=RAYS, anchors={"num": 20, "scale": 1.0, "placed": [2, 3]})
     cfg = micro_run(small_data, model=model, steps=4, ckpt_every=0, val_every=0,
                     data=DataConfig(train=str(small_data), augment=True))
     whole = train(cfg, tmp_path / "whole", log=lambda m: None)
