@@ -280,7 +280,7 @@ def bev_figure(args, names: list[str], path: Path, frame: int = 0) -> Path | Non
             continue
         model, cfg, meta = load_model(ckpt, "cpu")
         if ds is None:
-            ds = open_dataset(resolve_splits(cfg.data, cfg.model.head.grid, log=lambda m: None)[1], cfg.data, cfg.model.image_size)
+            ds = open_dataset(resolve_splits(cfg.data, cfg.model.grid, log=lambda m: None)[1], cfg.data, cfg.model.image_size)
             batch = collate_occupancy([ds[frame]])
             images.append(bev_image(batch["labels"][0].numpy(), scale=2))
             titles.append(f"ground truth (held-out frame {frame})")

@@ -3,6 +3,7 @@
 import pytest
 import torch
 
+from quadtk.core.views import Views
 from quadtk.train import DataConfig, evaluate, mean_colour
 from tests.test_train import GRID, small_data  # noqa: F401  (the session's small dataset)
 
@@ -69,7 +70,7 @@ def test_visible_loss_scores_the_head_loss_on_what_the_cameras_see(small_data): 
     batch = collate_occupancy([ds[0]])
     out = model(batch["images"], batch["lidar2img"])
     got = step.loss(out, batch)["loss"]
-    seen = torch.from_numpy(camera_visibility(batch["labels"], GRID, batch["lidar2img"], tuple(batch["images"].shape[-2:])))
+    seen = torch.from_numpy(camera_visibility(batch["labels"], GRID, Views.of_images(batch["images"], batch["lidar2img"])))
     assert 0 < seen.float().mean() < 1
     torch.testing.assert_close(got, model.loss(out, batch["labels"], seen)["loss"])
     assert not torch.isclose(got, model.loss(out, batch["labels"])["loss"])

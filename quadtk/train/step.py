@@ -75,7 +75,7 @@ class TrainStep:
         self.model, self.optimizer, self.scheduler = model, optimizer, scheduler
         self.dist, self.device = dist, dist.device
         self.accumulate, self.grad_clip = cfg.optim.accumulate, cfg.optim.grad_clip
-        self.visible_loss, self.grid = cfg.visible_loss, cfg.model.head.grid
+        self.visible_loss, self.grid = cfg.visible_loss, cfg.model.grid
         self.ddp = model
         if dist.enabled:
             from torch.nn.parallel import DistributedDataParallel
@@ -89,10 +89,11 @@ class TrainStep:
         term is added to ``"loss"`` here."""
         mask = batch["mask"]
         if self.visible_loss:
+            from ..core.views import Views
             from ..data.raycast import camera_visibility
 
-            seen = torch.from_numpy(camera_visibility(batch["labels"], self.grid, batch["lidar2img"],
-                                                      tuple(batch["images"].shape[-2:])))
+            seen = torch.from_numpy(camera_visibility(batch["labels"], self.grid,
+                                                      Views.of_images(batch["images"], batch["lidar2img"])))
             mask = seen if mask is None else seen & mask.bool()
         mask = None if mask is None else mask.to(self.device)
         return self.model.loss(out, batch["labels"].to(self.device), mask)
