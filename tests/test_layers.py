@@ -19,12 +19,12 @@ ALLOWED = {
     "losses": {"core"},
     "metrics": {"core"},
     "io": {"core", "(top)"},
-    "parallel": set(),
+    "parallel": {"core", "ops"},
     "data": {"core", "io", "ops"},
     "export": {"core", "io", "ops"},
-    "fit": {"core", "data", "io", "losses", "metrics", "ops"},
+    "fit": {"core", "data", "io", "losses", "metrics", "ops", "parallel"},
     "model": {"core", "io", "losses", "ops"},
-    "train": {"(top)", "core", "data", "io", "metrics", "model", "ops"},
+    "train": {"(top)", "core", "data", "io", "metrics", "model", "ops", "parallel"},
     "__init__": {"core", "ops"},
 }
 
