@@ -35,6 +35,10 @@ from .classes import EMPTY
 from .grid import GridSpec
 from .views import Views
 
+#: How :class:`DepthBins` space their edges.
+DEPTH_SPACINGS = ("uniform", "increasing")
+
+
 @dataclass(frozen=True)
 class DepthBins:
     """Depth bins along camera rays, for a per-pixel depth distribution.
@@ -62,8 +66,8 @@ class DepthBins:
             raise ValueError(f"depth bins: count must be >= 1, got {self.count}")
         if not (math.isfinite(self.min) and math.isfinite(self.max) and 0 <= self.min < self.max):
             raise ValueError(f"depth bins: need 0 <= min < max, got {self.min}, {self.max}")
-        if self.spacing not in ("uniform", "increasing"):
-            raise ValueError(f"depth bins: spacing must be uniform or increasing, got {self.spacing!r}")
+        if self.spacing not in DEPTH_SPACINGS:
+            raise ValueError(f"depth bins: spacing must be one of {DEPTH_SPACINGS}, got {self.spacing!r}")
 
     def edges(self, device=None, dtype=torch.float32) -> torch.Tensor:
         """``(K + 1,)`` bin edges in metres, from ``min`` to ``max``."""
@@ -238,4 +242,4 @@ def visibility_mask(labels: torch.Tensor, grid: GridSpec, views: Views, ray_hw: 
     return visible
 
 
-__all__ = ["DepthBins", "RayHits", "first_hits", "ray_grid", "visibility_mask"]
+__all__ = ["DEPTH_SPACINGS", "DepthBins", "RayHits", "first_hits", "ray_grid", "visibility_mask"]

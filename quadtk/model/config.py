@@ -20,6 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 from ..core.grid import GridSpec
+from ..core.rays import DEPTH_SPACINGS
 from ..core.superquadrics import SHAPES, ParamRanges
 from ..io.settings import (config_from_dict, config_to_dict, merge_settings, move_settings, read_config_file, require,
                            write_config_file)
@@ -30,7 +31,6 @@ RESNET_DEPTHS = (18, 34, 50, 101)
 SPARSE_IMPLS = ("auto", "torch", "spconv")
 PRUNE_CRITERIA = ("volume", "opacity_volume")
 ANCHOR_INITS = ("uniform", "file")
-DEPTH_SPACINGS = ("uniform", "increasing")
 
 
 #: Settings of earlier versions, read under their new names with a warning each.

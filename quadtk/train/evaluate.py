@@ -110,11 +110,10 @@ def mean_colour(predict: Callable[[dict], torch.Tensor]) -> Callable[[dict], tor
     return flat
 
 
-def _visible(batch: dict, dataset, frame: int) -> torch.Tensor:
-    """``(B, X, Y, Z)`` camera visibility of a batch's frames (module docstring)."""
+def _visible(batch: dict, grid) -> torch.Tensor:
+    """``(B, X, Y, Z)`` camera visibility of a batch's frames on ``grid`` (module docstring)."""
     from ..data.raycast import camera_visibility
 
-    grid = getattr(dataset, "grid", None) or dataset.ground_truth(frame).grid
     vis = torch.from_numpy(camera_visibility(batch["labels"], grid, Views.of_images(batch["images"], batch["lidar2img"])))
     return vis if batch["mask"] is None else vis & batch["mask"].bool()
 
@@ -130,6 +129,9 @@ def evaluate(predict: Callable[[dict], torch.Tensor], dataset, *, dist: Dist = D
     cm = torch.zeros(NUM_CLASSES, NUM_CLASSES, dtype=torch.int64)
     cm_vis = torch.zeros_like(cm) if visible else None
     seen = total = 0
+    grid = None
+    if visible and mine:  # the frames' grid, read once (a dataset without grid metadata: from its first frame)
+        grid = getattr(dataset, "grid", None) or dataset.ground_truth(mine[0]).grid
     times = []
     reset_peak_memory(device)
     for k, i in enumerate(mine):
@@ -146,7 +148,7 @@ def evaluate(predict: Callable[[dict], torch.Tensor], dataset, *, dist: Dist = D
         times.append(time.perf_counter() - t0)
         cm += confusion_matrix(pred.cpu(), batch["labels"], batch["mask"])
         if cm_vis is not None:
-            vis = _visible(batch, dataset, i)
+            vis = _visible(batch, grid)
             cm_vis += confusion_matrix(pred.cpu(), batch["labels"], vis)
             seen += int(vis.sum())
             total += int(batch["labels"].numel() if batch["mask"] is None else batch["mask"].sum())
