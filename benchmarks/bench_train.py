@@ -11,7 +11,12 @@ Variants, all the ``tiny`` preset with the same P, steps and wall budget:
 - ``rays``: the ray head's dense image-plane supervision (design §10.9) added to the loss;
 - ``rays-placed``: that, and 432 of the 600 anchors placed per frame on camera rays (6 x 12 per
   camera) at the ray head's depths, the other 168 learned;
-- ``visible-loss``: the occupancy loss on camera-visible voxels only.
+- ``rays-evidence``: the ray head, the 600 learned anchors and 288 more placed per frame on the
+  rays the head sees most surely hit something (one per 2 m cell, objects and structure first);
+- ``visible-loss``: the occupancy loss on camera-visible voxels only;
+- ``residual-refine``: every block refines all attributes as residuals from a zero-initialised
+  output layer (``refine.residual``), so a new network starts from its anchors;
+- ``rays-evidence-residual``: ``rays-evidence`` with the residual refine.
 
 Each variant trains in its own run folder (``--runs``, default ``out/bench_train``) until
 ``--steps`` steps (or only to step ``--stop-step`` of that schedule, so that variants trained on a
@@ -55,7 +60,12 @@ VARIANTS = {
     "fit-loss": {"model": {"head": {"loss_kind": "fit"}}},
     "rays": {"model": {"ray_head": {"enabled": True}}},
     "rays-placed": {"model": {"ray_head": {"enabled": True}, "anchors": {"num": 168, "placed": [6, 12]}}},
+    "rays-evidence": {"model": {"ray_head": {"enabled": True},
+                                "anchors": {"placed": [6, 8], "placed_select": "evidence"}}},
     "visible-loss": {"visible_loss": True},
+    "residual-refine": {"model": {"refine": {"residual": True}}},
+    "rays-evidence-residual": {"model": {"ray_head": {"enabled": True}, "refine": {"residual": True},
+                                         "anchors": {"placed": [6, 8], "placed_select": "evidence"}}},
 }
 QUICK_MODEL = {"image_size": [48, 96], "dim": 16, "ffn_dim": 32, "blocks": 1, "neck": {"channels": 16},
                "anchors": {"num": 40}, "attention": {"groups": 2}, "prune_split": {"k": 6, "extra_blocks": 1},

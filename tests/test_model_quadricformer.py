@@ -109,6 +109,29 @@ def test_gradients_reach_every_part_and_stay_finite_over_20_steps():
         opt.step()
 
 
+@pytest.mark.parametrize("shape", ["superquadric", "gaussian"])
+def test_residual_refine_starts_as_the_identity_and_learns(shape):
+    torch.manual_seed(3)
+    model = QuadricFormer(micro(shape, refine={"residual": True}, prune_split={"k": 0}))
+    images, l2i = rig_inputs(1)
+    out = model(images, l2i)
+    start, _ = model.anchors(1)
+    for sq in out.layers:  # every block passes the anchors through (up to deactivate's clamps)
+        for name, t in sq.tensors().items():
+            torch.testing.assert_close(t, start.tensors()[name], atol=2e-3, rtol=1e-3, msg=name)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    for step in range(3):
+        out = model(*rig_inputs(1, seed=step))
+        loss = model.loss(out, random_labels(1, seed=step))["loss"]
+        opt.zero_grad()
+        loss.backward()
+        for name, p in model.named_parameters():
+            assert p.grad is not None and torch.isfinite(p.grad).all(), name
+        opt.step()
+    moved = model(images, l2i).final.means - start.means
+    assert moved.abs().max() > 0  # the blocks have started to refine
+
+
 def test_state_dict_round_trip_without_native_handles():
     torch.manual_seed(3)
     a = QuadricFormer(micro()).eval()

@@ -12,17 +12,19 @@ from tests.test_train import small_data  # noqa: F401  (the session's small data
 RAYS = {"enabled": True, "bins": 12, "depth_max": 30.0}
 
 
-def rays_model(placed=(3, 4), num=20, **over):
-    return QuadricFormer(micro(ray_head=RAYS, anchors={"num": num, "scale": 1.0, "placed": list(placed)}, **over))
+def rays_model(placed=(3, 4), num=20, anchor_over=None, **over):
+    anchors = {"num": num, "scale": 1.0, "placed": list(placed), **(anchor_over or {})}
+    return QuadricFormer(micro(ray_head=RAYS, anchors=anchors, **over))
 
 
 def test_ray_options_round_trip_through_settings_files(tmp_path):
     cfg = micro(ray_head={**RAYS, "spacing": "uniform", "depth_weight": 0.5}, anchors={"num": 8, "placed": [2, 3],
-                                                                                         "placed_scale": 0.7})
+                                                                                         "placed_scale": 0.7, "placed_select": "evidence"})
     for name in ("m.json", "m.toml"):
         cfg.save(tmp_path / name)
         back = ModelConfig.from_file(tmp_path / name)
         assert back == cfg and back.anchors.placed == (2, 3) and back.ray_head.spacing == "uniform"
+        assert back.anchors.placed_select == "evidence"
 
 
 def test_placed_anchors_need_the_ray_head():
@@ -57,6 +59,53 @@ def test_placed_anchors_lie_on_their_rays_at_the_predicted_depth():
     torch.testing.assert_close(sq.means[inside], want[inside], atol=1e-4, rtol=0)
     assert ((sq.means >= lo) & (sq.means <= hi)).all()  # the others are clamped into it
     torch.testing.assert_close(sq.semantics.sum(-1), torch.ones(1, 72))
+
+
+def test_rays_are_chosen_one_per_cell_by_score_then_the_others():
+    from quadtk.core.grid import GridSpec
+    from quadtk.model.rays import select_rays
+
+    grid = GridSpec((-10.0, -10.0, -2.0), (0.5, 0.5, 0.5), (40, 40, 8))
+    # rays 0-2 see one surface (one 2 m cell), ray 3 a far one, ray 4 another cell with a low score
+    points = torch.tensor([[[1.1, 1.1, 0.1], [1.5, 1.2, 0.3], [1.9, 1.9, 0.9], [8.0, -7.0, 0.0], [-5.0, 3.0, 0.0]]])
+    score = torch.tensor([[0.5, 0.9, 0.7, 0.6, 0.1]])
+    pick = select_rays(score, points, grid, cell=2.0, count=3)
+    assert pick.tolist() == [[1, 3, 4]]  # the best ray of each cell, by score
+    pick = select_rays(score, points, grid, cell=2.0, count=5)
+    assert pick.tolist() == [[1, 3, 4, 2, 0]]  # then the other rays, by score
+    # a point outside the grid still falls into a border cell; two scenes chosen on their own
+    far = torch.cat([points, points.flip(1) * 100], 0)
+    pick = select_rays(torch.cat([score, score.flip(1)]), far, grid, cell=2.0, count=2)
+    assert pick.shape == (2, 2) and pick[0].tolist() == [1, 3]
+    import pytest
+
+    with pytest.raises(ValueError, match="cannot place 6 anchors on 5 rays"):
+        select_rays(score, points, grid, cell=2.0, count=6)
+
+
+def test_evidence_placed_anchors_sit_on_the_head_pixels_that_see_a_hit():
+    torch.manual_seed(0)
+    model = rays_model(placed=(1, 2), anchor_over={"placed_select": "evidence", "placed_cell": 1.0}).eval()
+    assert model.num_primitives == 20 + 6 * 1 * 2
+    images, l2i = rig_inputs(1)
+    out = model(images, l2i)
+    level = model.image_features(images)[0]
+    h, w = level.shape[-2:]
+    # the head says "no hit" everywhere except one pixel per camera, which hits at bin 3
+    bins = depth_bins(model.cfg.ray_head)
+    depth = torch.full_like(out.rays.depth, -10.0)
+    depth[:, :, -1] = 10.0
+    depth[:, :, 3, 1, 2] = 20.0
+    out.rays.depth = depth
+    sq, feats = model.placed(out.rays, level, out.views)
+    c, d = ray_grid(out.views, (h, w))
+    want = c[0] + float(bins.centres()[3]) * d[0, :, 1, 2]  # (N, 3)
+    lo, hi = torch.tensor(GRID.origin), torch.tensor(GRID.upper)
+    want = torch.maximum(torch.minimum(want, hi - 1e-3), lo + 1e-3)
+    got = sq.means[0]
+    for n in range(6):  # each camera's hit pixel carries an anchor
+        assert (got - want[n]).norm(dim=-1).min() < 1e-4
+    assert feats.shape == (1, 12, model.cfg.dim)
 
 
 def test_ray_losses_reach_the_trunk_and_a_micro_run_overfits_one_frame():

@@ -11,7 +11,9 @@ One block, with residual connections and LayerNorm after each sub-layer::
 
 The refine layer moves each mean by a bounded residual (``tanh`` times ``position_bound``
 metres per axis, the result clamped into the grid) and re-predicts the other attributes as
-raw parameters through :func:`quadtk.core.activate` (the Gaussian variant pins eps1 = eps2 = 1).
+raw parameters through :func:`quadtk.core.activate` (the Gaussian variant pins eps1 = eps2 = 1);
+with ``refine.residual`` it adds its outputs to the incoming superquadric's raw parameters
+instead, from a zero-initialised output layer.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import torch
 import torch.nn as nn
 
 from ..core.grid import GridSpec, grid_bounds
-from ..core.superquadrics import ParamRanges, RawParams, Superquadrics, activate
+from ..core.superquadrics import ParamRanges, RawParams, Superquadrics, activate, deactivate
 from ..core.views import Views
 from .attention import DeformableCrossAttention
 from .config import ModelConfig
@@ -72,12 +74,15 @@ class Refine(nn.Module):
     """
 
     def __init__(self, dim: int, num_classes: int, grid: GridSpec, ranges: ParamRanges,
-                 position_bound: tuple[float, float, float], gaussian: bool):
+                 position_bound: tuple[float, float, float], gaussian: bool, residual: bool = False):
         super().__init__()
-        self.grid, self.ranges, self.gaussian = grid, ranges, gaussian
+        self.grid, self.ranges, self.gaussian, self.residual = grid, ranges, gaussian, residual
         self.mlp = nn.Sequential(nn.Linear(dim, dim), nn.ReLU(inplace=True), nn.LayerNorm(dim),
                                  nn.Linear(dim, dim), nn.ReLU(inplace=True), nn.LayerNorm(dim),
                                  nn.Linear(dim, RAW_WIDTH + num_classes))
+        if residual:  # a new network passes its anchors through unchanged
+            nn.init.zeros_(self.mlp[-1].weight)
+            nn.init.zeros_(self.mlp[-1].bias)
         self.register_buffer("bound", torch.tensor(position_bound), persistent=False)
         self.register_buffer("quat_bias", torch.tensor(_QUAT_BIAS), persistent=False)
 
@@ -86,8 +91,14 @@ class Refine(nn.Module):
         lo, hi = grid_bounds(self.grid, sq.means)
         means = sq.means + torch.tanh(out[..., 0:3]) * self.bound.to(out.dtype)
         means = torch.maximum(torch.minimum(means, hi), lo)
-        raw = RawParams(means=torch.zeros_like(means), scales=out[..., 3:6], quats=out[..., 6:10] + self.quat_bias.to(out.dtype),
-                        eps=out[..., 10:12], opacity=out[..., 12], semantics=out[..., 13:])
+        if self.residual:
+            old = deactivate(sq, self.grid, self.ranges)
+            raw = RawParams(means=torch.zeros_like(means), scales=old.scales + out[..., 3:6], quats=old.quats + out[..., 6:10],
+                            eps=old.eps + out[..., 10:12], opacity=old.opacity + out[..., 12],
+                            semantics=old.semantics + out[..., 13:])
+        else:
+            raw = RawParams(means=torch.zeros_like(means), scales=out[..., 3:6], quats=out[..., 6:10] + self.quat_bias.to(out.dtype),
+                            eps=out[..., 10:12], opacity=out[..., 12], semantics=out[..., 13:])
         new = activate(raw, self.grid, self.ranges).replace(means=means)
         if self.gaussian:
             new = new.replace(eps1=torch.ones_like(new.eps1), eps2=torch.ones_like(new.eps2))
@@ -105,7 +116,8 @@ class EncoderBlock(nn.Module):
         self.ffn1, self.ffn2 = FFN(d, cfg.ffn_dim), FFN(d, cfg.ffn_dim)
         self.sparse = SparseConv3d(d, cfg.sparse_conv.kernel, cfg.sparse_conv.cell, cfg.grid, cfg.sparse_conv.impl)
         self.norms = nn.ModuleList(nn.LayerNorm(d) for _ in range(4))
-        self.refine = Refine(d, num_classes, cfg.grid, cfg.ranges, cfg.refine.position_bound, cfg.shape == "gaussian")
+        self.refine = Refine(d, num_classes, cfg.grid, cfg.ranges, cfg.refine.position_bound,
+                             cfg.shape == "gaussian", cfg.refine.residual)
 
     def forward(self, sq: Superquadrics, x: torch.Tensor, features: list[torch.Tensor],
                 views: Views) -> tuple[Superquadrics, torch.Tensor]:

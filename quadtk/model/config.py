@@ -31,6 +31,8 @@ RESNET_DEPTHS = (18, 34, 50, 101)
 SPARSE_IMPLS = ("auto", "torch", "spconv")
 PRUNE_CRITERIA = ("volume", "opacity_volume")
 ANCHOR_INITS = ("uniform", "file")
+#: How the rays of the placed anchors are chosen (:attr:`AnchorConfig.placed_select`).
+PLACED_SELECTS = ("grid", "evidence")
 
 
 #: Settings of earlier versions, read under their new names with a warning each.
@@ -103,6 +105,13 @@ class AnchorConfig:
             taken from the image features at the ray and their classes from the ray head's
             class prediction. ``(0, 0)``: none (the reference's anchors only).
         placed_scale: initial semi-axes of the placed anchors, metres.
+        placed_select: which rays carry the ``N x h x w`` placed anchors. ``grid``: the centres
+            of an ``(h, w)`` grid of cells over each image. ``evidence``: chosen per frame from
+            every pixel of the ray head's level by what the head sees — the predicted surface
+            points are thinned to one per ``placed_cell``-metre cell (the most confident ray of
+            each cell), and the cells are taken in order of hit probability, rays whose first hit
+            is not ground first (:func:`quadtk.model.rays.select_rays`).
+        placed_cell: edge of the thinning cells of ``placed_select = "evidence"``, metres.
     """
 
     num: int = 1600
@@ -114,8 +123,13 @@ class AnchorConfig:
     seed: int = 0
     placed: tuple[int, int] = (0, 0)
     placed_scale: float = 1.0
+    placed_select: str = "grid"
+    placed_cell: float = 2.0
 
     def __post_init__(self) -> None:
+        require(self.placed_select in PLACED_SELECTS,
+                f"anchors.placed_select must be one of {PLACED_SELECTS}, got {self.placed_select!r}")
+        require(self.placed_cell > 0, f"anchors.placed_cell must be positive, got {self.placed_cell}")
         require(len(self.placed) == 2 and min(self.placed) >= 0 and (min(self.placed) > 0 or max(self.placed) == 0),
                 f"anchors.placed must be (h, w) rays per camera, both >= 1, or (0, 0) for none; got {self.placed}")
         require(self.placed_scale > 0, f"anchors.placed_scale must be positive, got {self.placed_scale}")
@@ -184,9 +198,14 @@ class RefineConfig:
     Attributes:
         position_bound: bound of the per-block mean residual in metres (x, y, z). Files of
             earlier versions name it ``head.position_bound`` (read with a warning).
+        residual: refine every attribute as a residual on the incoming superquadric's raw
+            parameters (:func:`quadtk.core.deactivate`), with the output layer zero-initialised,
+            so a new network's blocks pass the anchors through unchanged. Off (the reference):
+            the mean moves by a residual, the other attributes are re-predicted outright.
     """
 
     position_bound: tuple[float, float, float] = (4.0, 4.0, 1.0)
+    residual: bool = False
 
     def __post_init__(self) -> None:
         require(len(self.position_bound) == 3 and min(self.position_bound) > 0, "refine.position_bound must be 3 positive numbers")

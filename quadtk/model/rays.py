@@ -9,9 +9,11 @@ through the same views the network sees), so the trunk gets a dense, per-pixel s
 first step without LiDAR or extra labels; :func:`ray_loss` scores it (cross-entropy on the bins;
 cross-entropy on the class where the ray hit something that is not noise).
 
-**Placed anchors** (:func:`placed_anchors`, ``anchors.placed = (h, w)``): for ``h x w`` rays per
-camera (cell centres of the image, as :func:`quadtk.core.rays.ray_grid`), the head's outputs and
-the image features are sampled bilinearly at the ray, and one superquadric is put on the ray at
+**Placed anchors** (:class:`PlacedAnchors`, ``anchors.placed = (h, w)``): ``N x h x w`` rays per
+frame — with ``anchors.placed_select = "grid"`` the cell centres of an ``(h, w)`` grid per camera
+(as :func:`quadtk.core.rays.ray_grid`; the head's outputs and the image features are sampled
+bilinearly there), with ``"evidence"`` the pixels of the head's level chosen by
+:func:`select_rays` from what the head predicts — and on each ray one superquadric is put on the ray at
 the centre of its most likely depth bin (the farthest bin's end where "no hit" is most likely),
 clamped into the grid, with the predicted class distribution, semi-axes ``placed_scale``,
 identity rotation and the anchors' exponents and opacity. Its instance feature is a linear map
@@ -103,6 +105,49 @@ def _sample(maps: torch.Tensor, ray_hw: tuple[int, int]) -> torch.Tensor:
                          align_corners=False).unflatten(0, (B, N))
 
 
+#: Classes 11-14 (driveable surface, other flat, sidewalk, terrain): the ground.
+GROUND_CLASSES = (11, 12, 13, 14)
+#: How much a ray whose first hit is ground counts against one that is not, when the placed
+#: anchors' rays are chosen by evidence.
+GROUND_PRIORITY = 0.25
+
+
+def select_rays(score: torch.Tensor, points: torch.Tensor, grid: GridSpec, cell: float, count: int) -> torch.Tensor:
+    """Indices ``(B, count)`` of the rays that carry placed anchors, per scene.
+
+    The rays' predicted surface points are thinned to one per cubic cell of edge ``cell``
+    (the highest-scoring ray of each cell, so that many pixels on one nearby surface give one
+    anchor and the far field gets its share), and the cells' rays are taken by decreasing
+    ``score``; when fewer cells than ``count`` are occupied, the remaining slots take the
+    best-scoring of the other rays.
+
+    Args:
+        score: ``(B, R)`` per ray (higher first); points: ``(B, R, 3)`` its predicted surface point.
+    """
+    B, R = score.shape
+    if count > R:
+        raise ValueError(f"cannot place {count} anchors on {R} rays")
+    lo = torch.tensor(grid.origin, device=points.device, dtype=points.dtype)
+    hi = torch.tensor(grid.upper, device=points.device, dtype=points.dtype)
+    dims = torch.ceil((hi - lo) / cell).long() + 1
+    cells = torch.floor((points - lo) / cell).long().clamp_min(0)
+    cells = torch.minimum(cells, dims - 1)
+    keys = (cells[..., 0] * dims[1] + cells[..., 1]) * dims[2] + cells[..., 2]  # (B, R)
+    out = []
+    for b in range(B):
+        order = torch.argsort(score[b], descending=True, stable=True)
+        k = keys[b, order]
+        _, inverse = torch.unique(k, return_inverse=True)
+        rank = torch.arange(R, device=k.device)
+        first = torch.full((int(inverse.max()) + 1,), R, device=k.device, dtype=torch.long)
+        first = first.scatter_reduce(0, inverse, rank, reduce="amin")  # best ray of each cell
+        lead = torch.zeros(R, dtype=torch.bool, device=k.device)
+        lead[first] = True
+        ranked = torch.cat([rank[lead], rank[~lead]])  # the cells' rays by score, then the others
+        out.append(order[ranked[:count]])
+    return torch.stack(out)
+
+
 class PlacedAnchors(nn.Module):
     """Anchors placed per frame on camera rays at the predicted depths (module docstring)."""
 
@@ -119,10 +164,11 @@ class PlacedAnchors(nn.Module):
         """``(Superquadrics (B, M), features (B, M, D))`` with ``M = N h w``, from the ray head's
         prediction for ``views`` and the ``(B, N, D, h_l, w_l)`` features it was made from."""
         B, N = views.batch_size, views.cams
-        hw = tuple(self.cfg.placed)
+        evidence = self.cfg.placed_select == "evidence"
+        hw = tuple(fmap.shape[-2:]) if evidence else tuple(self.cfg.placed)
         with torch.no_grad():
-            depth_p = torch.softmax(_sample(pred.depth.float(), hw), dim=2)  # (B, N, K + 1, h, w)
-            cls_p = torch.softmax(_sample(pred.classes.float(), hw), dim=2)  # (B, N, C, h, w)
+            depth_p = torch.softmax(pred.depth.float() if evidence else _sample(pred.depth.float(), hw), dim=2)
+            cls_p = torch.softmax(pred.classes.float() if evidence else _sample(pred.classes.float(), hw), dim=2)
             centres = torch.cat([self.bins.centres(depth_p.device), self.bins.edges(depth_p.device)[-1:]])
             depth = centres[depth_p.argmax(2)]  # (B, N, h, w)
             origin, dirs = ray_grid(views, hw)
@@ -131,7 +177,17 @@ class PlacedAnchors(nn.Module):
             hi = torch.tensor(self.grid.upper, device=means.device)
             means = torch.maximum(torch.minimum(means, hi - 1e-3), lo + 1e-3).reshape(B, -1, 3)
             sem = cls_p.permute(0, 1, 3, 4, 2).reshape(B, means.shape[1], -1)
-        feats = _sample(fmap, hw).permute(0, 1, 3, 4, 2).reshape(B, means.shape[1], -1)
+            pick = None
+            if evidence:
+                hit = 1 - depth_p[:, :, -1].reshape(B, -1)
+                ground = sem[..., list(GROUND_CLASSES)].sum(-1)
+                score = hit * (1 - (1 - GROUND_PRIORITY) * ground)
+                pick = select_rays(score, means, self.grid, self.cfg.placed_cell, self.count(N))
+                means = torch.gather(means, 1, pick[..., None].expand(-1, -1, 3))
+                sem = torch.gather(sem, 1, pick[..., None].expand(-1, -1, sem.shape[-1]))
+        feats = (fmap if evidence else _sample(fmap, hw)).permute(0, 1, 3, 4, 2).reshape(B, N * hw[0] * hw[1], -1)
+        if pick is not None:
+            feats = torch.gather(feats, 1, pick[..., None].expand(-1, -1, feats.shape[-1]))
         M, dt = means.shape[1], fmap.dtype
         ones = torch.ones(B, M, dtype=dt, device=means.device)
         quats = torch.zeros(B, M, 4, dtype=dt, device=means.device)
@@ -142,4 +198,4 @@ class PlacedAnchors(nn.Module):
         return sq, self.feature(feats)
 
 
-__all__ = ["PlacedAnchors", "RayHead", "RayPrediction", "depth_bins", "ray_loss"]
+__all__ = ["GROUND_CLASSES", "PlacedAnchors", "RayHead", "RayPrediction", "depth_bins", "ray_loss", "select_rays"]
