@@ -16,7 +16,13 @@ Variants, all the ``tiny`` preset with the same P, steps and wall budget:
 - ``visible-loss``: the occupancy loss on camera-visible voxels only;
 - ``residual-refine``: every block refines all attributes as residuals from a zero-initialised
   output layer (``refine.residual``), so a new network starts from its anchors;
-- ``rays-evidence-residual``: ``rays-evidence`` with the residual refine.
+- ``rays-evidence-residual``: ``rays-evidence`` with the residual refine;
+- ``rays-evidence-residual-last``: that, with only the last block supervised (one mixture
+  forward and backward less per step);
+- ``rays-evidence-residual-visible``: ``rays-evidence-residual`` with the occupancy loss on
+  camera-visible voxels only;
+- ``rays-evidence-residual-last-432``: ``rays-evidence-residual-last`` with 432 placed anchors
+  (6 x 12 per camera's worth) instead of 288.
 
 Each variant trains in its own run folder (``--runs``, default ``out/bench_train``) until
 ``--steps`` steps (or only to step ``--stop-step`` of that schedule, so that variants trained on a
@@ -66,6 +72,15 @@ VARIANTS = {
     "residual-refine": {"model": {"refine": {"residual": True}}},
     "rays-evidence-residual": {"model": {"ray_head": {"enabled": True}, "refine": {"residual": True},
                                          "anchors": {"placed": [6, 8], "placed_select": "evidence"}}},
+    "rays-evidence-residual-last": {"model": {"ray_head": {"enabled": True}, "refine": {"residual": True},
+                                              "anchors": {"placed": [6, 8], "placed_select": "evidence"},
+                                              "head": {"supervise_last": 1}}},
+    "rays-evidence-residual-visible": {"model": {"ray_head": {"enabled": True}, "refine": {"residual": True},
+                                                 "anchors": {"placed": [6, 8], "placed_select": "evidence"}},
+                                       "visible_loss": True},
+    "rays-evidence-residual-last-432": {"model": {"ray_head": {"enabled": True}, "refine": {"residual": True},
+                                                  "anchors": {"placed": [6, 12], "placed_select": "evidence"},
+                                                  "head": {"supervise_last": 1}}},
 }
 QUICK_MODEL = {"image_size": [48, 96], "dim": 16, "ffn_dim": 32, "blocks": 1, "neck": {"channels": 16},
                "anchors": {"num": 40}, "attention": {"groups": 2}, "prune_split": {"k": 6, "extra_blocks": 1},

@@ -1,17 +1,40 @@
-"""bench_train --quick: every variant trains, resumes, is evaluated, and the prior is scored."""
+"""bench_train --quick: variants covering every option train, resume, are evaluated, and the prior is scored."""
 
 import json
 
 
-def test_bench_train_quick_runs_every_variant_and_resumes(tmp_path):
+#: Variants the quick run trains: between them every option of the variants (shape, prune-split,
+#: loss kind, ray head, grid- and evidence-placed anchors, residual refine, one supervised block,
+#: visible loss); every variant's settings are checked to build.
+QUICK = ("superquadric", "gaussian", "no-prune-split", "fit-loss", "rays-placed", "rays-evidence-residual-last",
+         "rays-evidence-residual-visible")
+
+
+def test_every_variant_builds_and_the_quick_set_covers_every_option():
+    from argparse import Namespace
+    from pathlib import Path
+
+    from benchmarks.bench_train import VARIANTS, variant_config
+
+    args = Namespace(quick=True, data=Path("data"), val_frames=1, steps=2, val_every=1, ckpt_every=1)
+    for name in VARIANTS:
+        variant_config(name, args)
+    keys = lambda d, pre="": {k2 for k, v in d.items() for k2 in (keys(v, pre + k + ".") if isinstance(v, dict) else {pre + k})}  # noqa: E731
+    assert set().union(*(keys(VARIANTS[n]) for n in VARIANTS)) == set().union(*(keys(VARIANTS[n]) for n in QUICK))
+
+
+def test_bench_train_quick_runs_variants_and_resumes(tmp_path):
     from benchmarks.bench_train import VARIANTS, main
 
-    args = ["--quick", "--steps", "2", "--val-every", "1", "--val-frames", "1", "--no-write",
+    args = ["--quick", "--steps", "2", "--val-every", "1", "--val-frames", "1", "--no-write", "--variants", ",".join(QUICK),
             "--runs", str(tmp_path / "runs"), "--data", str(tmp_path / "data"), "--results", str(tmp_path / "res")]
     res = main(args)
     names = [r[0] for r in res["rows"]]
     assert names[: len(VARIANTS)] == list(VARIANTS) and names[-1].startswith("voxel prior")
     for row in res["rows"][: len(VARIANTS)]:
+        if row[0] not in QUICK:
+            assert row[1] == "0" and row[4] == "no" and row[5] == "—"  # not trained: shown as such
+            continue
         assert row[1] == "2" and row[4] == "yes" and row[5] != "—" and row[6] != "—"
         assert row[11] != "—" and row[13] != "—"  # visible mIoU, mIoU with mean-colour images
     state = json.loads((tmp_path / "runs" / "gaussian" / "bench_state.json").read_text())
@@ -21,7 +44,7 @@ def test_bench_train_quick_runs_every_variant_and_resumes(tmp_path):
     assert result["steps"] == 2 and result["eval"]["frames"] == 2 and result["curve"]["val"]
     assert (tmp_path / "res" / "prior.json").exists()
     again = main(args + ["--steps", "3"])  # more steps: the finished runs continue from their checkpoints
-    assert all(r[1] == "3" for r in again["rows"][: len(VARIANTS)])
+    assert all(r[1] == "3" for r in again["rows"][: len(VARIANTS)] if r[0] in QUICK)
     assert "bench_train:start" in again["markdown"]
 
 
