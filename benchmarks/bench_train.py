@@ -55,33 +55,30 @@ if str(ROOT) not in sys.path:  # run as a script: make the project importable
     sys.path.insert(0, str(ROOT))
 import benchmarks._env  # noqa: E402,F401  (thread defaults before torch)
 from benchmarks._report import command_line, machine, machine_line, markers, write_section  # noqa: E402
+from quadtk.io.settings import nested_settings  # noqa: E402
 
 MARK_START, MARK_END = markers("bench_train")
-#: Each variant's settings over the common ones (``variant_config``): a ``model`` table over the
-#: ``tiny`` preset, and run settings (``seed``, ``visible_loss``, ...).
-VARIANTS = {
+#: Settings the image-plane variants share, by dotted path (``quadtk.io.settings.nested_settings``).
+EVIDENCE = {"model.ray_head.enabled": True, "model.anchors.placed": [6, 8], "model.anchors.placed_select": "evidence"}
+RESIDUAL = {"model.refine.residual": True}
+LAST = {"model.head.supervise_last": 1}
+#: Each variant's settings over the common ones (``variant_config``): keys of the ``model`` table
+#: over the ``tiny`` preset, and run settings (``seed``, ``visible_loss``, ...).
+VARIANTS = {name: nested_settings(dotted) for name, dotted in {
     "superquadric": {},
-    "gaussian": {"model": {"shape": "gaussian"}},
-    "no-prune-split": {"model": {"prune_split": {"k": 0}}},
-    "fit-loss": {"model": {"head": {"loss_kind": "fit"}}},
-    "rays": {"model": {"ray_head": {"enabled": True}}},
-    "rays-placed": {"model": {"ray_head": {"enabled": True}, "anchors": {"num": 168, "placed": [6, 12]}}},
-    "rays-evidence": {"model": {"ray_head": {"enabled": True},
-                                "anchors": {"placed": [6, 8], "placed_select": "evidence"}}},
+    "gaussian": {"model.shape": "gaussian"},
+    "no-prune-split": {"model.prune_split.k": 0},
+    "fit-loss": {"model.head.loss_kind": "fit"},
+    "rays": {"model.ray_head.enabled": True},
+    "rays-placed": {"model.ray_head.enabled": True, "model.anchors.num": 168, "model.anchors.placed": [6, 12]},
+    "rays-evidence": EVIDENCE,
     "visible-loss": {"visible_loss": True},
-    "residual-refine": {"model": {"refine": {"residual": True}}},
-    "rays-evidence-residual": {"model": {"ray_head": {"enabled": True}, "refine": {"residual": True},
-                                         "anchors": {"placed": [6, 8], "placed_select": "evidence"}}},
-    "rays-evidence-residual-last": {"model": {"ray_head": {"enabled": True}, "refine": {"residual": True},
-                                              "anchors": {"placed": [6, 8], "placed_select": "evidence"},
-                                              "head": {"supervise_last": 1}}},
-    "rays-evidence-residual-visible": {"model": {"ray_head": {"enabled": True}, "refine": {"residual": True},
-                                                 "anchors": {"placed": [6, 8], "placed_select": "evidence"}},
-                                       "visible_loss": True},
-    "rays-evidence-residual-last-432": {"model": {"ray_head": {"enabled": True}, "refine": {"residual": True},
-                                                  "anchors": {"placed": [6, 12], "placed_select": "evidence"},
-                                                  "head": {"supervise_last": 1}}},
-}
+    "residual-refine": RESIDUAL,
+    "rays-evidence-residual": {**EVIDENCE, **RESIDUAL},
+    "rays-evidence-residual-last": {**EVIDENCE, **RESIDUAL, **LAST},
+    "rays-evidence-residual-visible": {**EVIDENCE, **RESIDUAL, "visible_loss": True},
+    "rays-evidence-residual-last-432": {**EVIDENCE, **RESIDUAL, **LAST, "model.anchors.placed": [6, 12]},
+}.items()}
 QUICK_MODEL = {"image_size": [48, 96], "dim": 16, "ffn_dim": 32, "blocks": 1, "neck": {"channels": 16},
                "anchors": {"num": 40}, "attention": {"groups": 2}, "prune_split": {"k": 6, "extra_blocks": 1},
                "grid": {"origin": [-12.0, -12.0, -5.0], "voxel_size": [0.5, 0.5, 0.5], "shape": [48, 48, 16]}}
