@@ -22,7 +22,8 @@ Variants, all the ``tiny`` preset with the same P, steps and wall budget:
 - ``rays-evidence-residual-visible``: ``rays-evidence-residual`` with the occupancy loss on
   camera-visible voxels only;
 - ``rays-evidence-residual-last-432``: ``rays-evidence-residual-last`` with 432 placed anchors
-  (6 x 12 per camera's worth) instead of 288.
+  (6 x 12 per camera's worth) instead of 288; ``-seed1``: the same with seed 1 (the spread of
+  one recipe); ``-frozen1``: the same with the trunk's stem and first stage frozen (speed).
 
 Each variant trains in its own run folder (``--runs``, default ``out/bench_train``) until
 ``--steps`` steps (or only to step ``--stop-step`` of that schedule, so that variants trained on a
@@ -78,6 +79,9 @@ VARIANTS = {name: nested_settings(dotted) for name, dotted in {
     "rays-evidence-residual-last": {**EVIDENCE, **RESIDUAL, **LAST},
     "rays-evidence-residual-visible": {**EVIDENCE, **RESIDUAL, "visible_loss": True},
     "rays-evidence-residual-last-432": {**EVIDENCE, **RESIDUAL, **LAST, "model.anchors.placed": [6, 12]},
+    "rays-evidence-residual-last-432-seed1": {**EVIDENCE, **RESIDUAL, **LAST, "model.anchors.placed": [6, 12], "seed": 1},
+    "rays-evidence-residual-last-432-frozen1": {**EVIDENCE, **RESIDUAL, **LAST, "model.anchors.placed": [6, 12],
+                                                "model.backbone.frozen_stages": 1},
 }.items()}
 QUICK_MODEL = {"image_size": [48, 96], "dim": 16, "ffn_dim": 32, "blocks": 1, "neck": {"channels": 16},
                "anchors": {"num": 40}, "attention": {"groups": 2}, "prune_split": {"k": 6, "extra_blocks": 1},

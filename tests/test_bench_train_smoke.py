@@ -5,9 +5,9 @@ import json
 
 #: Variants the quick run trains: between them every option of the variants (shape, prune-split,
 #: loss kind, ray head, grid- and evidence-placed anchors, residual refine, one supervised block,
-#: visible loss); every variant's settings are checked to build.
+#: visible loss, a frozen trunk stage); every variant's settings are checked to build.
 QUICK = ("superquadric", "gaussian", "no-prune-split", "fit-loss", "rays-placed", "rays-evidence-residual-last",
-         "rays-evidence-residual-visible")
+         "rays-evidence-residual-visible", "rays-evidence-residual-last-432-frozen1")
 
 
 def test_every_variant_builds_and_the_quick_set_covers_every_option():
@@ -20,7 +20,8 @@ def test_every_variant_builds_and_the_quick_set_covers_every_option():
     for name in VARIANTS:
         variant_config(name, args)
     keys = lambda d, pre="": {k2 for k, v in d.items() for k2 in (keys(v, pre + k + ".") if isinstance(v, dict) else {pre + k})}  # noqa: E731
-    assert set().union(*(keys(VARIANTS[n]) for n in VARIANTS)) == set().union(*(keys(VARIANTS[n]) for n in QUICK))
+    every = set().union(*(keys(VARIANTS[n]) for n in VARIANTS)) - {"seed"}  # a seed has no code path of its own
+    assert every == set().union(*(keys(VARIANTS[n]) for n in QUICK))
 
 
 def test_bench_train_quick_runs_variants_and_resumes(tmp_path):
