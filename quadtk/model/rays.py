@@ -13,7 +13,7 @@ cross-entropy on the class where the ray hit something that is not noise).
 frame — with ``anchors.placed_select = "grid"`` the cell centres of an ``(h, w)`` grid per camera
 (as :func:`quadtk.core.rays.ray_grid`; the head's outputs and the image features are sampled
 bilinearly there), with ``"evidence"`` the pixels of the head's level chosen by
-:func:`select_rays` from what the head predicts — and on each ray one superquadric is put on the ray at
+:func:`select_rays` from what the head predicts — and one superquadric is put on each ray at
 the centre of its most likely depth bin (the farthest bin's end where "no hit" is most likely),
 clamped into the grid, with the predicted class distribution, semi-axes ``placed_scale``,
 identity rotation and the anchors' exponents and opacity. Its instance feature is a linear map
