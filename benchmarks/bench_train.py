@@ -2,28 +2,25 @@
 
     QUADTK_THREADS=2 .venv/bin/python -m benchmarks.bench_train            # resumes where it stopped
 
-Variants, all the ``tiny`` preset with the same P, steps and wall budget:
+Variants, all the tiny network with the paper's recipe (the ``tiny-paper`` preset) and the
+variant's options on top, the same steps and wall budget:
 
-- ``superquadric``: the preset (head loss, pruning-and-splitting k = 100);
-- ``gaussian``: eps1 = eps2 = 1 (the GaussianFormer-style baseline on the same code);
-- ``no-prune-split``: superquadrics with k = 0 (the blocks after the step still run);
-- ``fit-loss``: superquadrics trained with the fitting loss instead of the head loss;
-- ``rays``: the ray head's dense image-plane supervision (design §10.9) added to the loss;
-- ``rays-placed``: that, and 432 of the 600 anchors placed per frame on camera rays (6 x 12 per
-  camera) at the ray head's depths, the other 168 learned;
-- ``rays-evidence``: the ray head, the 600 learned anchors and 288 more placed per frame on the
-  rays the head sees most surely hit something (one per 2 m cell, objects and structure first);
-- ``visible-loss``: the occupancy loss on camera-visible voxels only;
-- ``residual-refine``: every block refines all attributes as residuals from a zero-initialised
-  output layer (``refine.residual``), so a new network starts from its anchors;
-- ``rays-evidence-residual``: ``rays-evidence`` with the residual refine;
-- ``rays-evidence-residual-last``: that, with only the last block supervised (one mixture
-  forward and backward less per step);
-- ``rays-evidence-residual-visible``: ``rays-evidence-residual`` with the occupancy loss on
-  camera-visible voxels only;
-- ``rays-evidence-residual-last-432``: ``rays-evidence-residual-last`` with 432 placed anchors
-  (6 x 12 per camera's worth) instead of 288; ``-seed1``: the same with seed 1 (the spread of
-  one recipe); ``-frozen1``: the same with the trunk's stem and first stage frozen (speed).
+- ``superquadric``: the paper's recipe (head loss, pruning-and-splitting k = 100), the baseline;
+  ``gaussian``: eps1 = eps2 = 1 (the GaussianFormer-style baseline on the same code);
+  ``no-prune-split``: superquadrics with k = 0 (the blocks after the step still run);
+  ``fit-loss``: the fitting loss instead of the head loss; ``superquadric-seed1``: seed 1;
+- each option of design §10 alone: ``rays`` (the ray head's dense image-plane supervision,
+  §10.9), ``rays-evidence`` (that, and 432 anchors placed per frame beside the 600 learned, on
+  the rays the head sees most surely hit something, one per 2 m cell, objects and structure first;
+  placement needs the ray head), ``residual-refine`` (every block refines all attributes as
+  residuals from a zero-initialised output layer, §10.6), ``last`` (only the last block
+  supervised), ``visible-loss`` (the occupancy loss on camera-visible voxels only);
+- ``recipe``: the best combination of the screening rounds (design §11.5) and the ``tiny``
+  preset's default: ray head, evidence-placed anchors, residual refine, the last block supervised;
+  ``recipe-seed1`` its second seed, and the paper's two ablations on it, two seeds each:
+  ``recipe-gaussian(-seed1)``, ``recipe-no-prune-split(-seed1)``;
+- kept for their options: ``rays-placed`` (432 of the 600 anchors placed on a regular grid of
+  rays, 6 x 12 per camera) and ``recipe-frozen1`` (the trunk's stem and first stage frozen).
 
 Each variant trains in its own run folder (``--runs``, default ``out/bench_train``) until
 ``--steps`` steps (or only to step ``--stop-step`` of that schedule, so that variants trained on a
@@ -37,7 +34,10 @@ at its target step (a variant stopped at an earlier ``--stop-step`` is shown as 
 step, and trains on from its run folder when named again). Finished variants are evaluated on every
 held-out validation frame (``quadtk.train.evaluate``: SurroundOcc IoU, mIoU, latency), and
 the **voxel prior** (each voxel's most frequent training label; no images) is scored on the
-same frames. Below the table, the periodic validations (``--val-every`` steps, the first
+same frames. The table shows the variants named in the call and those with a result or a run
+folder (``--results`` / ``--runs``); ``--section`` picks the BENCHMARKS.md section (the two-hour
+runs of the paper's recipe are section ``bench_train_2h``, their results in
+``benchmarks/results/bench_train_2h/``). Below the table, the periodic validations (``--val-every`` steps, the first
 ``--val-frames`` held-out frames) of every variant side by side. The table goes between ``<!-- bench_train:start -->`` and
 ``<!-- bench_train:end -->`` of BENCHMARKS.md, the learning curves to ``docs/train_curves.png``.
 """
@@ -58,30 +58,42 @@ import benchmarks._env  # noqa: E402,F401  (thread defaults before torch)
 from benchmarks._report import command_line, machine, machine_line, markers, write_section  # noqa: E402
 from quadtk.io.settings import nested_settings  # noqa: E402
 
-MARK_START, MARK_END = markers("bench_train")
-#: Settings the image-plane variants share, by dotted path (``quadtk.io.settings.nested_settings``).
-EVIDENCE = {"model.ray_head.enabled": True, "model.anchors.placed": [6, 8], "model.anchors.placed_select": "evidence"}
+#: The paper's recipe on the tiny network (the ``tiny-paper`` preset): the base of every variant,
+#: so that the variants do not change when the ``tiny`` preset does.
+PAPER = {"model.preset": "tiny-paper"}
+#: Options by dotted path (``quadtk.io.settings.nested_settings``).
+RAYS = {"model.ray_head.enabled": True}
+EVIDENCE = {**RAYS, "model.anchors.placed": [6, 12], "model.anchors.placed_select": "evidence"}
 RESIDUAL = {"model.refine.residual": True}
 LAST = {"model.head.supervise_last": 1}
+#: The best recipe of the screening rounds (design §11.5): ray head, 432 evidence-placed anchors
+#: beside the 600 learned, residual refine, the last block supervised.
+RECIPE = {**EVIDENCE, **RESIDUAL, **LAST}
 #: Each variant's settings over the common ones (``variant_config``): keys of the ``model`` table
-#: over the ``tiny`` preset, and run settings (``seed``, ``visible_loss``, ...).
-VARIANTS = {name: nested_settings(dotted) for name, dotted in {
+#: (its ``preset`` too) and run settings (``seed``, ``visible_loss``, ...).
+VARIANTS = {name: nested_settings({**PAPER, **dotted}) for name, dotted in {
+    # the paper's recipe and its ablations (the two-hour table)
     "superquadric": {},
     "gaussian": {"model.shape": "gaussian"},
     "no-prune-split": {"model.prune_split.k": 0},
     "fit-loss": {"model.head.loss_kind": "fit"},
-    "rays": {"model.ray_head.enabled": True},
-    "rays-placed": {"model.ray_head.enabled": True, "model.anchors.num": 168, "model.anchors.placed": [6, 12]},
+    # each option alone on the paper's recipe
+    "rays": RAYS,
     "rays-evidence": EVIDENCE,
-    "visible-loss": {"visible_loss": True},
     "residual-refine": RESIDUAL,
-    "rays-evidence-residual": {**EVIDENCE, **RESIDUAL},
-    "rays-evidence-residual-last": {**EVIDENCE, **RESIDUAL, **LAST},
-    "rays-evidence-residual-visible": {**EVIDENCE, **RESIDUAL, "visible_loss": True},
-    "rays-evidence-residual-last-432": {**EVIDENCE, **RESIDUAL, **LAST, "model.anchors.placed": [6, 12]},
-    "rays-evidence-residual-last-432-seed1": {**EVIDENCE, **RESIDUAL, **LAST, "model.anchors.placed": [6, 12], "seed": 1},
-    "rays-evidence-residual-last-432-frozen1": {**EVIDENCE, **RESIDUAL, **LAST, "model.anchors.placed": [6, 12],
-                                                "model.backbone.frozen_stages": 1},
+    "last": LAST,
+    "visible-loss": {"visible_loss": True},
+    # the best recipe, a second seed, and the paper's two ablations on it (two seeds each)
+    "recipe": RECIPE,
+    "recipe-seed1": {**RECIPE, "seed": 1},
+    "recipe-gaussian": {**RECIPE, "model.shape": "gaussian"},
+    "recipe-gaussian-seed1": {**RECIPE, "model.shape": "gaussian", "seed": 1},
+    "recipe-no-prune-split": {**RECIPE, "model.prune_split.k": 0},
+    "recipe-no-prune-split-seed1": {**RECIPE, "model.prune_split.k": 0, "seed": 1},
+    "superquadric-seed1": {"seed": 1},
+    # screening leftovers kept for their options: grid-placed anchors, a frozen trunk stage
+    "rays-placed": {**RAYS, "model.anchors.num": 168, "model.anchors.placed": [6, 12]},
+    "recipe-frozen1": {**RECIPE, "model.backbone.frozen_stages": 1},
 }.items()}
 QUICK_MODEL = {"image_size": [48, 96], "dim": 16, "ffn_dim": 32, "blocks": 1, "neck": {"channels": 16},
                "anchors": {"num": 40}, "attention": {"groups": 2}, "prune_split": {"k": 6, "extra_blocks": 1},
@@ -92,7 +104,7 @@ def variant_config(name: str, args):
     from quadtk.io.settings import merge_settings
     from quadtk.train import TrainConfig
 
-    model = {"preset": "tiny", **(QUICK_MODEL if args.quick else {})}
+    model = {"preset": "tiny-paper", **(QUICK_MODEL if args.quick else {})}
     data = {"synth_root": str(args.data), "val_frames": args.val_frames}
     if args.quick:
         data.update(synth_train=4, synth_val=2)
@@ -327,7 +339,7 @@ def val_table(curve: dict) -> list[str]:
     """The periodic validations side by side: one row per step, ``mIoU / IoU`` per variant (the
     same held-out frames at the same steps, so variants that stopped at different steps still
     compare where they overlap)."""
-    names = [n for n in VARIANTS if curve.get(n, {}).get("val")]
+    names = [n for n in curve if curve[n].get("val")]
     if not names:
         return []
     at = {n: {s: (m, i) for s, m, i in curve[n]["val"]} for n in names}
@@ -349,9 +361,15 @@ def _scores(ev: dict | None) -> list[str]:
             _f(vis.get("iou")), _f(vis.get("miou")), _f(ev.get("miou_mean_colour"))]
 
 
+def shown(args, states: dict) -> list[str]:
+    """The variants of the table: those named in this call and those with a result or a run folder
+    that has trained (so a table shows its own rows, not every variant ever defined)."""
+    return [n for n in VARIANTS if n in args.names or states.get(n, {}).get("step")]
+
+
 def report(args, info, states, evals, prior, cmd, curve: dict | None = None) -> tuple[list[list[str]], str]:
     rows = []
-    for name in VARIANTS:
+    for name in shown(args, states):
         st, ev = states.get(name, {}), evals.get(name)
         per_step = st.get("train_seconds", 0) / st["step"] if st.get("step") else None
         rows.append([name, str(st.get("step", 0)), f"{st.get('train_seconds', 0) / 60:.1f}", _f(per_step, 2),
@@ -361,13 +379,15 @@ def report(args, info, states, evals, prior, cmd, curve: dict | None = None) -> 
     headers = ["variant", "steps", "train min", "s/step", "finished", "IoU", "mIoU", *SHOWN_CLASSES,
                "visible IoU", "visible mIoU", "mIoU, mean-colour images", "eval s/frame"]
     date = _dt.datetime.now().strftime("%Y-%m-%d %H:%M")
+    start, end = markers(args.section)
     lines = [
-        MARK_START,
+        start,
         f"## Training the tiny network (`benchmarks/bench_train.py`, {date})",
         "",
         machine_line(info) + " Synthetic dataset (`quadtk synth` defaults: "
         f"{args.train_frames} train frames seed 0, {args.val_frames_total} held-out val frames seed 1, 224x400 images "
-        f"resized to the preset's 112x200). Every variant: `tiny` preset (P = 600), a {args.steps}-step schedule"
+        f"resized to the preset's 112x200). Every variant: the paper's recipe on the tiny network (`tiny-paper` preset, "
+        f"P = 600 learned primitives) with the variant's options on top, a {args.steps}-step schedule"
         + (f" trained to step {args.stop_step}" if args.stop_step else "")
         + f", at most {args.budget:.0f} min of training; scores of the last checkpoint on all held-out frames (SurroundOcc IoU and "
         "mIoU over classes 1-16); eval s/frame = median inference latency, batch 1, warm.",
@@ -378,11 +398,11 @@ def report(args, info, states, evals, prior, cmd, curve: dict | None = None) -> 
         "|" + "---|" * len(headers),
         *("| " + " | ".join(r) + " |" for r in rows),
         "",
-        "Learning curves: `docs/train_curves.png`.",
+        f"Learning curves: `docs/{args.curves.name}`.",
         *(["", f"Validation during training (mIoU / IoU on the first {args.val_frames or args.val_frames_total} "
                "held-out frames, every variant at the same steps):", "", *vt] if (vt := val_table(curve or {})) else []),
         *([""] + [f"- {n}" for n in args.note] if args.note else []),
-        MARK_END,
+        end,
     ]
     return rows, "\n".join(lines)
 
@@ -406,6 +426,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--quick", action="store_true", help="micro network, 4 + 2 frames (smoke test)")
     ap.add_argument("--no-write", action="store_true", help="do not update BENCHMARKS.md or the plot")
     ap.add_argument("--output", type=Path, default=ROOT / "BENCHMARKS.md")
+    ap.add_argument("--section", default="bench_train",
+                    help="the BENCHMARKS.md section the table goes to (default bench_train; its curves go to "
+                         "docs/train_curves.png, another section's to docs/<section>_curves.png)")
     ap.add_argument("--note", action="append", default=[], help="a line added to the section (how the run went)")
     ap.add_argument("--bev", default="", help="variants whose prediction of held-out frame 0 docs/train_bev.png shows "
                                               "beside its ground truth (bird's-eye view), e.g. superquadric,rays-placed")
@@ -414,6 +437,8 @@ def main(argv=None) -> dict:
     for n in names:
         if n not in VARIANTS:
             ap.error(f"unknown variant {n!r}; known: {', '.join(VARIANTS)}")
+    args.names = names
+    args.curves = ROOT / "docs" / ("train_curves.png" if args.section == "bench_train" else f"{args.section}_curves.png")
     args.train_frames, args.val_frames_total = (4, 2) if args.quick else (200, 50)
     from rich.console import Console
 
@@ -444,14 +469,14 @@ def main(argv=None) -> dict:
             continue
         args_shown.append(a)
     cmd = command_line("benchmarks.bench_train", args_shown, info["threads"])
-    curve = curves(args)  # read once: the table and the plot show the same curves
+    curve = {n: c for n, c in curves(args).items() if n in shown(args, states)}  # the table and the plot: the same
     rows, md = report(args, info, states, evals, prior, cmd, curve)
     for r in rows:
         console.print(" | ".join(r))
     if not args.no_write:
-        plot(curve, prior, ROOT / "docs" / "train_curves.png", args.val_frames, args.val_frames_total)
-        write_section(args.output, "bench_train", md)
-        console.print(f"wrote {args.output} and docs/train_curves.png")
+        plot(curve, prior, args.curves, args.val_frames, args.val_frames_total)
+        write_section(args.output, args.section, md)
+        console.print(f"wrote {args.output} and {args.curves.relative_to(ROOT)}")
         if args.bev and bev_figure(args, [n for n in args.bev.split(",") if n], ROOT / "docs" / "train_bev.png"):
             console.print("wrote docs/train_bev.png")
     return {"rows": rows, "markdown": md, "states": states, "evals": evals, "prior": prior}

@@ -46,7 +46,7 @@ def build_config(config: Path | None = None, **options):
 
 
 def train_command(
-    preset: Annotated[Optional[str], typer.Option(help="Model preset: tiny, nuscenes-1600, nuscenes-6400, nuscenes-12800 (default: the --config file's model.preset, else tiny); wins over the file's.")] = None,
+    preset: Annotated[Optional[str], typer.Option(help="Model preset: tiny, tiny-paper (the paper's recipe on the tiny network), nuscenes-1600, nuscenes-6400, nuscenes-12800 (default: the --config file's model.preset, else tiny); wins over the file's.")] = None,
     config: Annotated[Optional[Path], typer.Option(help="TOML/JSON settings file, its train table: over the preset, under the options given here.")] = None,
     data: Annotated[Optional[Path], typer.Option(help="Training info pickle (or a folder with synth_infos_train.pkl); default: synthetic data.")] = None,
     val_data: Annotated[Optional[Path], typer.Option("--val-data", help="Validation info pickle (default: the train one with 'train' -> 'val').")] = None,

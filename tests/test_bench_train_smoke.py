@@ -6,8 +6,8 @@ import json
 #: Variants the quick run trains: between them every option of the variants (shape, prune-split,
 #: loss kind, ray head, grid- and evidence-placed anchors, residual refine, one supervised block,
 #: visible loss, a frozen trunk stage); every variant's settings are checked to build.
-QUICK = ("superquadric", "gaussian", "no-prune-split", "fit-loss", "rays-placed", "rays-evidence-residual-last",
-         "rays-evidence-residual-visible", "rays-evidence-residual-last-432-frozen1")
+QUICK = ("superquadric", "gaussian", "no-prune-split", "fit-loss", "visible-loss", "recipe", "rays-placed",
+         "recipe-frozen1")
 
 
 def test_every_variant_builds_and_the_quick_set_covers_every_option():
@@ -31,11 +31,8 @@ def test_bench_train_quick_runs_variants_and_resumes(tmp_path):
             "--runs", str(tmp_path / "runs"), "--data", str(tmp_path / "data"), "--results", str(tmp_path / "res")]
     res = main(args)
     names = [r[0] for r in res["rows"]]
-    assert names[: len(VARIANTS)] == list(VARIANTS) and names[-1].startswith("voxel prior")
-    for row in res["rows"][: len(VARIANTS)]:
-        if row[0] not in QUICK:
-            assert row[1] == "0" and row[4] == "no" and row[5] == "—"  # not trained: shown as such
-            continue
+    assert names[:-1] == [n for n in VARIANTS if n in QUICK] and names[-1].startswith("voxel prior")  # untrained: not shown
+    for row in res["rows"][:-1]:
         assert row[1] == "2" and row[4] == "yes" and row[5] != "—" and row[6] != "—"
         assert row[11] != "—" and row[13] != "—"  # visible mIoU, mIoU with mean-colour images
     state = json.loads((tmp_path / "runs" / "gaussian" / "bench_state.json").read_text())
@@ -45,7 +42,7 @@ def test_bench_train_quick_runs_variants_and_resumes(tmp_path):
     assert result["steps"] == 2 and result["eval"]["frames"] == 2 and result["curve"]["val"]
     assert (tmp_path / "res" / "prior.json").exists()
     again = main(args + ["--steps", "3"])  # more steps: the finished runs continue from their checkpoints
-    assert all(r[1] == "3" for r in again["rows"][: len(VARIANTS)] if r[0] in QUICK)
+    assert all(r[1] == "3" for r in again["rows"][:-1])
     assert "bench_train:start" in again["markdown"]
 
 
@@ -55,7 +52,7 @@ def test_bench_train_stop_step_ends_inside_the_schedule(tmp_path):
     args = ["--quick", "--variants", "gaussian", "--steps", "3", "--stop-step", "2", "--val-every", "1",
             "--val-frames", "1", "--no-write", "--runs", str(tmp_path / "runs"), "--data", str(tmp_path / "data"),
             "--results", str(tmp_path / "res")]
-    row = main(args)["rows"][1]
+    row = main(args)["rows"][0]
     assert row[0] == "gaussian" and row[1] == "2" and row[4] == "yes"
     result = json.loads((tmp_path / "res" / "gaussian.json").read_text())
     assert result["steps"] == 3 and result["stop_step"] == 2 and result["step"] == 2
@@ -68,10 +65,10 @@ def test_bench_train_a_shorter_result_is_shown_unfinished_and_trains_on(tmp_path
               "--runs", str(tmp_path / "runs"), "--data", str(tmp_path / "data"), "--results", str(tmp_path / "res")]
     main(common + ["--variants", "gaussian", "--stop-step", "1"])
     shown = main(common + ["--variants", "", "--stop-step", "3"])  # the report alone: nothing trains
-    row = shown["rows"][1]
+    row = shown["rows"][0]
     assert row[0] == "gaussian" and row[1] == "1" and row[4] == "no" and row[6] != "—"
     assert "| step | gaussian |" in shown["markdown"] and "| 1 | " in shown["markdown"]
-    on = main(common + ["--variants", "gaussian", "--stop-step", "3"])["rows"][1]  # continues from step 1
+    on = main(common + ["--variants", "gaussian", "--stop-step", "3"])["rows"][0]  # continues from step 1
     assert on[1] == "3" and on[4] == "yes"
     result = json.loads((tmp_path / "res" / "gaussian.json").read_text())
     assert result["step"] == 3 and [s for s, _, _ in result["curve"]["val"]] == [1, 2, 3]

@@ -15,8 +15,8 @@ H, W = 48, 96
 
 
 def micro(shape="superquadric", **over):
-    """The tiny preset shrunk further so that a test step takes a fraction of a second."""
-    d = {"preset": "tiny", "shape": shape, "image_size": [H, W], "dim": 16, "ffn_dim": 32, "blocks": 1,
+    """The paper's recipe on the tiny network (``tiny-paper``) shrunk further so that a test step takes a fraction of a second."""
+    d = {"preset": "tiny-paper", "shape": shape, "image_size": [H, W], "dim": 16, "ffn_dim": 32, "blocks": 1,
          "neck": {"channels": 16}, "anchors": {"num": 40, "scale": 1.0}, "attention": {"groups": 2},
          "prune_split": {"k": 6, "extra_blocks": 1}, "grid": GRID.to_dict()}
     d.update(over)

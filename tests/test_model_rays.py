@@ -83,6 +83,20 @@ def test_rays_are_chosen_one_per_cell_by_score_then_the_others():
         select_rays(score, points, grid, cell=2.0, count=6)
 
 
+def test_level_size_is_the_feature_maps_and_too_many_evidence_anchors_are_refused_in_the_settings():
+    import pytest
+
+    for size in ((48, 96), (50, 70)):
+        cfg = micro(image_size=list(size), neck={"channels": 16, "extra_levels": 1})
+        maps = QuadricFormer(cfg).image_features(torch.zeros(1, 1, 3, *size))
+        assert [tuple(m.shape[-2:]) for m in maps] == [cfg.level_size(level) for level in range(len(maps))]
+    assert micro(ray_head=RAYS, anchors={"placed": [6, 12], "placed_select": "evidence"}).level_size(0) == (6, 12)
+    with pytest.raises(ValueError, match=r"anchors.placed 6 x 13 asks for more anchors per camera than the ray "
+                                         r"head's level 0 has pixels \(6 x 12"):
+        micro(ray_head=RAYS, anchors={"placed": [6, 13], "placed_select": "evidence"})
+    micro(ray_head=RAYS, anchors={"placed": [6, 13]})  # a grid of rays may be finer than the level
+
+
 def test_evidence_placed_anchors_sit_on_the_head_pixels_that_see_a_hit():
     torch.manual_seed(0)
     model = rays_model(placed=(1, 2), anchor_over={"placed_select": "evidence", "placed_cell": 1.0}).eval()

@@ -4,8 +4,14 @@ A :class:`ModelConfig` holds the scene the whole network works in (the voxel ``g
 activation ``ranges`` of the primitives' attributes) and one dataclass per part (backbone, neck,
 anchors, attention, sparse convolution, refine, pruning-and-splitting, head, ray head). Presets (:data:`PRESETS`, :func:`preset`):
 
-- ``tiny``: ResNet-18 trunk, 112x200 images, 600 primitives, 64 channels, 2 + 2 blocks — trains
-  on 2 CPU threads on the synthetic dataset (see BENCHMARKS.md, ``bench_model``).
+- ``tiny``: ResNet-18 trunk, 112x200 images, 600 learned primitives, 64 channels, 2 + 2 blocks,
+  with what makes it learn from its images in CPU hours (design §10, measured in BENCHMARKS.md,
+  ``bench_train``): the ray head's dense image-plane supervision, 432 more primitives placed per
+  frame on the rays it sees hit something (``anchors.placed = (6, 12)``, ``placed_select =
+  "evidence"``), residual refinement, and only the last block supervised.
+- ``tiny-paper``: the same network with the paper's recipe (no ray head, learned anchors only,
+  attributes re-predicted by every block, the last two blocks supervised) — the baseline of
+  ``bench_train``.
 - ``nuscenes-1600``, ``nuscenes-6400``, ``nuscenes-12800``: the paper's settings — ResNet-101
   with modulated deformable convolution in stages 3-4 (stem, first stage and BN frozen),
   864x1600 images, FPN with 128 channels on C3-C5 plus one extra level, 4 blocks, then
@@ -336,6 +342,18 @@ class ModelConfig:
                 "anchors.placed needs ray_head.enabled (the placed anchors sit at its predicted depths)")
         require(self.head.supervise_last <= self.num_blocks,
                f"head.supervise_last ({self.head.supervise_last}) exceeds the {self.num_blocks} blocks")
+        if self.anchors.placed_select == "evidence" and max(self.anchors.placed) > 0:
+            (h, w), (lh, lw) = self.anchors.placed, self.level_size(self.ray_head.level)
+            require(h * w <= lh * lw, f"anchors.placed {h} x {w} asks for more anchors per camera than the ray head's "
+                                      f"level {self.ray_head.level} has pixels ({lh} x {lw} at image_size {tuple(self.image_size)})")
+
+    def level_size(self, level: int) -> tuple[int, int]:
+        """``(h, w)`` of pyramid level ``level`` (stride 8 x 2**level): every stride-2 layer of the
+        trunk and of the extra levels pads so that it halves rounding up."""
+        size = tuple(self.image_size)
+        for _ in range(3 + level):
+            size = tuple(-(-n // 2) for n in size)
+        return size
 
     @property
     def num_blocks(self) -> int:
@@ -373,7 +391,7 @@ class ModelConfig:
             raise type(e)(f"{path}: {e}") from None
 
 
-def _tiny() -> ModelConfig:
+def _tiny_paper() -> ModelConfig:
     return ModelConfig(
         shape="superquadric",
         image_size=(112, 200),
@@ -390,6 +408,16 @@ def _tiny() -> ModelConfig:
     )
 
 
+def _tiny() -> ModelConfig:
+    paper = _tiny_paper()
+    return paper.replace(
+        ray_head=RayHeadConfig(enabled=True),
+        anchors=replace(paper.anchors, placed=(6, 12), placed_select="evidence"),
+        refine=replace(paper.refine, residual=True),
+        head=replace(paper.head, supervise_last=1),
+    )
+
+
 def _nuscenes(p: int) -> ModelConfig:
     scale_max = 2.5 if p >= 12800 else 3.2
     return ModelConfig(
@@ -401,6 +429,7 @@ def _nuscenes(p: int) -> ModelConfig:
 
 PRESETS = {
     "tiny": _tiny,
+    "tiny-paper": _tiny_paper,
     "nuscenes-1600": lambda: _nuscenes(1600),
     "nuscenes-6400": lambda: _nuscenes(6400),
     "nuscenes-12800": lambda: _nuscenes(12800),
