@@ -66,6 +66,7 @@ RAYS = {"model.ray_head.enabled": True}
 EVIDENCE = {**RAYS, "model.anchors.placed": [6, 12], "model.anchors.placed_select": "evidence"}
 RESIDUAL = {"model.refine.residual": True}
 LAST = {"model.head.supervise_last": 1}
+PRIOR = {"model.anchors.init": "prior"}
 #: The best recipe of the screening rounds (design §11.5): ray head, 432 evidence-placed anchors
 #: beside the 600 learned, residual refine, the last block supervised.
 RECIPE = {**EVIDENCE, **RESIDUAL, **LAST}
@@ -94,6 +95,13 @@ VARIANTS = {name: nested_settings({**PAPER, **dotted}) for name, dotted in {
     # screening leftovers kept for their options: grid-placed anchors, a frozen trunk stage
     "rays-placed": {**RAYS, "model.anchors.num": 168, "model.anchors.placed": [6, 12]},
     "recipe-frozen1": {**RECIPE, "model.backbone.frozen_stages": 1},
+    # the recipe with its learned anchors fitted to the training set's voxel prior, and the same ablations
+    "recipe-prior": {**RECIPE, **PRIOR},
+    "recipe-prior-seed1": {**RECIPE, **PRIOR, "seed": 1},
+    "recipe-prior-gaussian": {**RECIPE, **PRIOR, "model.shape": "gaussian"},
+    "recipe-prior-gaussian-seed1": {**RECIPE, **PRIOR, "model.shape": "gaussian", "seed": 1},
+    "recipe-prior-no-prune-split": {**RECIPE, **PRIOR, "model.prune_split.k": 0},
+    "recipe-prior-no-prune-split-seed1": {**RECIPE, **PRIOR, "model.prune_split.k": 0, "seed": 1},
 }.items()}
 QUICK_MODEL = {"image_size": [48, 96], "dim": 16, "ffn_dim": 32, "blocks": 1, "neck": {"channels": 16},
                "anchors": {"num": 40}, "attention": {"groups": 2}, "prune_split": {"k": 6, "extra_blocks": 1},

@@ -5,8 +5,8 @@ import json
 
 #: Variants the quick run trains: between them every option of the variants (shape, prune-split,
 #: loss kind, ray head, grid- and evidence-placed anchors, residual refine, one supervised block,
-#: visible loss, a frozen trunk stage); every variant's settings are checked to build.
-QUICK = ("superquadric", "gaussian", "no-prune-split", "fit-loss", "visible-loss", "recipe", "rays-placed",
+#: visible loss, a frozen trunk stage, anchors fitted to the voxel prior); every variant's settings are checked to build.
+QUICK = ("superquadric", "gaussian", "no-prune-split", "fit-loss", "visible-loss", "recipe-prior", "rays-placed",
          "recipe-frozen1")
 
 

@@ -24,7 +24,7 @@ ALLOWED = {
     "export": {"core", "io", "ops"},
     "fit": {"core", "data", "io", "losses", "metrics", "ops", "parallel"},
     "model": {"core", "io", "losses", "ops"},
-    "train": {"(top)", "core", "data", "io", "metrics", "model", "ops", "parallel"},
+    "train": {"(top)", "core", "data", "fit", "io", "metrics", "model", "ops", "parallel"},
     "__init__": {"core", "ops"},
 }
 

@@ -1,6 +1,6 @@
 """The learnable initial superquadrics (anchors) and their instance features.
 
-Two initialisations (:class:`~quadtk.model.config.AnchorConfig`):
+Three initialisations (:class:`~quadtk.model.config.AnchorConfig`):
 
 - ``uniform``: means uniform in the grid (seeded), semi-axes ``scale``, identity rotation,
   opacity ``opacity``, exponents ``eps``, random class logits — the reference's anchors;
@@ -9,6 +9,8 @@ Two initialisations (:class:`~quadtk.model.config.AnchorConfig`):
   ``num = 0`` P is the file's; otherwise the file is **resampled** to P: the P with the largest
   opacity x volume are kept when it has more, and when it has fewer the largest are split along
   their longest axis (:mod:`quadtk.model.prune_split`) until there are P.
+- ``prior``: the same from the fit of the training set's voxel prior that the training run makes
+  and caches (:mod:`quadtk.train.prior`; its path is ``file``).
 
 The anchors are stored as raw parameters (:func:`quadtk.core.deactivate` with the model's
 ranges; attributes outside the ranges are clamped just inside) and activated on every forward.
@@ -83,7 +85,10 @@ class Anchors(nn.Module):
                  num_classes: int = NUM_SEMANTIC):
         super().__init__()
         self.grid, self.ranges, self.gaussian = grid, ranges, gaussian
-        init = file_anchors(cfg, grid, num_classes) if cfg.init == "file" else uniform_anchors(cfg, grid, num_classes)
+        if cfg.init == "prior" and not cfg.file:
+            raise ValueError("anchors.init = 'prior' needs the prior's fit: quadtk.train.train makes it "
+                             "(quadtk.train.prior.prior_anchors) and names it in anchors.file")
+        init = file_anchors(cfg, grid, num_classes) if cfg.init in ("file", "prior") else uniform_anchors(cfg, grid, num_classes)
         raw = deactivate(init, grid, ranges)
         self._learned = tuple(name for name in _RAW if not (gaussian and name == "eps"))
         for name in self._learned:

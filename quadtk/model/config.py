@@ -36,7 +36,7 @@ from ..ops.mixture import BACKENDS
 RESNET_DEPTHS = (18, 34, 50, 101)
 SPARSE_IMPLS = ("auto", "torch", "spconv")
 PRUNE_CRITERIA = ("volume", "opacity_volume")
-ANCHOR_INITS = ("uniform", "file")
+ANCHOR_INITS = ("uniform", "file", "prior")
 #: How the rays of the placed anchors are chosen (:attr:`AnchorConfig.placed_select`).
 PLACED_SELECTS = ("grid", "evidence")
 
@@ -99,8 +99,11 @@ class AnchorConfig:
 
     Attributes:
         num: number of primitives P (``init="file"``: the file is resampled to P; 0 = the file's P).
-        init: ``uniform`` (positions uniform in the grid) or ``file`` (a primitives file).
-        file: the primitives file for ``init="file"`` (e.g. ``quadtk fit`` output).
+        init: ``uniform`` (positions uniform in the grid), ``file`` (a primitives file) or
+            ``prior`` (a fit of the training set's voxel prior, made and cached by
+            :func:`quadtk.train.train`: :mod:`quadtk.train.prior`).
+        file: the primitives file for ``init="file"`` (e.g. ``quadtk fit`` output); for
+            ``init="prior"`` the cached fit, filled in by the training run.
         scale: initial semi-axes in metres (uniform init).
         eps: initial exponents eps1 = eps2 (uniform init).
         opacity: initial opacity (uniform init).

@@ -93,17 +93,26 @@ def train(cfg: TrainConfig, run_dir, *, resume=None, until_step: int | None = No
     t_start = time.perf_counter()
     dist = setup(cfg.device)
     try:
-        trainer = _Trainer(resolve_model_config(cfg), Path(run_dir), dist, resume, on_step,
-                           log if dist.main else (lambda m: None))
+        say = log if dist.main else (lambda m: None)
+        trainer = _Trainer(resolve_model_config(cfg, say), Path(run_dir), dist, resume, on_step, say)
         end = cfg.steps if until_step is None else min(cfg.steps, max(trainer.progress.step, until_step))
         return trainer.run(Leave(end, time_limit_s, t_start, dist), t_start)
     finally:
         teardown(dist)
 
 
-def resolve_model_config(cfg: TrainConfig) -> TrainConfig:
-    """Fill in what the settings leave to the data: the anchors' P when read from a file (``num = 0``)."""
+def resolve_model_config(cfg: TrainConfig, log: Callable[[str], None] = print) -> TrainConfig:
+    """Fill in what the settings leave to the data: the anchors' P when read from a file (``num = 0``);
+    with ``anchors.init = "prior"`` and no ``anchors.file``, the cached fit of the training frames'
+    voxel prior (made now when missing, :mod:`quadtk.train.prior`)."""
     a = cfg.model.anchors
+    if a.init == "prior" and not a.file:
+        from .frames import resolve_splits
+        from .prior import prior_anchors
+
+        train_infos, _ = resolve_splits(cfg.data, cfg.model.grid, log=log)
+        path = prior_anchors(train_infos, cfg.data, cfg.model, log=log)
+        cfg = replace(cfg, model=replace(cfg.model, anchors=replace(a, file=str(path))))
     if a.init == "file" and a.num == 0:
         from ..io import load_primitives
 
