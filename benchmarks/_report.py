@@ -146,7 +146,8 @@ def machine_line(info: dict) -> str:
 
 def command_line(module: str, argv, threads: int) -> str:
     """The shell command that reruns a benchmark: ``QUADTK_THREADS=T .venv/bin/python -m MODULE ARGS``."""
+    import shlex
     import sys
 
     args = list(argv) if argv is not None else sys.argv[1:]
-    return f"QUADTK_THREADS={threads} .venv/bin/python -m {module}" + ("" if not args else " " + " ".join(args))
+    return f"QUADTK_THREADS={threads} .venv/bin/python -m {module}" + ("" if not args else " " + shlex.join(args))

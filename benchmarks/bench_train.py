@@ -288,12 +288,15 @@ def plot(curve: dict, prior: dict | None, path: Path, val_frames: int = 0, all_f
     import matplotlib.pyplot as plt
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
-    for name, c in curve.items():
+    tab20 = plt.get_cmap("tab20").colors
+    colours = tab20[0::2] + tab20[1::2]  # one colour each for up to 20 variants, the strong ones first
+    for i, (name, c) in enumerate(curve.items()):
+        style = {"color": colours[i % len(colours)], "ls": "-" if i < len(colours) else "--"}
         if c["loss"]:
-            a.plot(*zip(*c["loss"]), label=name + (" (its own loss)" if _other_loss(name) else ""), lw=1)
+            a.plot(*zip(*c["loss"]), label=name + (" (its own loss)" if _other_loss(name) else ""), lw=1, **style)
         if c["val"]:
             steps, miou, _ = zip(*c["val"])
-            b.plot(steps, miou, marker="o", ms=3, label=name)
+            b.plot(steps, miou, marker="o", ms=3, label=name, **style)
     if prior:
         b.axhline(prior["miou"], color="grey", ls="--", lw=1, label="voxel prior" + (f" ({all_frames} frames)" if all_frames else ""))
     a.set(xlabel="step", ylabel="training loss", yscale="log", title="training loss (10-step records)")

@@ -360,3 +360,17 @@ def test_prior_anchors_are_fitted_once_cached_next_to_the_infos_and_resume(small
     assert rest.step == 2 and first.step == 1 and cache.stat().st_mtime_ns == stamp
     assert not any("fitting" in m for m in said)
     cache.unlink()  # the module's other tests build their own runs from the same data
+
+
+def test_stored_settings_without_the_newer_options_read_with_them_off():
+    """Run settings written before ``tiny`` took the ray head, placed anchors and residual refine
+    lack those keys: read as stored settings they are off (what those runs trained with), while a
+    user's settings file without them gets today's ``tiny``."""
+    from quadtk.model import preset
+
+    cfg = TrainConfig(model=preset("tiny-paper"))
+    old = cfg.to_dict()
+    del old["model"]["ray_head"], old["model"]["refine"]["residual"], old["model"]["anchors"]["placed"]
+    assert TrainConfig.from_stored(old) == cfg
+    mine = TrainConfig.from_dict(old).model
+    assert mine.refine.residual and mine.ray_head.enabled and mine.anchors.placed == (6, 12)

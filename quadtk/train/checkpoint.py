@@ -125,7 +125,7 @@ def load_checkpoint(path, map_location="cpu") -> dict:
         if key not in data:
             raise CheckpointError(f"{p}: checkpoint has no {key!r} entry")
     try:
-        data["train_config"] = TrainConfig.from_dict(data["config"])
+        data["train_config"] = TrainConfig.from_stored(data["config"])
     except ValueError as e:
         raise CheckpointError(f"{p}: its settings cannot be read ({e})") from None
     return data

@@ -35,6 +35,11 @@ RESUMABLE_CHANGES = ("steps", "val_every", "ckpt_every", "log_every", "keep_chec
                      "data.val_frames", "device")
 #: The model preset of a run whose settings name none.
 DEFAULT_PRESET = "tiny"
+#: The base of **stored** run settings (a run folder's ``config.json``, a checkpoint's settings)
+#: for keys they lack: what ``tiny`` was before it took the options of design §11.5. Stored
+#: settings are complete for their version; a key added since (``refine.residual``,
+#: ``ray_head``, ``anchors.placed``, ...) had its "off" value then, which ``tiny-paper`` holds.
+STORED_BASE_PRESET = "tiny-paper"
 
 
 @dataclass(frozen=True)
@@ -162,10 +167,20 @@ class TrainConfig:
         return cfg
 
     @classmethod
-    def from_file(cls, path) -> "TrainConfig":
+    def from_stored(cls, d: dict) -> "TrainConfig":
+        """Stored run settings (:data:`STORED_BASE_PRESET`): a ``model`` without a preset is read
+        over ``tiny-paper``, so that settings written before an option existed read with it off."""
+        d = dict(d)
+        if isinstance(d.get("model"), dict) and "preset" not in d["model"]:
+            d["model"] = {"preset": STORED_BASE_PRESET, **d["model"]}
+        return cls.from_dict(d)
+
+    @classmethod
+    def from_file(cls, path, stored: bool = False) -> "TrainConfig":
+        """A settings file; ``stored``: a run folder's ``config.json`` (:meth:`from_stored`)."""
         d = read_config_file(path, table="train")
         try:
-            return cls.from_dict(d)
+            return cls.from_stored(d) if stored else cls.from_dict(d)
         except ValueError as e:
             raise ConfigError(f"{path}: {e}") from None
 

@@ -246,7 +246,7 @@ def _check_folder_settings(run_dir: Path, cfg: TrainConfig) -> None:
     path = run_dir / "config.json"
     if path.exists():
         try:
-            stored = TrainConfig.from_file(path)
+            stored = TrainConfig.from_file(path, stored=True)
         except ValueError as e:
             raise RunError(f"{path}: cannot read the run's settings ({e})") from None
         check_config(path, stored, cfg)
