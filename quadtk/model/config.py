@@ -148,6 +148,12 @@ class AnchorConfig:
         require(self.scale > 0 and self.eps > 0, "anchors.scale and anchors.eps must be positive")
         require(0 < self.opacity < 1, f"anchors.opacity must be in (0, 1), got {self.opacity}")
 
+    @property
+    def reads_file(self) -> bool:
+        """Whether the learned anchors come from a primitives file (``file``, or ``prior``: the fit
+        a training run makes and names in ``file``)."""
+        return self.init in ("file", "prior")
+
 
 @dataclass(frozen=True)
 class AttentionConfig:

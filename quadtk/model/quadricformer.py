@@ -85,7 +85,7 @@ class QuadricFormer(nn.Module):
         self.neck = Neck(self.backbone.out_channels, cfg.neck)
         self.proj = nn.Conv2d(cfg.neck.channels, cfg.dim, 1) if cfg.neck.channels != cfg.dim else nn.Identity()
         anchor_cfg = cfg.anchors
-        if not pretrained and anchor_cfg.init in ("file", "prior"):
+        if not pretrained and anchor_cfg.reads_file:
             anchor_cfg = type(anchor_cfg)(num=max(anchor_cfg.num, 1), seed=anchor_cfg.seed)
         self.anchors = Anchors(anchor_cfg, cfg.grid, cfg.ranges, cfg.dim, cfg.shape == "gaussian", NUM_SEMANTIC)
         self.blocks = nn.ModuleList(EncoderBlock(cfg, NUM_SEMANTIC, CAMS) for _ in range(cfg.num_blocks))
