@@ -19,6 +19,10 @@ variant's options on top, the same steps and wall budget:
   preset's default: ray head, evidence-placed anchors, residual refine, the last block supervised;
   ``recipe-seed1`` its second seed, and the paper's two ablations on it, two seeds each:
   ``recipe-gaussian(-seed1)``, ``recipe-no-prune-split(-seed1)``;
+- on the recipe: ``recipe-prior`` (learned anchors fitted to the training set's voxel prior, and
+  its ablations), ``recipe-balanced`` (the occupancy NLL's class weights balanced per frame,
+  ``head.class_weights``, empty at 0.5), ``recipe-offset`` (the ray head also predicts where in
+  its depth bin the hit lies, and the placed anchors sit there, ``ray_head.offset``);
 - kept for their options: ``rays-placed`` (432 of the 600 anchors placed on a regular grid of
   rays, 6 x 12 per camera) and ``recipe-frozen1`` (the trunk's stem and first stage frozen).
 
@@ -102,6 +106,9 @@ VARIANTS = {name: nested_settings({**PAPER, **dotted}) for name, dotted in {
     "recipe-prior-gaussian-seed1": {**RECIPE, **PRIOR, "model.shape": "gaussian", "seed": 1},
     "recipe-prior-no-prune-split": {**RECIPE, **PRIOR, "model.prune_split.k": 0},
     "recipe-prior-no-prune-split-seed1": {**RECIPE, **PRIOR, "model.prune_split.k": 0, "seed": 1},
+    # the recipe with frequency-balanced NLL weights (empty at the reference's 0.5), with in-bin depth offsets
+    "recipe-balanced": {**RECIPE, "model.head.class_weights": "balanced", "model.head.empty_weight": 0.5},
+    "recipe-offset": {**RECIPE, "model.ray_head.offset": True},
 }.items()}
 QUICK_MODEL = {"image_size": [48, 96], "dim": 16, "ffn_dim": 32, "blocks": 1, "neck": {"channels": 16},
                "anchors": {"num": 40}, "attention": {"groups": 2}, "prune_split": {"k": 6, "extra_blocks": 1},

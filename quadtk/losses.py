@@ -40,6 +40,33 @@ def occupancy_nll(probs: torch.Tensor, target: torch.Tensor, weights: torch.Tens
     return picked_nll(probs[idx, t], t, w)
 
 
+def balanced_class_weights(target: torch.Tensor, valid: torch.Tensor | None = None, empty: float = 1.0,
+                           clip: tuple[float, float] = (1.0, 8.0)) -> torch.Tensor:
+    """``(18,)`` frequency-balanced NLL weights of one ground truth (design §8.4).
+
+    Each semantic class 1..16 present in ``target[valid]`` weighs ``sqrt(median count / count)``
+    clipped to ``clip`` (the median over the present classes), so a rare, small class (a cone, a
+    pedestrian) weighs up to ``clip[1]`` times a road; absent classes and noise weigh 1, empty
+    ``empty``.
+
+    Example:
+        >>> t = torch.tensor([1] * 1 + [4] * 25 + [11] * 100 + [17] * 1000)
+        >>> w = balanced_class_weights(t, empty=0.5)
+        >>> [round(float(w[c]), 2) for c in (1, 4, 11, 17)]
+        [5.0, 1.0, 1.0, 0.5]
+    """
+    t = target if valid is None else target[valid]
+    counts = torch.bincount(t.reshape(-1).long(), minlength=NUM_CLASSES).double()
+    w = torch.ones(NUM_CLASSES, dtype=torch.float64, device=counts.device)
+    sem = counts[1:EMPTY]
+    present = sem > 0
+    if present.any():
+        med = sem[present].median()
+        w[1:EMPTY] = torch.where(present, (med / sem.clamp_min(1)).sqrt().clamp(*clip), torch.ones_like(sem))
+    w[EMPTY] = empty
+    return w.float()
+
+
 def picked_nll(picked: torch.Tensor, target: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """Class-weighted mean of ``-log(clamp(picked))``: ``picked`` ``(K,)`` the probabilities of the
     target classes ``target`` ``(K,)``, ``weights`` ``(C,)`` per class."""

@@ -44,6 +44,10 @@ def test_overrides_on_a_preset_and_a_file_with_a_preset_key(tmp_path):
     ({"preset": "huge"}, "unknown preset"),
     ({"grid": {"origin": [0, 0]}}, "^grid: "),
     ({"refine": {"position_bound": [1, 1]}}, "refine.position_bound must be 3 positive numbers"),
+    ({"head": {"class_weights": "median"}}, "head.class_weights must be one of"),
+    ({"head": {"empty_weight": 0}}, "head.empty_weight must be a positive number"),
+    ({"head": {"empty_weight": float("nan")}}, "head.empty_weight must be a positive number"),
+    ({"ray_head": {"offset_weight": -1}}, "ray_head.offset_weight must be >= 0"),
 ])
 def test_bad_settings_name_the_problem(data, match):
     with pytest.raises(ValueError, match=match):

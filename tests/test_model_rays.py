@@ -1,5 +1,6 @@
 """The ray head and the anchors it places: settings, placement on the rays, gradients, overfitting."""
 
+import pytest
 import torch
 
 from quadtk.core.rays import ray_grid
@@ -14,22 +15,60 @@ RAYS = {"enabled": True, "bins": 12, "depth_max": 30.0}
 
 def rays_model(placed=(3, 4), num=20, anchor_over=None, **over):
     anchors = {"num": num, "scale": 1.0, "placed": list(placed), **(anchor_over or {})}
-    return QuadricFormer(micro(ray_head=RAYS, anchors=anchors, **over))
+    return QuadricFormer(micro(**{"ray_head": RAYS, "anchors": anchors, **over}))
 
 
 def test_ray_options_round_trip_through_settings_files(tmp_path):
-    cfg = micro(ray_head={**RAYS, "spacing": "uniform", "depth_weight": 0.5}, anchors={"num": 8, "placed": [2, 3],
-                                                                                         "placed_scale": 0.7, "placed_select": "evidence"})
+    cfg = micro(ray_head={**RAYS, "spacing": "uniform", "depth_weight": 0.5, "offset": True, "offset_weight": 2.0},
+                anchors={"num": 8, "placed": [2, 3], "placed_scale": 0.7, "placed_select": "evidence"},
+                head={"class_weights": "balanced", "empty_weight": 0.25})
     for name in ("m.json", "m.toml"):
         cfg.save(tmp_path / name)
         back = ModelConfig.from_file(tmp_path / name)
         assert back == cfg and back.anchors.placed == (2, 3) and back.ray_head.spacing == "uniform"
-        assert back.anchors.placed_select == "evidence"
+        assert back.anchors.placed_select == "evidence" and back.ray_head.offset and back.ray_head.offset_weight == 2.0
+        assert back.head.class_weights == "balanced" and back.head.empty_weight == 0.25
+    assert ModelConfig.from_dict(micro().to_dict()).head.empty_weight is None  # unset stays unset
+
+
+def test_head_class_weights_default_balanced_and_the_empty_weight():
+    from quadtk.core.classes import EMPTY, REFERENCE_CLASS_WEIGHTS
+
+    labels = torch.full((1, 4, 4, 2), EMPTY)
+    labels[0, 0, 0, 0] = 1  # one barrier voxel
+    labels[0, 1:, :, 0] = 11  # 12 of road
+    labels[0, 0, 1:, 0] = 4  # 3 of car
+    labels[0, 3, 3, 1] = 0  # noise: left out
+    assert QuadricFormer(micro()).head.class_weights(labels) is None  # the loss's own table
+    w = QuadricFormer(micro(head={"empty_weight": 0.1})).head.class_weights(labels)
+    assert w[EMPTY] == pytest.approx(0.1) and w[1] == pytest.approx(REFERENCE_CLASS_WEIGHTS[1])
+    w = QuadricFormer(micro(head={"loss_kind": "fit", "empty_weight": 0.1})).head.class_weights(labels)
+    assert w[EMPTY] == pytest.approx(0.1) and w[1] == 1.0  # the fit loss's own table is uniform
+    w = QuadricFormer(micro(head={"class_weights": "balanced"})).head.class_weights(labels)
+    # median of the counts present (1, 3, 12) is 3: barrier sqrt(3), car 1, road sqrt(1/4) clipped to 1
+    assert w[1] == pytest.approx(3 ** 0.5) and w[4] == 1.0 and w[11] == 1.0 and w[EMPTY] == 1.0
+    mask = torch.ones_like(labels, dtype=torch.bool)
+    mask[0, 0, 0, 0] = False  # the barrier voxel masked out: car and road present, median 3
+    w = QuadricFormer(micro(head={"class_weights": "balanced", "empty_weight": 0.5})).head.class_weights(labels, mask)
+    assert w[1] == 1.0 and w[EMPTY] == 0.5
+
+
+def test_the_head_loss_weights_change_the_loss_and_keep_it_finite():
+    torch.manual_seed(0)
+    images, l2i = rig_inputs(2)
+    labels = random_labels(2)
+    losses = {}
+    for name, head in (("default", {}), ("empty", {"empty_weight": 0.1}), ("balanced", {"class_weights": "balanced"})):
+        torch.manual_seed(0)
+        model = QuadricFormer(micro(head=head))
+        L = model.loss(model(images, l2i), labels)
+        L["loss"].backward()
+        assert torch.isfinite(L["loss"]) and all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+        losses[name] = float(L["loss"].detach())
+    assert len({round(v, 6) for v in losses.values()}) == 3
 
 
 def test_placed_anchors_need_the_ray_head():
-    import pytest
-
     with pytest.raises(ValueError, match="needs ray_head.enabled"):
         micro(anchors={"num": 8, "placed": [2, 3]})
 
@@ -61,6 +100,53 @@ def test_placed_anchors_lie_on_their_rays_at_the_predicted_depth():
     torch.testing.assert_close(sq.semantics.sum(-1), torch.ones(1, 72))
 
 
+def test_with_offsets_placed_anchors_sit_at_the_predicted_fraction_of_their_bin():
+    torch.manual_seed(0)
+    model = QuadricFormer(micro(ray_head={**RAYS, "offset": True}, anchors={"num": 20, "scale": 1.0, "placed": [3, 4]})).eval()
+    bins = depth_bins(model.cfg.ray_head)
+    K, C = bins.count, model.ray_head.num_classes
+    j, frac = 5, 0.25  # every ray: bin j, a quarter of the way into it
+    last = model.ray_head.net[-1]
+    assert last.out_channels == K + 1 + C + K
+    torch.nn.init.zeros_(last.weight)
+    with torch.no_grad():
+        last.bias.zero_()
+        last.bias[j] = 10.0
+        last.bias[K + 1 + C + j] = float(torch.logit(torch.tensor(frac)))
+    images, l2i = rig_inputs(1)
+    out = model(images, l2i)
+    assert out.rays.offset.shape[2] == K
+    sq, _ = model.placed(out.rays, model.image_features(images)[0], out.views)
+    e = bins.edges()
+    c, d = ray_grid(Views(l2i, (H, W)), (3, 4))
+    want = (c[:, :, None, None] + float(e[j] + frac * (e[j + 1] - e[j])) * d).reshape(1, -1, 3)
+    lo, hi = torch.tensor(GRID.origin), torch.tensor(GRID.upper)
+    inside = ((want > lo + 1e-3) & (want < hi - 1e-3)).all(-1)
+    assert inside.sum() >= 6
+    torch.testing.assert_close(sq.means[inside], want[inside], atol=1e-4, rtol=0)
+
+
+def test_the_offset_loss_is_the_l1_of_the_fraction_at_the_true_bin():
+    from quadtk.model.rays import _offset_loss, predicted_depth
+    from quadtk.core.rays import DepthBins
+
+    bins = DepthBins(4, 0.0, 8.0, "uniform")  # bins of 2 m
+    depth = torch.tensor([[[[1.5, 6.2, float("inf")]]]])  # (B, N, h, w): bin 0 at 0.75, bin 3 at 0.1, no hit
+    target = bins.index(depth)
+    assert target.tolist() == [[[[0, 3, 4]]]]
+    logits = torch.zeros(1, 1, 4, 1, 3)  # every fraction 0.5
+    assert float(_offset_loss(logits, depth, target, bins)) == pytest.approx((0.25 + 0.4) / 2)
+    logits[0, 0, 0, 0, 0] = float(torch.logit(torch.tensor(0.75)))
+    logits[0, 0, 3, 0, 1] = float(torch.logit(torch.tensor(0.1)))
+    assert float(_offset_loss(logits, depth, target, bins)) == pytest.approx(0.0, abs=1e-6)
+    # placing by that prediction gives back the depths; "no hit" gives the bins' end
+    onehot = torch.nn.functional.one_hot(target, 5).movedim(-1, 2).float() * 10
+    torch.testing.assert_close(predicted_depth(onehot, logits, bins), torch.tensor([[[[1.5, 6.2, 8.0]]]]))
+    torch.testing.assert_close(predicted_depth(onehot, None, bins), torch.tensor([[[[1.0, 7.0, 8.0]]]]))
+    nothing = bins.index(torch.full((1, 1, 1, 2), float("inf")))
+    assert float(_offset_loss(logits[..., :2], torch.full((1, 1, 1, 2), float("inf")), nothing, bins)) == 0.0
+
+
 def test_rays_are_chosen_one_per_cell_by_score_then_the_others():
     from quadtk.core.grid import GridSpec
     from quadtk.model.rays import select_rays
@@ -77,15 +163,11 @@ def test_rays_are_chosen_one_per_cell_by_score_then_the_others():
     far = torch.cat([points, points.flip(1) * 100], 0)
     pick = select_rays(torch.cat([score, score.flip(1)]), far, grid, cell=2.0, count=2)
     assert pick.shape == (2, 2) and pick[0].tolist() == [1, 3]
-    import pytest
-
     with pytest.raises(ValueError, match="cannot place 6 anchors on 5 rays"):
         select_rays(score, points, grid, cell=2.0, count=6)
 
 
 def test_level_size_is_the_feature_maps_and_too_many_evidence_anchors_are_refused_in_the_settings():
-    import pytest
-
     for size in ((48, 96), (50, 70)):
         cfg = micro(image_size=list(size), neck={"channels": 16, "extra_levels": 1})
         maps = QuadricFormer(cfg).image_features(torch.zeros(1, 1, 3, *size))
@@ -124,7 +206,7 @@ def test_evidence_placed_anchors_sit_on_the_head_pixels_that_see_a_hit():
 
 def test_ray_losses_reach_the_trunk_and_a_micro_run_overfits_one_frame():
     torch.manual_seed(0)
-    model = rays_model()
+    model = rays_model(ray_head={**RAYS, "offset": True, "offset_weight": 10.0}, head={"class_weights": "balanced", "empty_weight": 0.25})
     images, l2i = rig_inputs(1)
     labels = random_labels(1)
     opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
@@ -142,6 +224,7 @@ def test_ray_losses_reach_the_trunk_and_a_micro_run_overfits_one_frame():
         opt.step()
     last = {k: float(v) for k, v in L["rays"].items()} | {"loss": float(L["loss"].detach())}
     assert last["depth"] < 0.6 * first["depth"] and last["class"] < 0.6 * first["class"]
+    assert last["offset"] < 0.6 * first["offset"]
     assert last["loss"] < 0.6 * first["loss"]
 
 
@@ -159,7 +242,8 @@ def test_a_run_with_the_ray_head_and_placed_anchors_resumes_exactly(small_data, 
     from quadtk.train.checkpoint import load_checkpoint
     from tests.test_train import GRID as TRAIN_GRID, _records, micro_run
 
-    model = micro(grid=TRAIN_GRID.to_dict(), ray_head=RAYS, anchors={"num": 20, "scale": 1.0, "placed": [2, 3]})
+    model = micro(grid=TRAIN_GRID.to_dict(), ray_head={**RAYS, "offset": True}, anchors={"num": 20, "scale": 1.0, "placed": [2, 3]},
+                  head={"class_weights": "balanced", "empty_weight": 0.25})
     cfg = micro_run(small_data, model=model, steps=4, ckpt_every=0, val_every=0,
                     data=DataConfig(train=str(small_data), augment=True))
     whole = train(cfg, tmp_path / "whole", log=lambda m: None)
@@ -171,4 +255,4 @@ def test_a_run_with_the_ray_head_and_placed_anchors_resumes_exactly(small_data, 
     b = load_checkpoint(tmp_path / "split" / "checkpoints" / "last.pt")["model"]
     assert any(k.startswith("ray_head.") for k in a) and all(torch.equal(a[k], b[k]) for k in a)
     records = [r for r in _records(tmp_path / "split") if "loss" in r]
-    assert all(set(r["rays"]) == {"depth", "class"} for r in records)
+    assert all(set(r["rays"]) == {"depth", "class", "offset"} for r in records)

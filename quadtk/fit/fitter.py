@@ -44,7 +44,7 @@ import torch
 
 from ..core.grid import GridSpec
 from ..core.superquadrics import Superquadrics, deactivate
-from ..losses import LOSSES, LossTarget
+from ..losses import LOSSES, LossTarget, balanced_class_weights
 from ..metrics import OccupancyMetrics, occupancy_metrics
 from ..ops import superquadric_mixture
 from .auto import fit_auto
@@ -360,15 +360,7 @@ def nll_weights(kind: str, target: torch.Tensor, valid: torch.Tensor | None) -> 
         from ..core.classes import REFERENCE_CLASS_WEIGHTS
 
         return torch.tensor(REFERENCE_CLASS_WEIGHTS)
-    t = target if valid is None else target[valid]
-    counts = torch.bincount(t.reshape(-1).long(), minlength=18).double()
-    w = torch.ones(18, dtype=torch.float64)
-    sem = counts[1:17]
-    present = sem > 0
-    if present.any():
-        med = sem[present].median()
-        w[1:17] = torch.where(present, (med / sem.clamp_min(1)).sqrt().clamp(1.0, 8.0), torch.ones_like(sem))
-    return w.float()
+    return balanced_class_weights(target, valid)
 
 
 @torch.no_grad()

@@ -23,6 +23,7 @@ and JSON/TOML files (:meth:`ModelConfig.save`, :meth:`ModelConfig.from_file`).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 
 from ..core.grid import GridSpec
@@ -39,6 +40,7 @@ PRUNE_CRITERIA = ("volume", "opacity_volume")
 ANCHOR_INITS = ("uniform", "file", "prior")
 #: How the rays of the placed anchors are chosen (:attr:`AnchorConfig.placed_select`).
 PLACED_SELECTS = ("grid", "evidence")
+HEAD_CLASS_WEIGHTS = ("default", "balanced")
 
 
 #: Settings of earlier versions, read under their new names with a warning each.
@@ -261,6 +263,11 @@ class RayHeadConfig:
         depth_weight, class_weight: weights of the depth cross-entropy (bins + no hit) and of the
             first-hit class cross-entropy (rays that hit, noise ignored).
         step: marching step of the targets, metres.
+        offset: also predict, per bin, where in the bin the first hit lies (a fraction 0..1,
+            sigmoid), trained by an L1 loss at the true bin of the rays that hit within
+            ``depth_max``; anchors placed on the rays then sit at that depth, not at the bin's
+            centre (GaussianFormer-2's lifter and BEVDepth-style heads regress such offsets).
+        offset_weight: weight of that L1 loss (fractions of a bin).
     """
 
     enabled: bool = False
@@ -272,8 +279,11 @@ class RayHeadConfig:
     depth_weight: float = 1.0
     class_weight: float = 1.0
     step: float = 0.25
+    offset: bool = False
+    offset_weight: float = 1.0
 
     def __post_init__(self) -> None:
+        require(self.offset_weight >= 0, f"ray_head.offset_weight must be >= 0, got {self.offset_weight}")
         require(self.level >= 0, f"ray_head.level must be >= 0, got {self.level}")
         require(self.bins >= 1, f"ray_head.bins must be >= 1, got {self.bins}")
         require(0 <= self.depth_min < self.depth_max, f"ray_head needs 0 <= depth_min < depth_max, got {self.depth_min}, {self.depth_max}")
@@ -293,17 +303,31 @@ class HeadConfig:
             ``loss.kind``): ``head`` (reference: 10 x weighted NLL + Lovász on occupied voxels)
             or ``fit``. Files of earlier versions name it ``loss`` (read with a warning).
         supervise_last: how many of the last blocks' outputs are supervised.
+        class_weights: the NLL's weights per class: ``default`` (the loss kind's own: the
+            reference network's table, close to uniform, for ``head``; uniform for ``fit``) or
+            ``balanced`` (per scene, ``sqrt(median count / count)`` clipped to [1, 8] for the
+            semantic classes present in its ground truth, as the fit loss's ``balanced``;
+            :func:`quadtk.losses.balanced_class_weights`; empty 1).
+        empty_weight: the empty class's NLL weight in that table, if set (the reference table
+            has 0.5); lower makes a missed occupied voxel dearer against a false positive.
     """
 
     threshold: float = 0.01
     backend: str = "auto"
     loss_kind: str = "head"
     supervise_last: int = 2
+    class_weights: str = "default"
+    empty_weight: float | None = None
 
     def __post_init__(self) -> None:
         require(self.loss_kind in LOSS_KINDS, f"head.loss_kind must be one of {LOSS_KINDS}, got {self.loss_kind!r}")
         require(self.backend in BACKENDS, f"head.backend must be one of {BACKENDS}, got {self.backend!r}")
         require(self.supervise_last >= 1, f"head.supervise_last must be >= 1, got {self.supervise_last}")
+        require(self.class_weights in HEAD_CLASS_WEIGHTS,
+                f"head.class_weights must be one of {HEAD_CLASS_WEIGHTS}, got {self.class_weights!r}")
+        require(self.empty_weight is None or (isinstance(self.empty_weight, (int, float))
+                                               and math.isfinite(self.empty_weight) and self.empty_weight > 0),
+                f"head.empty_weight must be a positive number, got {self.empty_weight!r}")
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,9 @@ fit`` uses. The loss sums one term per supervised block output (the last ``super
 - ``fit``: :func:`quadtk.losses.fit_loss` — NLL plus Lovász over every non-noise voxel, empty
   included, so false positives cost as much as misses.
 
-Each scene of the batch is scored on its own and the terms are averaged over the batch.
+Each scene of the batch is scored on its own and the terms are averaged over the batch. The NLL's
+class weights are ``head.class_weights`` (the loss kind's own, or balanced per scene from its own
+ground truth), the empty class's at ``head.empty_weight`` if set.
 """
 
 from __future__ import annotations
@@ -19,7 +21,8 @@ import torch.nn as nn
 
 from ..core.grid import GridSpec
 from ..core.superquadrics import Superquadrics
-from ..losses import LOSSES
+from ..core.classes import EMPTY, NUM_CLASSES, REFERENCE_CLASS_WEIGHTS
+from ..losses import LOSSES, balanced_class_weights
 from ..ops import MixtureOutput, superquadric_mixture
 from .config import HeadConfig
 
@@ -39,5 +42,23 @@ class OccupancyHead(nn.Module):
         fn = LOSSES[self.cfg.loss_kind]
         terms = []
         for b in range(labels.shape[0]):
-            terms.append(fn(out.select(b), labels[b : b + 1], None if mask is None else mask[b : b + 1]))
+            m = None if mask is None else mask[b : b + 1]
+            w = self.class_weights(labels[b : b + 1], m)
+            if w is not None:
+                w = w.to(device=out.occupancy.device, dtype=out.occupancy.dtype)
+            terms.append(fn(out.select(b), labels[b : b + 1], m, weights=w))
         return torch.stack(terms).mean()
+
+    def class_weights(self, labels: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor | None:
+        """``(18,)`` NLL weights for one scene's labels (``head.class_weights``,
+        ``head.empty_weight``), or ``None`` for the loss kind's own."""
+        c = self.cfg
+        if c.class_weights == "balanced":
+            w = balanced_class_weights(labels, None if mask is None else mask.bool())
+        elif c.empty_weight is None:
+            return None
+        else:
+            w = torch.tensor(REFERENCE_CLASS_WEIGHTS if c.loss_kind == "head" else (1.0,) * NUM_CLASSES)
+        if c.empty_weight is not None:
+            w[EMPTY] = c.empty_weight
+        return w

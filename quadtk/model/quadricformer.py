@@ -144,7 +144,7 @@ class QuadricFormer(nn.Module):
 
     def loss(self, out: ModelOutput, labels: torch.Tensor, mask: torch.Tensor | None = None) -> dict:
         """``{"loss": total, "layers": [per supervised block], "occupancy": last MixtureOutput,
-        "rays": {"depth", "class"} or None}``; the total adds the ray head's weighted terms."""
+        "rays": {"depth", "class"(, "offset")} or None}``; the total adds the ray head's weighted terms."""
         terms, occ = [], None
         for sq in self.supervised(out):
             occ = self.head(sq)
@@ -154,6 +154,8 @@ class QuadricFormer(nn.Module):
             c = self.cfg.ray_head
             r = ray_loss(out.rays, labels, self.cfg.grid, out.views, c)
             total = total + c.depth_weight * r["depth"] + c.class_weight * r["class"]
+            if "offset" in r:
+                total = total + c.offset_weight * r["offset"]
             rays = {k: v.detach() for k, v in r.items()}
         return {"loss": total, "layers": [t.detach() for t in terms], "occupancy": occ, "rays": rays}
 

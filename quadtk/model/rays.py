@@ -3,18 +3,21 @@
 **Ray head** (:class:`RayHead`, settings :class:`~quadtk.model.config.RayHeadConfig`): on one
 pyramid level, a 3x3 convolution, ReLU and a 1x1 convolution predict for every feature pixel —
 one camera ray through the pixel's centre — a distribution over ``K`` depth bins plus a "no hit"
-bin (:class:`quadtk.core.rays.DepthBins`) and the class (0..16) of the first occupied voxel.
+bin (:class:`quadtk.core.rays.DepthBins`), the class (0..16) of the first occupied voxel and, with
+``ray_head.offset``, where in each bin the hit lies.
 Its targets come from the ground-truth grid itself (:func:`quadtk.core.rays.first_hits`, marched
 through the same views the network sees), so the trunk gets a dense, per-pixel signal from the
 first step without LiDAR or extra labels; :func:`ray_loss` scores it (cross-entropy on the bins;
-cross-entropy on the class where the ray hit something that is not noise).
+cross-entropy on the class where the ray hit something that is not noise; L1 on the in-bin
+fraction at the true bin of the rays that hit within the bins).
 
 **Placed anchors** (:class:`PlacedAnchors`, ``anchors.placed = (h, w)``): ``N x h x w`` rays per
 frame — with ``anchors.placed_select = "grid"`` the cell centres of an ``(h, w)`` grid per camera
 (as :func:`quadtk.core.rays.ray_grid`; the head's outputs and the image features are sampled
 bilinearly there), with ``"evidence"`` the pixels of the head's level chosen by
 :func:`select_rays` from what the head predicts — and one superquadric is put on each ray at
-the centre of its most likely depth bin (the farthest bin's end where "no hit" is most likely),
+its most likely depth bin — at the bin's centre, or at the predicted fraction of the bin with
+``ray_head.offset`` — (the farthest bin's end where "no hit" is most likely),
 clamped into the grid, with the predicted class distribution, semi-axes ``placed_scale``,
 identity rotation and the anchors' exponents and opacity. Its instance feature is a linear map
 of the image feature at the ray. The placement itself carries no gradient (the depth head learns
@@ -49,10 +52,13 @@ class RayPrediction:
     Attributes:
         depth: ``(B, N, K + 1, h, w)`` logits over the depth bins and "no hit" (last).
         classes: ``(B, N, C, h, w)`` logits of the first hit's class.
+        offset: ``(B, N, K, h, w)`` logits (sigmoid: the fraction of the bin, 0 = its near edge)
+            of where in each bin the hit lies, or None without ``ray_head.offset``.
     """
 
     depth: torch.Tensor
     classes: torch.Tensor
+    offset: torch.Tensor | None = None
 
 
 class RayHead(nn.Module):
@@ -62,34 +68,67 @@ class RayHead(nn.Module):
         super().__init__()
         self.cfg, self.num_classes = cfg, num_classes
         self.net = nn.Sequential(nn.Conv2d(dim, dim, 3, padding=1), nn.ReLU(inplace=True),
-                                 nn.Conv2d(dim, cfg.bins + 1 + num_classes, 1))
+                                 nn.Conv2d(dim, cfg.bins + 1 + num_classes + (cfg.bins if cfg.offset else 0), 1))
 
     def forward(self, fmap: torch.Tensor) -> RayPrediction:
         B, N = fmap.shape[:2]
         out = self.net(fmap.flatten(0, 1)).unflatten(0, (B, N))
-        k = self.cfg.bins + 1
-        return RayPrediction(out[:, :, :k], out[:, :, k:])
+        k, c = self.cfg.bins + 1, self.num_classes
+        offset = out[:, :, k + c:] if self.cfg.offset else None
+        return RayPrediction(out[:, :, :k], out[:, :, k:k + c], offset)
 
 
 def ray_loss(pred: RayPrediction, labels: torch.Tensor, grid: GridSpec, views: Views,
              cfg: RayHeadConfig) -> dict[str, torch.Tensor]:
-    """``{"depth", "class"}`` losses of the ray head against the first hits in ``labels``.
+    """``{"depth", "class"}`` (and ``"offset"`` with ``ray_head.offset``) losses of the ray head
+    against the first hits in ``labels``.
 
     Args:
         pred: the head's output for the images of ``views``.
         labels: ``(B, X, Y, Z)`` ground truth on ``grid``.
     """
     h, w = pred.depth.shape[-2:]
+    bins = depth_bins(cfg)
     with torch.no_grad():
         hits = first_hits(labels, grid, views, (h, w), step=cfg.step)
-        target_bin = depth_bins(cfg).index(hits.depth)  # (B, N, h, w), K = no hit
+        target_bin = bins.index(hits.depth)  # (B, N, h, w), K = no hit
     depth = F.cross_entropy(pred.depth.flatten(0, 1).float(), target_bin.flatten(0, 1))
     cls_target = torch.where(hits.hit & (hits.classes != NOISE), hits.classes, torch.full_like(hits.classes, -100))
     if (cls_target >= 0).any():
         cls = F.cross_entropy(pred.classes.flatten(0, 1).float(), cls_target.flatten(0, 1), ignore_index=-100)
     else:
         cls = pred.classes.sum() * 0.0
-    return {"depth": depth, "class": cls}
+    out = {"depth": depth, "class": cls}
+    if pred.offset is not None:
+        out["offset"] = _offset_loss(pred.offset, hits.depth, target_bin, bins)
+    return out
+
+
+def _offset_loss(offset: torch.Tensor, depth: torch.Tensor, target_bin: torch.Tensor, bins: DepthBins) -> torch.Tensor:
+    """Mean L1 between the predicted and the true fraction of the true bin, over the rays whose
+    first hit lies in a bin (``offset`` ``(B, N, K, h, w)`` logits; the rest ``(B, N, h, w)``)."""
+    inside = target_bin < bins.count
+    if not inside.any():
+        return offset.sum() * 0.0
+    e = bins.edges(depth.device)
+    k = target_bin[inside]
+    frac = ((depth[inside].float() - e[k]) / (e[k + 1] - e[k])).clamp(0, 1)
+    pred = torch.sigmoid(offset.float().movedim(2, -1)[inside].gather(1, k[:, None])[:, 0])
+    return (pred - frac).abs().mean()
+
+
+def predicted_depth(depth_logits: torch.Tensor, offset_logits: torch.Tensor | None, bins: DepthBins) -> torch.Tensor:
+    """The depth ``(B, N, h, w)`` of each ray's most likely bin: the bin's centre, or with offsets
+    its near edge plus the predicted fraction of its width; ``bins.max`` where "no hit" wins."""
+    k = depth_logits.argmax(2)  # (B, N, h, w), K = no hit
+    e = bins.edges(depth_logits.device)
+    kb = k.clamp_max(bins.count - 1)
+    if offset_logits is None:
+        d = bins.centres(depth_logits.device)[kb]
+    else:
+        frac = torch.sigmoid(offset_logits.float().gather(2, kb[:, :, None])[:, :, 0])
+        d = e[kb] + frac * (e[kb + 1] - e[kb])
+    return torch.where(k == bins.count, e[-1].expand_as(d), d)
 
 
 def _sample(maps: torch.Tensor, ray_hw: tuple[int, int]) -> torch.Tensor:
@@ -169,8 +208,10 @@ class PlacedAnchors(nn.Module):
         with torch.no_grad():
             depth_p = torch.softmax(pred.depth.float() if evidence else _sample(pred.depth.float(), hw), dim=2)
             cls_p = torch.softmax(pred.classes.float() if evidence else _sample(pred.classes.float(), hw), dim=2)
-            centres = torch.cat([self.bins.centres(depth_p.device), self.bins.edges(depth_p.device)[-1:]])
-            depth = centres[depth_p.argmax(2)]  # (B, N, h, w)
+            offset = pred.offset
+            if offset is not None and not evidence:
+                offset = _sample(offset.float(), hw)
+            depth = predicted_depth(depth_p, offset, self.bins)  # (B, N, h, w)
             origin, dirs = ray_grid(views, hw)
             means = origin[:, :, None, None, :] + depth[..., None] * dirs  # (B, N, h, w, 3)
             lo = torch.tensor(self.grid.origin, device=means.device)
