@@ -359,6 +359,9 @@ def test_prior_anchors_are_fitted_once_cached_next_to_the_infos_and_resume(small
     rest = train(cfg, tmp_path / "run", log=said.append)  # resumes: the same file, not fitted again
     assert rest.step == 2 and first.step == 1 and cache.stat().st_mtime_ns == stamp
     assert not any("fitting" in m for m in said)
+    other = tmp_path / infos.name  # the same name, another frame list: another fit
+    other.write_bytes(infos.read_bytes() + b"\n")
+    assert prior_anchors_path(other, model).name != cache.name
     cache.unlink()  # the module's other tests build their own runs from the same data
 
 

@@ -94,24 +94,34 @@ def train(cfg: TrainConfig, run_dir, *, resume=None, until_step: int | None = No
     dist = setup(cfg.device)
     try:
         say = log if dist.main else (lambda m: None)
-        trainer = _Trainer(resolve_model_config(cfg, say), Path(run_dir), dist, resume, on_step, say)
+        trainer = _Trainer(resolve_model_config(cfg, say, dist), Path(run_dir), dist, resume, on_step, say)
         end = cfg.steps if until_step is None else min(cfg.steps, max(trainer.progress.step, until_step))
         return trainer.run(Leave(end, time_limit_s, t_start, dist), t_start)
     finally:
         teardown(dist)
 
 
-def resolve_model_config(cfg: TrainConfig, log: Callable[[str], None] = print) -> TrainConfig:
+def resolve_model_config(cfg: TrainConfig, log: Callable[[str], None] = print, dist: Dist | None = None) -> TrainConfig:
     """Fill in what the settings leave to the data: the anchors' P when read from a file (``num = 0``);
     with ``anchors.init = "prior"`` and no ``anchors.file``, the cached fit of the training frames'
-    voxel prior (made now when missing, :mod:`quadtk.train.prior`)."""
+    voxel prior (made now when missing, :mod:`quadtk.train.prior`; in a data-parallel run rank 0
+    generates the frames and fits while the others wait, then they read its file)."""
     a = cfg.model.anchors
     if a.init == "prior" and not a.file:
         from .frames import resolve_splits
         from .prior import prior_anchors
 
-        train_infos, _ = resolve_splits(cfg.data, cfg.model.grid, log=log)
-        path = prior_anchors(train_infos, cfg.data, cfg.model, log=log)
+        def fitted(say):
+            train_infos, _ = resolve_splits(cfg.data, cfg.model.grid, log=say)
+            return prior_anchors(train_infos, cfg.data, cfg.model, log=say)
+
+        main = dist is None or dist.main
+        if main:
+            path = fitted(log)
+        if dist is not None:
+            wait_for_main(dist)
+        if not main:
+            path = fitted(lambda m: None)
         cfg = replace(cfg, model=replace(cfg.model, anchors=replace(a, file=str(path))))
     if a.init == "file" and a.num == 0:
         from ..io import load_primitives

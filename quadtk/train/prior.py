@@ -8,7 +8,9 @@ network predicts the prior from its first step and learns what the images change
 
 The fit is made once per training set and settings and cached next to the training infos
 (``<infos stem>.prior-anchors-<shape>-<P>-<key>.safetensors``, ``key`` a hash of what decides the
-fit), written atomically; a later run, a resumed run and every rank of a data-parallel run read
+fit: the grid, the fit's settings and the infos file's bytes, so a new frame list is fitted anew;
+ground-truth files rewritten in place under unchanged infos are not noticed — delete the cache
+file then), written atomically; a later run, a resumed run and every rank of a data-parallel run read
 the same file (ranks that find none fit the same deterministic prior and write the same file).
 """
 
@@ -40,10 +42,11 @@ def fit_settings(model: ModelConfig):
 def prior_anchors_path(train_infos: Path, model: ModelConfig) -> Path:
     """Where the prior's fit for these training frames and settings is cached."""
     fit = fit_settings(model)
-    key = json.dumps({"grid": model.grid.to_dict(), "fit": fit.to_dict(), "infos": Path(train_infos).name},
+    infos = Path(train_infos)
+    content = hashlib.sha256(infos.read_bytes()).hexdigest() if infos.is_file() else infos.name
+    key = json.dumps({"grid": model.grid.to_dict(), "fit": fit.to_dict(), "infos": content},
                      sort_keys=True, default=str)
     digest = hashlib.sha256(key.encode()).hexdigest()[:10]
-    infos = Path(train_infos)
     return infos.with_name(f"{infos.stem}.prior-anchors-{model.shape}-{model.anchors.num}-{digest}.safetensors")
 
 
