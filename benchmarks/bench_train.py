@@ -1,4 +1,4 @@
-"""Training benchmark: the tiny network on the synthetic dataset, four variants side by side.
+"""Training benchmark: the tiny network on the synthetic dataset, its variants side by side.
 
     QUADTK_THREADS=2 .venv/bin/python -m benchmarks.bench_train            # resumes where it stopped
 
