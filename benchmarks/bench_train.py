@@ -21,7 +21,8 @@ variant's options on top, the same steps and wall budget:
   ``recipe-gaussian(-seed1)``, ``recipe-no-prune-split(-seed1)``;
 - on the recipe: ``recipe-prior`` (learned anchors fitted to the training set's voxel prior, and
   its ablations), ``recipe-balanced`` (the occupancy NLL's class weights balanced per frame,
-  ``head.class_weights``, empty at 0.5), ``recipe-offset`` (the ray head also predicts where in
+  ``head.class_weights``, empty at 0.5), ``recipe-empty`` (the empty class's NLL weight 0.1
+  instead of the reference's 0.5, ``head.empty_weight``), ``recipe-offset`` (the ray head also predicts where in
   its depth bin the hit lies, and the placed anchors sit there, ``ray_head.offset``);
 - kept for their options: ``rays-placed`` (432 of the 600 anchors placed on a regular grid of
   rays, 6 x 12 per camera) and ``recipe-frozen1`` (the trunk's stem and first stage frozen).
@@ -106,8 +107,10 @@ VARIANTS = {name: nested_settings({**PAPER, **dotted}) for name, dotted in {
     "recipe-prior-gaussian-seed1": {**RECIPE, **PRIOR, "model.shape": "gaussian", "seed": 1},
     "recipe-prior-no-prune-split": {**RECIPE, **PRIOR, "model.prune_split.k": 0},
     "recipe-prior-no-prune-split-seed1": {**RECIPE, **PRIOR, "model.prune_split.k": 0, "seed": 1},
-    # the recipe with frequency-balanced NLL weights (empty at the reference's 0.5), with in-bin depth offsets
+    # the recipe with frequency-balanced NLL weights (empty at the reference's 0.5), with the empty
+    # class's NLL weight at 0.1 (against 0.5), with in-bin depth offsets
     "recipe-balanced": {**RECIPE, "model.head.class_weights": "balanced", "model.head.empty_weight": 0.5},
+    "recipe-empty": {**RECIPE, "model.head.empty_weight": 0.1},
     "recipe-offset": {**RECIPE, "model.ray_head.offset": True},
 }.items()}
 QUICK_MODEL = {"image_size": [48, 96], "dim": 16, "ffn_dim": 32, "blocks": 1, "neck": {"channels": 16},
