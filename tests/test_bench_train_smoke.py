@@ -7,7 +7,7 @@ import json
 #: loss kind, ray head, grid- and evidence-placed anchors, residual refine, one supervised block,
 #: visible loss, a frozen trunk stage, anchors fitted to the voxel prior); every variant's settings are checked to build.
 QUICK = ("superquadric", "gaussian", "no-prune-split", "fit-loss", "visible-loss", "recipe-prior", "rays-placed",
-         "recipe-frozen1")
+         "recipe-frozen1", "recipe-balanced", "recipe-offset")
 
 
 def test_every_variant_builds_and_the_quick_set_covers_every_option():
