@@ -33,6 +33,10 @@ class OccupancyHead(nn.Module):
     def __init__(self, cfg: HeadConfig, grid: GridSpec):
         super().__init__()
         self.cfg, self.grid = cfg, grid
+        self._table = None  # the fixed NLL weights when only head.empty_weight changes the loss's own
+        if cfg.class_weights == "default" and cfg.empty_weight is not None:
+            self._table = torch.tensor(REFERENCE_CLASS_WEIGHTS if cfg.loss_kind == "head" else (1.0,) * NUM_CLASSES)
+            self._table[EMPTY] = cfg.empty_weight
 
     def forward(self, sq: Superquadrics) -> MixtureOutput:
         return superquadric_mixture(sq, self.grid, threshold=self.cfg.threshold, backend=self.cfg.backend)
@@ -45,7 +49,7 @@ class OccupancyHead(nn.Module):
             m = None if mask is None else mask[b : b + 1]
             w = self.class_weights(labels[b : b + 1], m)
             if w is not None:
-                w = w.to(device=out.occupancy.device, dtype=out.occupancy.dtype)
+                w = w.to(device=out.occupancy.device, dtype=out.occupancy.dtype)  # a no-op where it already is
             terms.append(fn(out.select(b), labels[b : b + 1], m, weights=w))
         return torch.stack(terms).mean()
 
@@ -53,12 +57,9 @@ class OccupancyHead(nn.Module):
         """``(18,)`` NLL weights for one scene's labels (``head.class_weights``,
         ``head.empty_weight``), or ``None`` for the loss kind's own."""
         c = self.cfg
-        if c.class_weights == "balanced":
-            w = balanced_class_weights(labels, None if mask is None else mask.bool())
-        elif c.empty_weight is None:
-            return None
-        else:
-            w = torch.tensor(REFERENCE_CLASS_WEIGHTS if c.loss_kind == "head" else (1.0,) * NUM_CLASSES)
+        if c.class_weights != "balanced":
+            return self._table
+        w = balanced_class_weights(labels, None if mask is None else mask.bool())
         if c.empty_weight is not None:
             w[EMPTY] = c.empty_weight
         return w
