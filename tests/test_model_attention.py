@@ -80,3 +80,47 @@ def test_a_point_at_a_known_pixel_samples_the_feature_there():
     fmap[0, 0, :, row, col] = torch.tensor([1.0, 2.0, 3.0, 4.0])
     out = att(sq, torch.zeros(1, 1, 4), torch.zeros(1, 1, 4), [fmap], _views(_camera()))
     torch.testing.assert_close(out[0, 0], torch.tensor([1.0, 2.0, 3.0, 4.0]), atol=1e-5, rtol=0)
+
+
+def _dense_reference(att, sq, feat, embed, maps, views):
+    """The attention sampled the plain way: every point in every camera's map, weighted sum."""
+    import torch.nn.functional as F
+
+    B, P, D = feat.shape
+    N, G = views.cams, att.groups
+    pts = att.key_points(sq, feat)
+    uv, valid = project(pts, views)
+    w = att.attention_weights(feat, embed, views, valid)
+    grid = (uv * 2.0 - 1.0).reshape(B * N, P, -1, 2)
+    out = feat.new_zeros(B, P, G, D // G)
+    for level, fmap in enumerate(maps):
+        s = F.grid_sample(fmap.flatten(0, 1), grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        out = out + torch.einsum("bngcpk,bpnkg->bpgc", s.reshape(B, N, G, D // G, P, -1), w[:, :, :, level])
+    return att.output(out.reshape(B, P, D))
+
+
+def test_sampling_only_the_seen_points_matches_sampling_every_camera():
+    """Two scenes, three cameras (two overlapping), two levels: the stacked sampling of the valid
+    points gives the dense computation's output and gradients, edges of the maps included."""
+    torch.manual_seed(1)
+    att = DeformableCrossAttention(8, levels=2, cams=3, cfg=AttentionConfig(groups=2, learned_points=3))
+    torch.nn.init.normal_(att.weights.weight, std=0.5)
+    turn = torch.tensor([[0, 1.0, 0, 0], [-1.0, 0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1]])  # 90 deg about z
+    cams = torch.stack([_camera(), _camera(30.0), _camera() @ turn])
+    views = Views(torch.stack([cams, cams.flip(0)]), (H, W))
+    means = torch.cat([torch.rand(2, 30, 1) * 30 - 5, torch.rand(2, 30, 2) * 24 - 12], -1)  # some behind, some off-image
+    means.requires_grad_()
+    sq = Superquadrics.create(means, torch.rand(2, 30, 3) * 2 + 0.2)
+    feat = torch.randn(2, 30, 8, requires_grad=True)
+    embed = torch.randn(2, 30, 8)
+    maps = [torch.randn(2, 3, 8, 10, 20, requires_grad=True), torch.randn(2, 3, 8, 5, 10, requires_grad=True)]
+    _, valid = project(att.key_points(sq, feat), views)
+    assert 0 < valid.float().mean() < 0.6 and valid.any(1).float().mean() < 1  # seen by some cameras, not all
+    got, ref = att(sq, feat, embed, maps, views), _dense_reference(att, sq, feat, embed, maps, views)
+    torch.testing.assert_close(got, ref, atol=1e-5, rtol=1e-5)
+    g = torch.randn_like(got)
+    inputs = [feat, means, *maps, att.weights.weight, att.learned.weight]
+    grads = torch.autograd.grad((got * g).sum(), inputs)
+    grads_ref = torch.autograd.grad((ref * g).sum(), inputs)
+    for a, b in zip(grads, grads_ref):
+        torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)

@@ -16,9 +16,10 @@ seen by no camera gets all-zero weights, not NaN: its sampled sum is zero, so it
 output projection's bias (zero at initialisation, learned afterwards).
 
 **Sampling** is bilinear with ``grid_sample`` (``align_corners=False``: pixel ``(u, v)`` in the
-continuous convention of :mod:`quadtk.data.cameras` maps to ``2 u / W - 1``; zero padding).
-The sampled features, weighted per channel group, are summed, projected by a linear layer and
-passed through dropout.
+continuous convention of :mod:`quadtk.data.cameras` maps to ``2 u / W - 1``; zero padding), and
+only at the valid points (:func:`sample_seen`): their weights are the only non-zero ones, and a
+point is seen by about one camera in six. The sampled features, weighted per channel group, are
+summed, projected by a linear layer and passed through dropout.
 """
 
 from __future__ import annotations
@@ -157,15 +158,58 @@ class DeformableCrossAttention(nn.Module):
             ``(B, P, D)``.
         """
         B, P, D = feat.shape
-        N, G = views.cams, self.groups
+        G = self.groups
         pts = self.key_points(sq, feat)  # (B, P, K, 3)
         uv, valid = project(pts, views)  # (B, N, P, K, 2), (B, N, P, K)
         w = self.attention_weights(feat, embed, views, valid)  # (B, P, N, L, K, G)
-        grid = (uv * 2.0 - 1.0).reshape(B * N, P, -1, 2).to(feat.dtype)
-        out = feat.new_zeros(B, P, G, D // G)
-        for level, fmap in enumerate(features):
-            sampled = F.grid_sample(fmap.flatten(0, 1), grid, mode="bilinear", padding_mode="zeros",
-                                    align_corners=False)  # (B*N, D, P, K)
-            sampled = sampled.reshape(B, N, G, D // G, P, -1)
-            out = out + torch.einsum("bngcpk,bpnkg->bpgc", sampled, w[:, :, :, level])
+        out = feat.new_zeros(B * P, G, D // G)
+        seen = sample_seen(features, uv, valid)  # (M, L, D) at the M seen (b, p, n, k)
+        if seen is not None:
+            values, (b, p, n, k) = seen
+            w_seen = w[b, p, n, :, k]  # (M, L, G)
+            # an elementwise product and sum: einsum would make it M x G matrix products of 1 x L
+            mixed = (values.unflatten(-1, (G, D // G)) * w_seen[..., None]).sum(1)
+            out = out.index_add(0, b * P + p, mixed)
         return self.drop(self.output(out.reshape(B, P, D)))
+
+
+def sample_seen(features: list[torch.Tensor], uv: torch.Tensor, valid: torch.Tensor):
+    """Bilinear samples of every level at the key points a camera sees, and only there.
+
+    Invalid points have weight exactly zero (:meth:`DeformableCrossAttention.attention_weights`),
+    so only the ``M`` valid ``(scene, primitive, camera, point)`` pairs are sampled — a camera of
+    the nuScenes rig sees about one key point in six. Per scene and level, the cameras' maps are
+    stacked into one image, every map framed by a row of zeros above and below, so that one
+    ``grid_sample`` call (``align_corners=False``, zero padding) gives what sampling each camera's
+    map on its own would: a footprint that reaches past a map's edge reads zeros, not the next
+    camera. Scenes are sampled one at a time, so a scene's result does not depend on the batch
+    it came in.
+
+    Args:
+        features: L maps ``(B, N, D, h_l, w_l)``; uv: ``(B, N, P, K, 2)`` in ``[0, 1]`` of the
+            image; valid: ``(B, N, P, K)`` bool.
+    Returns:
+        ``(values (M, L, D), (b, p, n, k))`` with the pairs' index tensors ``(M,)`` ordered by
+        scene, primitive, camera, point; ``None`` when no point is seen.
+    """
+    B, N = valid.shape[:2]
+    values, index = [], []
+    for b in range(B):
+        p, n, k = valid[b].permute(1, 0, 2).nonzero(as_tuple=True)
+        if p.numel() == 0:
+            continue
+        u, v = uv[b, n, p, k].unbind(-1)  # (M_b,)
+        levels = []
+        for fmap in features:
+            D, h, wd = fmap.shape[2:]
+            rows = N * (h + 2)
+            stacked = F.pad(fmap[b], (0, 0, 1, 1)).transpose(0, 1).reshape(1, D, rows, wd)
+            y = (n.to(uv.dtype) * (h + 2) + 1 + v * h) * (2.0 / rows) - 1.0
+            grid = torch.stack([u * 2.0 - 1.0, y], -1).to(fmap.dtype)[None, None]  # (1, 1, M_b, 2)
+            s = F.grid_sample(stacked, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+            levels.append(s[0, :, 0].t())  # (M_b, D)
+        values.append(torch.stack(levels, 1))
+        index.append((torch.full_like(p, b), p, n, k))
+    if not values:
+        return None
+    return torch.cat(values), tuple(torch.cat(t) for t in zip(*index))
