@@ -23,7 +23,9 @@ variant's options on top, the same steps and wall budget:
   its ablations), ``recipe-balanced`` (the occupancy NLL's class weights balanced per frame,
   ``head.class_weights``, empty at 0.5), ``recipe-empty`` (the empty class's NLL weight 0.1
   instead of the reference's 0.5, ``head.empty_weight``), ``recipe-offset`` (the ray head also predicts where in
-  its depth bin the hit lies, and the placed anchors sit there, ``ray_head.offset``);
+  its depth bin the hit lies, and the placed anchors sit there, ``ray_head.offset``), ``recipe-render``
+  (the rendering loss at weight 1: the predicted occupancy marched along the ray head's rays,
+  scored against their first hits, ``ray_head.render``);
 - kept for their options: ``rays-placed`` (432 of the 600 anchors placed on a regular grid of
   rays, 6 x 12 per camera) and ``recipe-frozen1`` (the trunk's stem and first stage frozen).
 
@@ -112,6 +114,8 @@ VARIANTS = {name: nested_settings({**PAPER, **dotted}) for name, dotted in {
     "recipe-balanced": {**RECIPE, "model.head.class_weights": "balanced", "model.head.empty_weight": 0.5},
     "recipe-empty": {**RECIPE, "model.head.empty_weight": 0.1},
     "recipe-offset": {**RECIPE, "model.ray_head.offset": True},
+    # the recipe with the rendering loss: its occupancy marched along the ray head's rays
+    "recipe-render": {**RECIPE, "model.ray_head.render": 1.0},
 }.items()}
 QUICK_MODEL = {"image_size": [48, 96], "dim": 16, "ffn_dim": 32, "blocks": 1, "neck": {"channels": 16},
                "anchors": {"num": 40}, "attention": {"groups": 2}, "prune_split": {"k": 6, "extra_blocks": 1},

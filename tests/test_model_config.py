@@ -48,6 +48,8 @@ def test_overrides_on_a_preset_and_a_file_with_a_preset_key(tmp_path):
     ({"head": {"empty_weight": 0}}, "head.empty_weight must be a positive number"),
     ({"head": {"empty_weight": float("nan")}}, "head.empty_weight must be a positive number"),
     ({"ray_head": {"offset_weight": -1}}, "ray_head.offset_weight must be >= 0"),
+    ({"ray_head": {"render": -1}}, "ray_head.render must be >= 0"),
+    ({"ray_head": {"render_step": 0}}, "ray_head.render_step must be positive"),
 ])
 def test_bad_settings_name_the_problem(data, match):
     with pytest.raises(ValueError, match=match):

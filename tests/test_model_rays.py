@@ -19,7 +19,8 @@ def rays_model(placed=(3, 4), num=20, anchor_over=None, **over):
 
 
 def test_ray_options_round_trip_through_settings_files(tmp_path):
-    cfg = micro(ray_head={**RAYS, "spacing": "uniform", "depth_weight": 0.5, "offset": True, "offset_weight": 2.0},
+    cfg = micro(ray_head={**RAYS, "spacing": "uniform", "depth_weight": 0.5, "offset": True, "offset_weight": 2.0,
+                          "render": 0.5, "render_step": 0.4},
                 anchors={"num": 8, "placed": [2, 3], "placed_scale": 0.7, "placed_select": "evidence"},
                 head={"class_weights": "balanced", "empty_weight": 0.25})
     for name in ("m.json", "m.toml"):
@@ -28,6 +29,7 @@ def test_ray_options_round_trip_through_settings_files(tmp_path):
         assert back == cfg and back.anchors.placed == (2, 3) and back.ray_head.spacing == "uniform"
         assert back.anchors.placed_select == "evidence" and back.ray_head.offset and back.ray_head.offset_weight == 2.0
         assert back.head.class_weights == "balanced" and back.head.empty_weight == 0.25
+        assert back.ray_head.render == 0.5 and back.ray_head.render_step == 0.4
     assert ModelConfig.from_dict(micro().to_dict()).head.empty_weight is None  # unset stays unset
 
 
@@ -206,7 +208,8 @@ def test_evidence_placed_anchors_sit_on_the_head_pixels_that_see_a_hit():
 
 def test_ray_losses_reach_the_trunk_and_a_micro_run_overfits_one_frame():
     torch.manual_seed(0)
-    model = rays_model(ray_head={**RAYS, "offset": True, "offset_weight": 10.0}, head={"class_weights": "balanced", "empty_weight": 0.25})
+    model = rays_model(ray_head={**RAYS, "offset": True, "offset_weight": 10.0, "render": 1.0},
+                       head={"class_weights": "balanced", "empty_weight": 0.25})
     images, l2i = rig_inputs(1)
     labels = random_labels(1)
     opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
@@ -224,7 +227,7 @@ def test_ray_losses_reach_the_trunk_and_a_micro_run_overfits_one_frame():
         opt.step()
     last = {k: float(v) for k, v in L["rays"].items()} | {"loss": float(L["loss"].detach())}
     assert last["depth"] < 0.6 * first["depth"] and last["class"] < 0.6 * first["class"]
-    assert last["offset"] < 0.6 * first["offset"]
+    assert last["offset"] < 0.6 * first["offset"] and last["render"] < 0.8 * first["render"]
     assert last["loss"] < 0.6 * first["loss"]
 
 
@@ -242,7 +245,8 @@ def test_a_run_with_the_ray_head_and_placed_anchors_resumes_exactly(small_data, 
     from quadtk.train.checkpoint import load_checkpoint
     from tests.test_train import GRID as TRAIN_GRID, _records, micro_run
 
-    model = micro(grid=TRAIN_GRID.to_dict(), ray_head={**RAYS, "offset": True}, anchors={"num": 20, "scale": 1.0, "placed": [2, 3]},
+    model = micro(grid=TRAIN_GRID.to_dict(), ray_head={**RAYS, "offset": True, "render": 1.0},
+                  anchors={"num": 20, "scale": 1.0, "placed": [2, 3]},
                   head={"class_weights": "balanced", "empty_weight": 0.25})
     cfg = micro_run(small_data, model=model, steps=4, ckpt_every=0, val_every=0,
                     data=DataConfig(train=str(small_data), augment=True))
@@ -255,4 +259,4 @@ def test_a_run_with_the_ray_head_and_placed_anchors_resumes_exactly(small_data, 
     b = load_checkpoint(tmp_path / "split" / "checkpoints" / "last.pt")["model"]
     assert any(k.startswith("ray_head.") for k in a) and all(torch.equal(a[k], b[k]) for k in a)
     records = [r for r in _records(tmp_path / "split") if "loss" in r]
-    assert all(set(r["rays"]) == {"depth", "class", "offset"} for r in records)
+    assert all(set(r["rays"]) == {"depth", "class", "offset", "render"} for r in records)

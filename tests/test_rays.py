@@ -131,3 +131,58 @@ def test_the_exact_tracer_and_the_marcher_agree_on_first_hits():
     # the tracer's depth is where the ray enters the voxel; the marcher's first sample is at most one step later
     diff = hits.depth.reshape(-1)[both] - torch.from_numpy(depth)[both]
     assert (diff >= -1e-4).all() and (diff <= 0.05 + 1e-4).all()
+
+
+def _log_free(labels, p=0.999):
+    """``log(1 - p_occ)`` of a prediction that is ``p`` occupied where ``labels`` are, empty elsewhere."""
+    return torch.where(labels != 17, math.log1p(-p), 0.0).float()
+
+
+def test_rendering_a_wall_puts_the_first_hit_in_the_wall_s_bin():
+    from quadtk.model.rays import render_hits
+
+    views = forward_camera(0.0)
+    labels = wall_grid(x_index=20, z_top=8)  # x in [10, 10.5), the whole plane
+    bins = DepthBins(19, 1.0, 20.0, "uniform")  # 1 m bins: the wall's entry (depth 10) is bin 9
+    hits = first_hits(labels, GRID, views, (H, W))
+    target = bins.index(hits.depth)
+    assert (target[hits.hit] == 9).all() and hits.hit.any() and (~hits.hit).any()  # some rays leave the box first
+    probs = render_hits(_log_free(labels), GRID, views, (H, W), bins, step=0.5)  # (1, 1, K + 1, H, W)
+    assert probs.shape == (1, 1, 20, H, W)
+    torch.testing.assert_close(probs.sum(2), torch.ones(1, 1, H, W))
+    got = probs.movedim(2, -1)
+    assert (got[hits.hit][:, 9] > 0.95).all()  # the rays that see the wall stop there
+    assert (got[~hits.hit][:, 19] > 0.95).all()  # those that leave the box see nothing
+    empty = render_hits(torch.zeros(1, *GRID.shape), GRID, views, (4, 5), bins)
+    assert (empty[:, :, -1] == 1).all()  # an empty prediction: no hit on any ray
+
+
+def test_the_rendering_loss_prefers_the_wall_where_the_ground_truth_has_it():
+    from quadtk.model.config import RayHeadConfig
+    from quadtk.model.rays import RayPrediction, ray_loss, render_hits
+
+    views = forward_camera(0.0)
+    labels = wall_grid(x_index=20, z_top=8)
+    cfg = RayHeadConfig(enabled=True, bins=19, depth_min=1.0, depth_max=20.0, spacing="uniform", render=1.0)
+    pred = RayPrediction(torch.zeros(1, 1, 20, 6, 8), torch.zeros(1, 1, 17, 6, 8))
+    losses = {}
+    for x in (20, 24, 14):  # the true wall (10 m), one behind it (12 m), one in front (7 m)
+        lf = _log_free(wall_grid(x_index=x, z_top=8)).requires_grad_()
+        r = ray_loss(pred, labels, GRID, views, cfg, log_free=lf)
+        r["render"].backward()
+        assert torch.isfinite(r["render"]) and torch.isfinite(lf.grad).all() and lf.grad.abs().sum() > 0
+        losses[x] = float(r["render"].detach())
+    assert losses[20] < 0.1 < losses[24] < losses[14]  # missing the surface costs; hiding it costs more
+    # p_occ at the edges: certainly occupied everywhere (log_free -30) and nowhere stay finite
+    for lf in (torch.full((1, *GRID.shape), -30.0, requires_grad=True), torch.zeros(1, *GRID.shape, requires_grad=True)):
+        r = ray_loss(pred, labels, GRID, views, cfg, log_free=lf)
+        r["render"].backward()
+        assert torch.isfinite(r["render"]) and torch.isfinite(lf.grad).all()
+    assert "render" not in ray_loss(pred, labels, GRID, views, cfg)  # no occupancy given: no term
+    # the loss is -log of render_hits' probability of the true bin (+ 1e-4 at the surface)
+    lf = (torch.rand(1, *GRID.shape) * -0.5).requires_grad_()
+    r = ray_loss(pred, labels, GRID, views, cfg, log_free=lf)["render"]
+    bins = DepthBins(19, 1.0, 20.0, "uniform")
+    target = bins.index(first_hits(labels, GRID, views, (6, 8)).depth)
+    p = render_hits(lf, GRID, views, (6, 8), bins).gather(2, target[:, :, None])[:, :, 0]
+    torch.testing.assert_close(r, -p.log().mean(), rtol=1e-3, atol=1e-3)

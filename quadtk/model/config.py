@@ -268,6 +268,16 @@ class RayHeadConfig:
             ``depth_max``; anchors placed on the rays then sit at that depth, not at the bin's
             centre (GaussianFormer-2's lifter and BEVDepth-style heads regress such offsets).
         offset_weight: weight of that L1 loss (fractions of a bin).
+        render: weight of the **rendering loss** (0 = off): the predicted occupancy of the last
+            supervised block, marched along the same rays every ``render_step`` metres from
+            ``depth_min`` to ``depth_max`` (trilinear samples of ``log(1 - p_occ)``), gives each
+            ray the probability that its first hit lies in each depth bin or nowhere, scored
+            by cross-entropy against the first hit's bin (:func:`quadtk.model.rays.render_hits`;
+            RenderOcc / GaussRender supervise renderings of the prediction in the views).
+            Unlike the voxel loss, it charges occupancy in front of a surface a camera sees
+            and a ray that passes through the surface.
+        render_step: the marching step of the rendering loss, metres (about a voxel: a sample
+            counts ``render_step / voxel`` of its voxel's ``log(1 - p_occ)``).
     """
 
     enabled: bool = False
@@ -281,9 +291,14 @@ class RayHeadConfig:
     step: float = 0.25
     offset: bool = False
     offset_weight: float = 1.0
+    render: float = 0.0
+    render_step: float = 0.5
 
     def __post_init__(self) -> None:
         require(self.offset_weight >= 0, f"ray_head.offset_weight must be >= 0, got {self.offset_weight}")
+        require(math.isfinite(self.render) and self.render >= 0, f"ray_head.render must be >= 0, got {self.render}")
+        require(math.isfinite(self.render_step) and self.render_step > 0,
+                f"ray_head.render_step must be positive, got {self.render_step}")
         require(self.level >= 0, f"ray_head.level must be >= 0, got {self.level}")
         require(self.bins >= 1, f"ray_head.bins must be >= 1, got {self.bins}")
         require(0 <= self.depth_min < self.depth_max, f"ray_head needs 0 <= depth_min < depth_max, got {self.depth_min}, {self.depth_max}")

@@ -144,7 +144,8 @@ class QuadricFormer(nn.Module):
 
     def loss(self, out: ModelOutput, labels: torch.Tensor, mask: torch.Tensor | None = None) -> dict:
         """``{"loss": total, "layers": [per supervised block], "occupancy": last MixtureOutput,
-        "rays": {"depth", "class"(, "offset")} or None}``; the total adds the ray head's weighted terms."""
+        "rays": {"depth", "class"(, "offset", "render")} or None}``; the total adds the ray head's
+        weighted terms (the rendering loss on the last supervised block's occupancy)."""
         terms, occ = [], None
         for sq in self.supervised(out):
             occ = self.head(sq)
@@ -152,10 +153,12 @@ class QuadricFormer(nn.Module):
         total, rays = torch.stack(terms).sum(), None
         if out.rays is not None:
             c = self.cfg.ray_head
-            r = ray_loss(out.rays, labels, self.cfg.grid, out.views, c)
+            r = ray_loss(out.rays, labels, self.cfg.grid, out.views, c, log_free=occ.log_free)
             total = total + c.depth_weight * r["depth"] + c.class_weight * r["class"]
             if "offset" in r:
                 total = total + c.offset_weight * r["offset"]
+            if "render" in r:
+                total = total + c.render * r["render"]
             rays = {k: v.detach() for k, v in r.items()}
         return {"loss": total, "layers": [t.detach() for t in terms], "occupancy": occ, "rays": rays}
 

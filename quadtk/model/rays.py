@@ -26,6 +26,7 @@ from its own loss, as GaussianFormer-2's lifter does); the features do, into the
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -79,13 +80,15 @@ class RayHead(nn.Module):
 
 
 def ray_loss(pred: RayPrediction, labels: torch.Tensor, grid: GridSpec, views: Views,
-             cfg: RayHeadConfig) -> dict[str, torch.Tensor]:
-    """``{"depth", "class"}`` (and ``"offset"`` with ``ray_head.offset``) losses of the ray head
-    against the first hits in ``labels``.
+             cfg: RayHeadConfig, log_free: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """``{"depth", "class"}`` (and ``"offset"`` with ``ray_head.offset``, ``"render"`` with
+    ``ray_head.render > 0`` and ``log_free`` given) losses against the first hits in ``labels``.
 
     Args:
         pred: the head's output for the images of ``views``.
         labels: ``(B, X, Y, Z)`` ground truth on ``grid``.
+        log_free: ``(B, X, Y, Z)`` ``log(1 - p_occ)`` of the prediction on ``grid``, for the
+            rendering loss (:func:`render_hits`) on the same rays.
     """
     h, w = pred.depth.shape[-2:]
     bins = depth_bins(cfg)
@@ -101,7 +104,82 @@ def ray_loss(pred: RayPrediction, labels: torch.Tensor, grid: GridSpec, views: V
     out = {"depth": depth, "class": cls}
     if pred.offset is not None:
         out["offset"] = _offset_loss(pred.offset, hits.depth, target_bin, bins)
+    if cfg.render > 0 and log_free is not None:
+        out["render"] = render_loss(log_free, grid, views, (h, w), bins, target_bin, cfg.render_step)
     return out
+
+
+#: Added to the probability that the true bin stops the ray before its log is taken.
+RENDER_EPS = 1e-4
+
+
+def _march_prediction(log_free: torch.Tensor, grid: GridSpec, views: Views, ray_hw: tuple[int, int], bins: DepthBins,
+                      step: float) -> torch.Tensor:
+    """``(B, N, h, w, K)`` per ray and depth bin: the sum of its samples' ``l_j step / v``
+    (:func:`render_hits`), the log of the probability that the ray crosses the bin free."""
+    B, N = views.lidar2img.shape[:2]
+    h, w = ray_hw
+    dev, dtype = log_free.device, log_free.dtype
+    centres, dirs = ray_grid(views.to(dev), ray_hw)  # (B, N, 3), (B, N, h, w, 3)
+    T = max(1, math.ceil((bins.max - bins.min) / step - 1e-9))
+    depth = (bins.min + (torch.arange(T, device=dev, dtype=torch.float32) + 0.5) * step).clamp_max(bins.max)
+    pts = centres[:, :, None, None, None, :] + depth[:, None] * dirs[:, :, :, :, None, :]  # (B, N, h, w, T, 3)
+    lo = torch.tensor(grid.origin, dtype=torch.float32, device=dev)
+    extent = torch.tensor(grid.shape, dtype=torch.float32, device=dev) * torch.tensor(grid.voxel_size, device=dev)
+    coords = ((pts - lo) / extent * 2.0 - 1.0).flip(-1)  # grid_sample's (x, y, z) index (W, H, D) = our (Z, Y, X)
+    lf = F.grid_sample(log_free[:, None], coords.reshape(B, 1, 1, -1, 3).to(dtype), mode="bilinear",
+                       padding_mode="zeros", align_corners=False).reshape(B, N, h, w, T)
+    lf = lf * (step / math.prod(grid.voxel_size) ** (1.0 / 3.0))
+    return lf.new_zeros(B, N, h, w, bins.count).index_add(-1, bins.index(depth), lf)
+
+
+def render_hits(log_free: torch.Tensor, grid: GridSpec, views: Views, ray_hw: tuple[int, int], bins: DepthBins,
+                step: float = 0.5) -> torch.Tensor:
+    """Where the predicted occupancy puts each ray's first hit: ``(B, N, K + 1, h, w)``
+    probabilities over the depth bins and "no hit" (last), summing to 1 per ray.
+
+    The rays are those of :func:`quadtk.core.rays.ray_grid` (the cell centres of an ``(h, w)``
+    grid per camera), sampled at depths ``bins.min + (j + 1/2) step`` up to ``bins.max``.
+    Sample j reads ``l_j = log(1 - p_occ)`` trilinearly at its point (0 outside the grid: empty)
+    and stands for ``step`` metres of the ray, so it stops the ray with probability
+    ``a_j = 1 - exp(l_j step / v)`` (``v`` the voxel's edge, the cube root of its volume); the
+    first hit lies at sample j with probability ``a_j prod_{i<j} (1 - a_i)``, summed per bin,
+    and nowhere with ``prod_j (1 - a_j)`` — the ground truth's first hit (first occupied voxel
+    along the ray) read as a distribution. Differentiable in ``log_free``; the rays are not.
+
+    Args:
+        log_free: ``(B, X, Y, Z)`` ``log(1 - p_occ)`` (:attr:`quadtk.ops.MixtureOutput.log_free`).
+        grid: its grid; views: the ``(B, N)`` cameras; ray_hw: rays per camera; bins: the depth
+            bins; step: metres between samples.
+    """
+    free = _march_prediction(log_free, grid, views, ray_hw, bins, step)  # (B, N, h, w, K)
+    before = torch.cumsum(free, -1) - free
+    probs = torch.cat([torch.exp(before) * -torch.expm1(free), torch.exp(free.sum(-1, keepdim=True))], -1)
+    return probs.permute(0, 1, 4, 2, 3)
+
+
+def render_loss(log_free: torch.Tensor, grid: GridSpec, views: Views, ray_hw: tuple[int, int], bins: DepthBins,
+                target_bin: torch.Tensor, step: float = 0.5) -> torch.Tensor:
+    """Mean over the rays of ``-log P(true bin)`` under :func:`render_hits`, computed in parts
+    so that it keeps a gradient however wrong the prediction: ``P(k) = F_k (1 - G_k)`` with
+    ``F_k`` the probability of crossing bins ``0..k-1`` free and ``G_k`` that of crossing bin k
+    free, so the loss is ``-log F_k`` (linear in the samples' ``log(1 - p_occ)``: occupancy in
+    front of the true hit always costs) plus ``-log(1 - G_k + 1e-4)`` (occupancy missing at the
+    hit; bounded where the prediction has none); a ray that hits nothing (``k = K``) pays
+    ``-log F_K``, all the occupancy along it.
+
+    Args:
+        target_bin: ``(B, N, h, w)`` int64 bins 0..K (K = no hit), e.g. ``bins.index`` of
+            :func:`quadtk.core.rays.first_hits`' depths; the rest as :func:`render_hits`.
+    """
+    free = _march_prediction(log_free, grid, views, ray_hw, bins, step)  # (B, N, h, w, K)
+    crossed = F.pad(torch.cumsum(free, -1), (1, 0))  # (B, N, h, w, K + 1): log F_k, k = 0..K
+    k = target_bin[..., None]
+    front = -crossed.gather(-1, k)[..., 0]
+    inside = F.pad(free, (0, 1)).gather(-1, k)[..., 0]  # log G_k (0 for "no hit")
+    surface = -torch.log(-torch.expm1(inside) + RENDER_EPS)
+    surface = torch.where(target_bin < bins.count, surface, torch.zeros_like(surface))
+    return (front + surface).mean()
 
 
 def _offset_loss(offset: torch.Tensor, depth: torch.Tensor, target_bin: torch.Tensor, bins: DepthBins) -> torch.Tensor:
