@@ -11,6 +11,12 @@ first step without LiDAR or extra labels; :func:`ray_loss` scores it (cross-entr
 cross-entropy on the class where the ray hit something that is not noise; L1 on the in-bin
 fraction at the true bin of the rays that hit within the bins).
 
+**Rendering loss** (``ray_head.render``, :func:`render_loss`): the predicted occupancy is marched
+along the same rays (:func:`render_hits`: where it puts each ray's first hit, over the same depth
+bins) and scored against the same first hits, so occupancy in front of a surface a camera sees,
+and a surface left empty, cost — what the voxel loss, scoring each voxel alone, lets a smeared
+prediction get away with.
+
 **Placed anchors** (:class:`PlacedAnchors`, ``anchors.placed = (h, w)``): ``N x h x w`` rays per
 frame — with ``anchors.placed_select = "grid"`` the cell centres of an ``(h, w)`` grid per camera
 (as :func:`quadtk.core.rays.ray_grid`; the head's outputs and the image features are sampled
