@@ -33,10 +33,11 @@ class OccupancyHead(nn.Module):
     def __init__(self, cfg: HeadConfig, grid: GridSpec):
         super().__init__()
         self.cfg, self.grid = cfg, grid
-        self._table = None  # the fixed NLL weights when only head.empty_weight changes the loss's own
+        table = None  # the fixed NLL weights when only head.empty_weight changes the loss's own
         if cfg.class_weights == "default" and cfg.empty_weight is not None:
-            self._table = torch.tensor(REFERENCE_CLASS_WEIGHTS if cfg.loss_kind == "head" else (1.0,) * NUM_CLASSES)
-            self._table[EMPTY] = cfg.empty_weight
+            table = torch.tensor(REFERENCE_CLASS_WEIGHTS if cfg.loss_kind == "head" else (1.0,) * NUM_CLASSES)
+            table[EMPTY] = cfg.empty_weight
+        self.register_buffer("_table", table, persistent=False)  # moves with the model: no copy per step
 
     def forward(self, sq: Superquadrics) -> MixtureOutput:
         return superquadric_mixture(sq, self.grid, threshold=self.cfg.threshold, backend=self.cfg.backend)
