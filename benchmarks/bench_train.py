@@ -116,6 +116,10 @@ VARIANTS = {name: nested_settings({**PAPER, **dotted}) for name, dotted in {
     "recipe-offset": {**RECIPE, "model.ray_head.offset": True},
     # the recipe with the rendering loss: its occupancy marched along the ray head's rays
     "recipe-render": {**RECIPE, "model.ray_head.render": 1.0},
+    # the recipe with the exponents capped at 1 (no heavy-tailed, diamond-like shapes: design §11.5),
+    # and with the fitting loss (Lovász over the empty voxels too)
+    "recipe-eps1": {**RECIPE, "model.ranges.eps_max": 1.0, "model.anchors.eps": 0.9},
+    "recipe-fit": {**RECIPE, "model.head.loss_kind": "fit"},
 }.items()}
 QUICK_MODEL = {"image_size": [48, 96], "dim": 16, "ffn_dim": 32, "blocks": 1, "neck": {"channels": 16},
                "anchors": {"num": 40}, "attention": {"groups": 2}, "prune_split": {"k": 6, "extra_blocks": 1},

@@ -157,6 +157,33 @@ def test_rendering_a_wall_puts_the_first_hit_in_the_wall_s_bin():
     assert (empty[:, :, -1] == 1).all()  # an empty prediction: no hit on any ray
 
 
+def test_rendering_an_off_axis_box_agrees_with_the_ground_truth_march_ray_by_ray():
+    """A bounded box off the optical axis: the rendered first hit lies in the marched target's bin
+    for the rays that see it, and rays away from it see nothing (checks the image-to-grid axes,
+    which a wall filling the whole view cannot)."""
+    import torch.nn.functional as F
+
+    from quadtk.model.rays import render_hits
+
+    views = forward_camera(0.0)
+    labels = torch.full((1, *GRID.shape), 17, dtype=torch.long)
+    labels[0, 15:20, 20:26, 2:6] = 4  # x 7.5..10, y 2..5, z -1..1 m: left of the axis, at mid height
+    bins = DepthBins(19, 1.0, 20.0, "uniform")  # the face (depth 7.5) in the middle of bin 6
+    hits = first_hits(labels, GRID, views, (H, W), step=0.05)
+    target = bins.index(hits.depth)  # K where the ray sees nothing
+    seen = hits.hit[0, 0]
+    target = target[0, 0]
+    assert 0.03 < seen.float().mean() < 0.5 and (target[seen] == 6).float().mean() > 0.8  # most meet the face
+    got = render_hits(_log_free(labels), GRID, views, (H, W), bins, step=0.25).argmax(2)[0, 0]
+    assert (got[seen] == target[seen]).float().mean() > 0.9  # rays grazing an edge may stop a bin off
+    assert ((got[seen] - target[seen]).abs() <= 1).all()
+    # trilinear sampling blurs the box by half a voxel: only rays next to it may see it too
+    near = F.max_pool2d(seen[None, None].float(), 3, 1, 1)[0, 0].bool()
+    assert (got[~near] == bins.count).all()
+    # the box is left of the axis (+y), on the image's left half (image x = -y), above nothing else
+    assert seen.any(0).nonzero().max() < W // 2
+
+
 def test_the_rendering_loss_prefers_the_wall_where_the_ground_truth_has_it():
     from quadtk.model.config import RayHeadConfig
     from quadtk.model.rays import RayPrediction, ray_loss, render_hits
