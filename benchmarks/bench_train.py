@@ -120,6 +120,8 @@ VARIANTS = {name: nested_settings({**PAPER, **dotted}) for name, dotted in {
     # and with the fitting loss (Lovász over the empty voxels too)
     "recipe-eps1": {**RECIPE, "model.ranges.eps_max": 1.0, "model.anchors.eps": 0.9},
     "recipe-fit": {**RECIPE, "model.head.loss_kind": "fit"},
+    # the recipe with its placed anchors one semi-axis behind the surface the ray head sees
+    "recipe-inset": {**RECIPE, "model.anchors.placed_inset": 1.0},
 }.items()}
 QUICK_MODEL = {"image_size": [48, 96], "dim": 16, "ffn_dim": 32, "blocks": 1, "neck": {"channels": 16},
                "anchors": {"num": 40}, "attention": {"groups": 2}, "prune_split": {"k": 6, "extra_blocks": 1},

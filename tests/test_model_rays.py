@@ -21,13 +21,13 @@ def rays_model(placed=(3, 4), num=20, anchor_over=None, **over):
 def test_ray_options_round_trip_through_settings_files(tmp_path):
     cfg = micro(ray_head={**RAYS, "spacing": "uniform", "depth_weight": 0.5, "offset": True, "offset_weight": 2.0,
                           "render": 0.5, "render_step": 0.4},
-                anchors={"num": 8, "placed": [2, 3], "placed_scale": 0.7, "placed_select": "evidence"},
+                anchors={"num": 8, "placed": [2, 3], "placed_scale": 0.7, "placed_select": "evidence", "placed_inset": 0.4},
                 head={"class_weights": "balanced", "empty_weight": 0.25})
     for name in ("m.json", "m.toml"):
         cfg.save(tmp_path / name)
         back = ModelConfig.from_file(tmp_path / name)
         assert back == cfg and back.anchors.placed == (2, 3) and back.ray_head.spacing == "uniform"
-        assert back.anchors.placed_select == "evidence" and back.ray_head.offset and back.ray_head.offset_weight == 2.0
+        assert back.anchors.placed_select == "evidence" and back.anchors.placed_inset == 0.4 and back.ray_head.offset and back.ray_head.offset_weight == 2.0
         assert back.head.class_weights == "balanced" and back.head.empty_weight == 0.25
         assert back.ray_head.render == 0.5 and back.ray_head.render_step == 0.4
     assert ModelConfig.from_dict(micro().to_dict()).head.empty_weight is None  # unset stays unset
@@ -100,6 +100,34 @@ def test_placed_anchors_lie_on_their_rays_at_the_predicted_depth():
     torch.testing.assert_close(sq.means[inside], want[inside], atol=1e-4, rtol=0)
     assert ((sq.means >= lo) & (sq.means <= hi)).all()  # the others are clamped into it
     torch.testing.assert_close(sq.semantics.sum(-1), torch.ones(1, 72))
+
+
+def test_an_inset_moves_placed_anchors_behind_the_surface_along_their_rays_unless_it_is_ground():
+    from quadtk.model.rays import GROUND_CLASSES
+
+    images, l2i = rig_inputs(1)
+    c, d = ray_grid(Views(l2i, (H, W)), (3, 4))
+    got = {}
+    for inset, cls in ((0.0, 15), (0.8, 15), (0.8, GROUND_CLASSES[0])):
+        torch.manual_seed(0)
+        model = rays_model(placed=(3, 4), anchor_over={"placed_inset": inset}).eval()
+        K = model.cfg.ray_head.bins + 1
+        last = model.ray_head.net[-1]
+        torch.nn.init.zeros_(last.weight)
+        with torch.no_grad():
+            last.bias.zero_()
+            last.bias[2] = 10.0  # depth bin 2 everywhere
+            last.bias[K + cls] = 20.0  # the first hit's class: certain
+        out = model(images, l2i)
+        got[inset, cls] = model.placed(out.rays, model.image_features(images)[0], out.views)[0].means
+    bins = depth_bins(model.cfg.ray_head)
+    at = lambda depth: (c[:, :, None, None] + depth * d).reshape(1, -1, 3)  # noqa: E731
+    lo, hi = torch.tensor(GRID.origin), torch.tensor(GRID.upper)
+    both = ((at(float(bins.centres()[2])) > lo + 1e-3) & (at(float(bins.centres()[2]) + 0.8) < hi - 1e-3)).all(-1)
+    assert both.sum() >= 6
+    torch.testing.assert_close(got[0.0, 15][both], at(float(bins.centres()[2]))[both], atol=1e-4, rtol=0)
+    torch.testing.assert_close(got[0.8, 15][both], at(float(bins.centres()[2]) + 0.8)[both], atol=1e-4, rtol=0)
+    torch.testing.assert_close(got[0.8, GROUND_CLASSES[0]], got[0.0, 15], atol=1e-4, rtol=0)  # the road: no inset
 
 
 def test_with_offsets_placed_anchors_sit_at_the_predicted_fraction_of_their_bin():

@@ -296,6 +296,8 @@ class PlacedAnchors(nn.Module):
             if offset is not None and not evidence:
                 offset = _sample(offset.float(), hw)
             depth = predicted_depth(depth_p, offset, self.bins)  # (B, N, h, w)
+            if self.cfg.placed_inset > 0:  # behind the surface, unless the ray sees ground
+                depth = depth + self.cfg.placed_inset * (1 - cls_p[:, :, list(GROUND_CLASSES)].sum(2))
             origin, dirs = ray_grid(views, hw)
             means = origin[:, :, None, None, :] + depth[..., None] * dirs  # (B, N, h, w, 3)
             lo = torch.tensor(self.grid.origin, device=means.device)
