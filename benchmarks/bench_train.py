@@ -122,6 +122,12 @@ VARIANTS = {name: nested_settings({**PAPER, **dotted}) for name, dotted in {
     "recipe-fit": {**RECIPE, "model.head.loss_kind": "fit"},
     # the recipe with its placed anchors one semi-axis behind the surface the ray head sees
     "recipe-inset": {**RECIPE, "model.anchors.placed_inset": 1.0},
+    # the recipe with the head's contribution threshold at 0.05 (tails cut at 6 semi-axes, not 9.2, at eps1 = 2)
+    "recipe-tau05": {**RECIPE, "model.head.threshold": 0.05},
+    # the recipe at twice the peak learning rate (and final rate): it underfits its own training frames
+    "recipe-lr8": {**RECIPE, "optim.lr": 8e-4, "optim.min_lr": 8e-5},
+    # the recipe with the centres' Chamfer term (a pull toward structure no primitive reaches yet)
+    "recipe-chamfer": {**RECIPE, "model.head.chamfer": 1.0},
 }.items()}
 QUICK_MODEL = {"image_size": [48, 96], "dim": 16, "ffn_dim": 32, "blocks": 1, "neck": {"channels": 16},
                "anchors": {"num": 40}, "attention": {"groups": 2}, "prune_split": {"k": 6, "extra_blocks": 1},

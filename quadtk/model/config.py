@@ -331,6 +331,9 @@ class HeadConfig:
             :func:`quadtk.losses.balanced_class_weights`; empty 1).
         empty_weight: the empty class's NLL weight in that table, if set (the reference table
             has 0.5); lower makes a missed occupied voxel dearer against a false positive.
+        chamfer: weight of the centres' Chamfer term per supervised block
+            (:func:`quadtk.losses.centre_chamfer`, metres; 0 = off).
+        chamfer_points: occupied voxels per scene that term samples (class-balanced).
     """
 
     threshold: float = 0.01
@@ -339,8 +342,12 @@ class HeadConfig:
     supervise_last: int = 2
     class_weights: str = "default"
     empty_weight: float | None = None
+    chamfer: float = 0.0
+    chamfer_points: int = 4096
 
     def __post_init__(self) -> None:
+        require(self.chamfer >= 0, f"head.chamfer must be >= 0, got {self.chamfer}")
+        require(self.chamfer_points >= 1, f"head.chamfer_points must be >= 1, got {self.chamfer_points}")
         require(self.loss_kind in LOSS_KINDS, f"head.loss_kind must be one of {LOSS_KINDS}, got {self.loss_kind!r}")
         require(self.backend in BACKENDS, f"head.backend must be one of {BACKENDS}, got {self.backend!r}")
         require(self.supervise_last >= 1, f"head.supervise_last must be >= 1, got {self.supervise_last}")
