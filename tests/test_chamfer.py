@@ -67,7 +67,7 @@ def test_edges_empty_scene_batch_and_settings():
     assert torch.isfinite(loss) and torch.isfinite(means.grad).all()
     assert (means.grad[0] == 0).all()  # the empty scene adds nothing
     one = centre_chamfer(means[1:].detach(), lab[1:], G)
-    assert abs(float(loss) - float(one) / 2) < 1e-6  # the mean over the scenes
+    assert abs(float(loss.detach()) - float(one) / 2) < 1e-6  # the mean over the scenes
     from quadtk.model import from_overrides
 
     for bad, match in (({"chamfer": -1.0}, "head.chamfer must be >= 0"), ({"chamfer_points": 0}, "chamfer_points")):
