@@ -126,6 +126,7 @@ VARIANTS = {name: nested_settings({**PAPER, **dotted}) for name, dotted in {
     "recipe-tau05": {**RECIPE, "model.head.threshold": 0.05},
     # the recipe at twice the peak learning rate (and final rate): it underfits its own training frames
     "recipe-lr8": {**RECIPE, "optim.lr": 8e-4, "optim.min_lr": 8e-5},
+    "recipe-lr16": {**RECIPE, "optim.lr": 1.6e-3, "optim.min_lr": 1.6e-4},
     # the recipe with the centres' Chamfer term (a pull toward structure no primitive reaches yet)
     "recipe-chamfer": {**RECIPE, "model.head.chamfer": 1.0},
 }.items()}
