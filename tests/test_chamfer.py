@@ -70,7 +70,7 @@ def test_edges_empty_scene_batch_and_settings():
     assert abs(float(loss.detach()) - float(one) / 2) < 1e-6  # the mean over the scenes
     from quadtk.model import from_overrides
 
-    for bad, match in (({"chamfer": -1.0}, "head.chamfer must be >= 0"), ({"chamfer_points": 0}, "chamfer_points")):
+    for bad, match in (({"chamfer": -1.0}, "head.chamfer must be a finite number >= 0"), ({"chamfer_points": 0}, "chamfer_points")):
         with pytest.raises(ValueError, match=match):
             from_overrides({"head": bad})
 

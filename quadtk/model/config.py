@@ -124,9 +124,10 @@ class AnchorConfig:
             is not ground first (:func:`quadtk.model.rays.select_rays`).
         placed_cell: edge of the thinning cells of ``placed_select = "evidence"``, metres.
         placed_inset: metres of depth (along the camera's optical axis) beyond the predicted
-            surface at which a placed anchor's centre goes on its ray, times the probability that the ray's first hit is not ground
-            (an object or a building lies behind the surface a camera sees, the road is a thin
-            layer): ``placed_scale`` puts an anchor's front at the surface. 0: on the surface.
+            surface at which a placed anchor's centre goes on its ray, times the probability
+            that the ray's first hit is not ground (an object or a building lies behind the
+            surface a camera sees, the road is a thin layer): ``placed_scale`` puts an anchor's
+            front at the surface. 0: on the surface.
     """
 
     num: int = 1600
@@ -149,7 +150,8 @@ class AnchorConfig:
         require(len(self.placed) == 2 and min(self.placed) >= 0 and (min(self.placed) > 0 or max(self.placed) == 0),
                 f"anchors.placed must be (h, w) rays per camera, both >= 1, or (0, 0) for none; got {self.placed}")
         require(self.placed_scale > 0, f"anchors.placed_scale must be positive, got {self.placed_scale}")
-        require(self.placed_inset >= 0, f"anchors.placed_inset must be >= 0, got {self.placed_inset}")
+        require(math.isfinite(self.placed_inset) and self.placed_inset >= 0,
+                f"anchors.placed_inset must be a finite number >= 0, got {self.placed_inset}")
         require(self.init in ANCHOR_INITS, f"anchors.init must be one of {ANCHOR_INITS}, got {self.init!r}")
         require(self.init != "file" or self.file, "anchors.init = 'file' needs anchors.file")
         require(self.num >= 1 or (self.init == "file" and self.num == 0), f"anchors.num must be >= 1, got {self.num}")
@@ -346,7 +348,7 @@ class HeadConfig:
     chamfer_points: int = 4096
 
     def __post_init__(self) -> None:
-        require(self.chamfer >= 0, f"head.chamfer must be >= 0, got {self.chamfer}")
+        require(math.isfinite(self.chamfer) and self.chamfer >= 0, f"head.chamfer must be a finite number >= 0, got {self.chamfer}")
         require(self.chamfer_points >= 1, f"head.chamfer_points must be >= 1, got {self.chamfer_points}")
         require(self.loss_kind in LOSS_KINDS, f"head.loss_kind must be one of {LOSS_KINDS}, got {self.loss_kind!r}")
         require(self.backend in BACKENDS, f"head.backend must be one of {BACKENDS}, got {self.backend!r}")
