@@ -403,11 +403,7 @@ def chamfer_points(target: torch.Tensor, grid, mask: torch.Tensor | None = None,
             ic = ic[torch.linspace(0, ic.numel() - 1, quota, device=ic.device).round().long()]
         picks.append(ic)
     pick = torch.cat(picks)
-    X, Y, Z = target.shape
-    ijk = torch.stack([pick // (Y * Z), (pick // Z) % Y, pick % Z], -1).double()
-    origin = torch.tensor(grid.origin, dtype=torch.float64, device=pick.device)
-    voxel = torch.tensor(grid.voxel_size, dtype=torch.float64, device=pick.device)
-    return (origin + (ijk + 0.5) * voxel).float()
+    return grid.centers(pick.device, torch.float64).reshape(-1, 3)[pick].float()
 
 
 def centre_chamfer(means: torch.Tensor, target: torch.Tensor, grid, mask: torch.Tensor | None = None,
