@@ -129,6 +129,10 @@ VARIANTS = {name: nested_settings({**PAPER, **dotted}) for name, dotted in {
     "recipe-lr16": {**RECIPE, "optim.lr": 1.6e-3, "optim.min_lr": 1.6e-4},
     # the recipe with the centres' Chamfer term (a pull toward structure no primitive reaches yet)
     "recipe-chamfer": {**RECIPE, "model.head.chamfer": 1.0},
+    # the recipe with flat placed anchors (one voxel thick: discs on the ground, facing the camera
+    # elsewhere), alone and with the ray head's in-bin depth, which such thin shapes need
+    "recipe-flat": {**RECIPE, "model.anchors.placed_thickness": 0.25},
+    "recipe-flat-offset": {**RECIPE, "model.anchors.placed_thickness": 0.25, "model.ray_head.offset": True},
 }.items()}
 QUICK_MODEL = {"image_size": [48, 96], "dim": 16, "ffn_dim": 32, "blocks": 1, "neck": {"channels": 16},
                "anchors": {"num": 40}, "attention": {"groups": 2}, "prune_split": {"k": 6, "extra_blocks": 1},

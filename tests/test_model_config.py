@@ -52,6 +52,8 @@ def test_overrides_on_a_preset_and_a_file_with_a_preset_key(tmp_path):
     ({"ray_head": {"render_step": 0}}, "ray_head.render_step must be positive"),
     ({"anchors": {"placed_inset": -1}}, "anchors.placed_inset must be a finite number >= 0"),
     ({"anchors": {"placed_inset": float("nan")}}, "anchors.placed_inset must be a finite number >= 0"),
+    ({"anchors": {"placed_thickness": -0.1}}, "anchors.placed_thickness must be a finite number >= 0"),
+    ({"anchors": {"placed_thickness": float("inf")}}, "anchors.placed_thickness must be a finite number >= 0"),
     ({"head": {"chamfer": float("inf")}}, "head.chamfer must be a finite number >= 0"),
 ])
 def test_bad_settings_name_the_problem(data, match):

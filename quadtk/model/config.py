@@ -128,6 +128,13 @@ class AnchorConfig:
             that the ray's first hit is not ground (an object or a building lies behind the
             surface a camera sees, the road is a thin layer): ``placed_scale`` puts an anchor's
             front at the surface. 0: on the surface.
+        placed_thickness: 0 (off): placed anchors are balls of ``placed_scale``. Above 0 they
+            are **flat**: the semi-axis along the guessed normal of the surface their ray sees is
+            ``placed_thickness`` metres, the other two ``placed_scale`` — a horizontal disc where
+            the ray head's most likely first hit is ground (:data:`quadtk.model.rays.GROUND_CLASSES`),
+            elsewhere an upright one facing the camera (its thin axis along the ray's horizontal
+            direction). Occupancy ground truth reconstructed from surfaces (SurroundOcc's, the
+            synthetic one's hollow buildings) is mostly one voxel thick.
     """
 
     num: int = 1600
@@ -142,6 +149,7 @@ class AnchorConfig:
     placed_select: str = "grid"
     placed_cell: float = 2.0
     placed_inset: float = 0.0
+    placed_thickness: float = 0.0
 
     def __post_init__(self) -> None:
         require(self.placed_select in PLACED_SELECTS,
@@ -152,6 +160,8 @@ class AnchorConfig:
         require(self.placed_scale > 0, f"anchors.placed_scale must be positive, got {self.placed_scale}")
         require(math.isfinite(self.placed_inset) and self.placed_inset >= 0,
                 f"anchors.placed_inset must be a finite number >= 0, got {self.placed_inset}")
+        require(math.isfinite(self.placed_thickness) and self.placed_thickness >= 0,
+                f"anchors.placed_thickness must be a finite number >= 0, got {self.placed_thickness}")
         require(self.init in ANCHOR_INITS, f"anchors.init must be one of {ANCHOR_INITS}, got {self.init!r}")
         require(self.init != "file" or self.file, "anchors.init = 'file' needs anchors.file")
         require(self.num >= 1 or (self.init == "file" and self.num == 0), f"anchors.num must be >= 1, got {self.num}")
