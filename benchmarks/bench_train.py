@@ -133,6 +133,8 @@ VARIANTS = {name: nested_settings({**PAPER, **dotted}) for name, dotted in {
     # elsewhere), alone and with the ray head's in-bin depth, which such thin shapes need
     "recipe-flat": {**RECIPE, "model.anchors.placed_thickness": 0.25},
     "recipe-flat-offset": {**RECIPE, "model.anchors.placed_thickness": 0.25, "model.ray_head.offset": True},
+    # the recipe with the ray head also predicting the occupancy along each ray (past the first hit too)
+    "recipe-rayocc": {**RECIPE, "model.ray_head.occupancy": 1.0},
 }.items()}
 QUICK_MODEL = {"image_size": [48, 96], "dim": 16, "ffn_dim": 32, "blocks": 1, "neck": {"channels": 16},
                "anchors": {"num": 40}, "attention": {"groups": 2}, "prune_split": {"k": 6, "extra_blocks": 1},

@@ -53,6 +53,8 @@ def test_overrides_on_a_preset_and_a_file_with_a_preset_key(tmp_path):
     ({"anchors": {"placed_inset": -1}}, "anchors.placed_inset must be a finite number >= 0"),
     ({"anchors": {"placed_inset": float("nan")}}, "anchors.placed_inset must be a finite number >= 0"),
     ({"anchors": {"placed_thickness": -0.1}}, "anchors.placed_thickness must be a finite number >= 0"),
+    ({"ray_head": {"enabled": True, "occupancy": -1}}, "ray_head.occupancy must be a finite number >= 0"),
+    ({"ray_head": {"enabled": True, "occupancy": float("nan")}}, "ray_head.occupancy must be a finite number >= 0"),
     ({"anchors": {"placed_thickness": float("inf")}}, "anchors.placed_thickness must be a finite number >= 0"),
     ({"head": {"chamfer": float("inf")}}, "head.chamfer must be a finite number >= 0"),
 ])

@@ -20,7 +20,7 @@ def rays_model(placed=(3, 4), num=20, anchor_over=None, **over):
 
 def test_ray_options_round_trip_through_settings_files(tmp_path):
     cfg = micro(ray_head={**RAYS, "spacing": "uniform", "depth_weight": 0.5, "offset": True, "offset_weight": 2.0,
-                          "render": 0.5, "render_step": 0.4},
+                          "render": 0.5, "render_step": 0.4, "occupancy": 0.3},
                 anchors={"num": 8, "placed": [2, 3], "placed_scale": 0.7, "placed_select": "evidence", "placed_inset": 0.4,
                          "placed_thickness": 0.3},
                 head={"class_weights": "balanced", "empty_weight": 0.25})
@@ -31,7 +31,7 @@ def test_ray_options_round_trip_through_settings_files(tmp_path):
         assert back.anchors.placed_thickness == 0.3
         assert back.anchors.placed_select == "evidence" and back.anchors.placed_inset == 0.4 and back.ray_head.offset and back.ray_head.offset_weight == 2.0
         assert back.head.class_weights == "balanced" and back.head.empty_weight == 0.25
-        assert back.ray_head.render == 0.5 and back.ray_head.render_step == 0.4
+        assert back.ray_head.render == 0.5 and back.ray_head.render_step == 0.4 and back.ray_head.occupancy == 0.3
     assert ModelConfig.from_dict(micro().to_dict()).head.empty_weight is None  # unset stays unset
 
 
@@ -238,7 +238,7 @@ def test_evidence_placed_anchors_sit_on_the_head_pixels_that_see_a_hit():
 
 def test_ray_losses_reach_the_trunk_and_a_micro_run_overfits_one_frame():
     torch.manual_seed(0)
-    model = rays_model(ray_head={**RAYS, "offset": True, "offset_weight": 10.0, "render": 1.0},
+    model = rays_model(ray_head={**RAYS, "offset": True, "offset_weight": 10.0, "render": 1.0, "occupancy": 1.0},
                        head={"class_weights": "balanced", "empty_weight": 0.25})
     images, l2i = rig_inputs(1)
     labels = random_labels(1)
@@ -258,6 +258,7 @@ def test_ray_losses_reach_the_trunk_and_a_micro_run_overfits_one_frame():
     last = {k: float(v) for k, v in L["rays"].items()} | {"loss": float(L["loss"].detach())}
     assert last["depth"] < 0.6 * first["depth"] and last["class"] < 0.6 * first["class"]
     assert last["offset"] < 0.6 * first["offset"] and last["render"] < 0.8 * first["render"]
+    assert last["occupancy"] < 0.8 * first["occupancy"]
     assert last["loss"] < 0.6 * first["loss"]
 
 
@@ -275,8 +276,8 @@ def test_a_run_with_the_ray_head_and_placed_anchors_resumes_exactly(small_data, 
     from quadtk.train.checkpoint import load_checkpoint
     from tests.test_train import GRID as TRAIN_GRID, _records, micro_run
 
-    model = micro(grid=TRAIN_GRID.to_dict(), ray_head={**RAYS, "offset": True, "render": 1.0},
-                  anchors={"num": 20, "scale": 1.0, "placed": [2, 3]},
+    model = micro(grid=TRAIN_GRID.to_dict(), ray_head={**RAYS, "offset": True, "render": 1.0, "occupancy": 0.5},
+                  anchors={"num": 20, "scale": 1.0, "placed": [2, 3], "placed_thickness": 0.25},
                   head={"class_weights": "balanced", "empty_weight": 0.25})
     cfg = micro_run(small_data, model=model, steps=4, ckpt_every=0, val_every=0,
                     data=DataConfig(train=str(small_data), augment=True))
@@ -289,7 +290,7 @@ def test_a_run_with_the_ray_head_and_placed_anchors_resumes_exactly(small_data, 
     b = load_checkpoint(tmp_path / "split" / "checkpoints" / "last.pt")["model"]
     assert any(k.startswith("ray_head.") for k in a) and all(torch.equal(a[k], b[k]) for k in a)
     records = [r for r in _records(tmp_path / "split") if "loss" in r]
-    assert all(set(r["rays"]) == {"depth", "class", "offset", "render"} for r in records)
+    assert all(set(r["rays"]) == {"depth", "class", "offset", "occupancy", "render"} for r in records)
 
 
 def test_flat_placed_anchors_are_discs_on_the_ground_and_facing_the_camera_elsewhere():
@@ -334,3 +335,29 @@ def test_flat_placed_anchors_train_with_finite_gradients():
     L["loss"].backward()
     assert torch.isfinite(L["loss"])
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+def test_the_occupancy_along_the_rays_has_its_own_channels_and_loss():
+    torch.manual_seed(0)
+    both = rays_model(ray_head={**RAYS, "offset": True, "occupancy": 1.0})
+    K, C = both.cfg.ray_head.bins, both.ray_head.num_classes
+    assert both.ray_head.net[-1].out_channels == K + 1 + C + K + K
+    images, l2i = rig_inputs(1)
+    labels = random_labels(1)
+    out = both(images, l2i)
+    assert out.rays.offset.shape == out.rays.occupancy.shape == out.rays.depth[:, :, :K].shape
+    L = both.loss(out, labels)
+    assert torch.isfinite(L["rays"]["occupancy"]) and L["rays"]["occupancy"] > 0
+    off = rays_model(ray_head={**RAYS, "offset": True})
+    assert off.ray_head.net[-1].out_channels == K + 1 + C + K and off(images, l2i).rays.occupancy is None
+    assert "occupancy" not in off.loss(off(images, l2i), labels)["rays"]
+    # the term is the mean binary cross-entropy of the logits against the marched shares
+    from quadtk.core.rays import ray_occupancy
+    from quadtk.model.rays import ray_loss
+
+    h, w = out.rays.depth.shape[-2:]
+    target, valid = ray_occupancy(labels, both.cfg.grid, out.views, (h, w), depth_bins(both.cfg.ray_head))
+    logits = out.rays.occupancy.movedim(2, -1)[valid]
+    want = torch.nn.functional.binary_cross_entropy_with_logits(logits, target[valid])
+    got = ray_loss(out.rays, labels, both.cfg.grid, out.views, both.cfg.ray_head)["occupancy"]
+    torch.testing.assert_close(got, want)

@@ -213,3 +213,41 @@ def test_the_rendering_loss_prefers_the_wall_where_the_ground_truth_has_it():
     target = bins.index(first_hits(labels, GRID, views, (6, 8)).depth)
     p = render_hits(lf, GRID, views, (6, 8), bins).gather(2, target[:, :, None])[:, :, 0]
     torch.testing.assert_close(r, -p.log().mean(), rtol=1e-3, atol=1e-3)
+
+
+def test_occupancy_along_the_rays_marks_the_bins_of_a_thick_box_and_nothing_before_or_after_it():
+    from quadtk.core.rays import ray_occupancy
+
+    lab = torch.full((1, *GRID.shape), 17, dtype=torch.long)
+    lab[0, 20:28, :, :6] = 15  # a block from x = 10 to 14 m (depth 9.75 to 13.75 from the camera), top at z = 1
+    bins = DepthBins(19, 1.0, 20.0, "uniform")  # 1 m bins: bin k covers depth [1 + k, 2 + k)
+    views = forward_camera(0.25)
+    occ, valid = ray_occupancy(lab, GRID, views, (H, W), bins, step=0.05)
+    assert occ.shape == (1, 1, H, W, 19) and valid.shape == occ.shape
+    low = H // 2, W // 2  # a ray just below the optical axis: it crosses the block under its top
+    c, d = ray_grid(views, (H, W))
+    z_at = lambda depth: float(c[0, 0, 2] + depth * d[0, 0, low[0], low[1], 2])  # noqa: E731
+    assert z_at(13.75) > -2.0 and z_at(9.75) < 1.0  # inside the grid's height while it crosses the block
+    o = occ[0, 0, low[0], low[1]]
+    assert (o[:8] == 0).all()  # depths 1-9 m: free
+    assert (o[9:12] == 1).all()  # 10-13 m: inside the block
+    assert 0 < o[8] < 1 and 0 < o[12] < 1  # the bins holding its faces (9.75, 13.75): partly
+    assert (o[13:][valid[0, 0, low[0], low[1], 13:]] == 0).all()  # behind it: free again
+    assert occ.min() >= 0 and occ.max() <= 1 and not occ[~valid].any()
+    # the same marcher's first hits agree: the first occupied bin is the first hit's bin
+    hits = first_hits(lab, GRID, views, (H, W), step=0.05)
+    first = torch.where(occ > 0, torch.arange(19), torch.full_like(occ, 99, dtype=torch.long)).amin(-1)
+    seen = hits.hit & (hits.depth < 20.0)
+    assert seen.any()
+    torch.testing.assert_close(first[seen], bins.index(hits.depth)[seen])
+
+
+def test_occupancy_along_rays_that_leave_the_grid_is_not_scored_there():
+    from quadtk.core.rays import ray_occupancy
+
+    lab = torch.full((1, *GRID.shape), 17, dtype=torch.long)
+    bins = DepthBins(30, 1.0, 31.0, "uniform")  # the grid ends 19.75 m in front of the camera
+    occ, valid = ray_occupancy(lab, GRID, forward_camera(0.25), (H, W), bins)
+    centre = valid[0, 0, H // 2, W // 2]
+    assert centre[:18].all() and not centre[20:].any()  # inside to x = 20 m, beyond it nothing
+    assert not occ.any()

@@ -1,4 +1,5 @@
-"""Camera rays through a voxel ground truth: first-hit depth and class, and camera visibility.
+"""Camera rays through a voxel ground truth: first-hit depth and class, occupancy along the rays
+per depth bin, and camera visibility.
 
 Everything here works on torch tensors on any device, batched, from the camera views the
 network sees (:class:`~quadtk.core.views.Views`: ``lidar2img`` after resizing and cropping,
@@ -227,6 +228,48 @@ def first_hits(labels: torch.Tensor, grid: GridSpec, views: Views, ray_hw: tuple
     return _march(labels, grid, centres, dirs, step, None)
 
 
+def ray_occupancy(labels: torch.Tensor, grid: GridSpec, views: Views, ray_hw: tuple[int, int], bins: DepthBins,
+                  step: float = 0.25) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ground truth's occupancy along each ray, per depth bin (GaussianFormer-2 supervises such
+    a per-pixel distribution): behind a first hit too, what lies past the surface a camera sees.
+
+    Each ray is sampled every ``step`` metres of depth from ``bins.min`` to ``bins.max``
+    (``bins.min + (t + 1/2) step``); a sample is occupied when its voxel is not empty (noise
+    counts, as for :func:`first_hits`), and a bin's value is the occupied share of its samples
+    that lie inside the grid.
+
+    Args:
+        labels, grid, views, ray_hw, step: as :func:`first_hits`; bins: the depth bins.
+    Returns:
+        ``occupancy (B, N, h, w, K)`` float in [0, 1] and ``valid (B, N, h, w, K)`` bool — bins
+        with at least one sample inside the grid (the others say nothing and are 0).
+    """
+    _check(labels, grid, views)
+    dev = labels.device
+    centres, dirs = ray_grid(views.to(dev), ray_hw)
+    B, N, h, w, _ = dirs.shape
+    T = max(1, math.ceil((bins.max - bins.min) / step - 1e-9))
+    depth = (bins.min + (torch.arange(T, device=dev, dtype=torch.float32) + 0.5) * step).clamp_max(bins.max)
+    which = bins.index(depth).clamp_max(bins.count - 1)  # (T,) each sample's bin
+    lo = torch.tensor(grid.origin, dtype=torch.float32, device=dev)
+    vox = torch.tensor(grid.voxel_size, dtype=torch.float32, device=dev)
+    dims = torch.tensor(grid.shape, device=dev)
+    X, Y, Z = grid.shape
+    occ = torch.zeros(B, N, h, w, bins.count, device=dev)
+    count = torch.zeros_like(occ)
+    for b in range(B):  # one scene at a time bounds the samples held at once
+        pts = centres[b, :, None, None, None, :] + depth[:, None] * dirs[b, :, :, :, None, :]  # (N, h, w, T, 3)
+        idx = torch.floor((pts - lo) / vox).long()
+        inside = ((idx >= 0) & (idx < dims)).all(-1)
+        idx = idx.clamp_min(0).minimum(dims - 1)
+        lab = labels[b].reshape(-1)[(idx[..., 0] * Y + idx[..., 1]) * Z + idx[..., 2]]
+        hit = (inside & (lab != EMPTY)).float()
+        occ[b] = occ[b].index_add(-1, which, hit)
+        count[b] = count[b].index_add(-1, which, inside.float())
+    valid = count > 0
+    return torch.where(valid, occ / count.clamp_min(1.0), torch.zeros_like(occ)), valid
+
+
 def visibility_mask(labels: torch.Tensor, grid: GridSpec, views: Views, ray_hw: tuple[int, int] | None = None,
                     step: float = 0.25) -> torch.Tensor:
     """``(B, X, Y, Z)`` bool: the voxels some camera ray reaches at or before its first hit.
@@ -242,4 +285,4 @@ def visibility_mask(labels: torch.Tensor, grid: GridSpec, views: Views, ray_hw: 
     return visible
 
 
-__all__ = ["DEPTH_SPACINGS", "DepthBins", "RayHits", "first_hits", "ray_grid", "visibility_mask"]
+__all__ = ["DEPTH_SPACINGS", "DepthBins", "RayHits", "first_hits", "ray_grid", "ray_occupancy", "visibility_mask"]

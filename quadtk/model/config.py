@@ -296,6 +296,11 @@ class RayHeadConfig:
             and a ray that passes through the surface.
         render_step: the marching step of the rendering loss, metres (about a voxel: a sample
             counts ``render_step / voxel`` of its voxel's ``log(1 - p_occ)``).
+        occupancy: weight of the **occupancy along the ray** (0 = off): the head also predicts,
+            per depth bin, the share of the ray's samples in that bin that lie in occupied voxels
+            (:func:`quadtk.core.rays.ray_occupancy`: behind the first hit too — what lies past the
+            surface a camera sees), trained by a binary cross-entropy over the bins inside the
+            grid (GaussianFormer-2's per-pixel occupancy distribution).
     """
 
     enabled: bool = False
@@ -311,8 +316,11 @@ class RayHeadConfig:
     offset_weight: float = 1.0
     render: float = 0.0
     render_step: float = 0.5
+    occupancy: float = 0.0
 
     def __post_init__(self) -> None:
+        require(math.isfinite(self.occupancy) and self.occupancy >= 0,
+                f"ray_head.occupancy must be a finite number >= 0, got {self.occupancy}")
         require(self.offset_weight >= 0, f"ray_head.offset_weight must be >= 0, got {self.offset_weight}")
         require(math.isfinite(self.render) and self.render >= 0, f"ray_head.render must be >= 0, got {self.render}")
         require(math.isfinite(self.render_step) and self.render_step > 0,

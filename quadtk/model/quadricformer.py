@@ -145,7 +145,7 @@ class QuadricFormer(nn.Module):
 
     def loss(self, out: ModelOutput, labels: torch.Tensor, mask: torch.Tensor | None = None) -> dict:
         """``{"loss": total, "layers": [per supervised block], "occupancy": last MixtureOutput,
-        "rays": {"depth", "class"(, "offset", "render")} or None, "chamfer": the last block's centre
+        "rays": {"depth", "class"(, "offset", "occupancy", "render")} or None, "chamfer": the last block's centre
         Chamfer distance or None}``; each block's term adds ``head.chamfer`` x that distance, the
         total the ray head's weighted terms (the rendering loss on the last supervised block's occupancy)."""
         terms, occ, chamfer = [], None, None
@@ -164,6 +164,8 @@ class QuadricFormer(nn.Module):
             total = total + c.depth_weight * r["depth"] + c.class_weight * r["class"]
             if "offset" in r:
                 total = total + c.offset_weight * r["offset"]
+            if "occupancy" in r:
+                total = total + c.occupancy * r["occupancy"]
             if "render" in r:
                 total = total + c.render * r["render"]
             rays = {k: v.detach() for k, v in r.items()}

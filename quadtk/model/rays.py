@@ -4,7 +4,8 @@
 pyramid level, a 3x3 convolution, ReLU and a 1x1 convolution predict for every feature pixel —
 one camera ray through the pixel's centre — a distribution over ``K`` depth bins plus a "no hit"
 bin (:class:`quadtk.core.rays.DepthBins`), the class (0..16) of the first occupied voxel and, with
-``ray_head.offset``, where in each bin the hit lies.
+``ray_head.offset``, where in each bin the hit lies; with ``ray_head.occupancy``, the occupied
+share of each bin along the ray (past the first hit too).
 Its targets come from the ground-truth grid itself (:func:`quadtk.core.rays.first_hits`, marched
 through the same views the network sees), so the trunk gets a dense, per-pixel signal from the
 first step without LiDAR or extra labels; :func:`ray_loss` scores it (cross-entropy on the bins;
@@ -42,7 +43,7 @@ import torch.nn.functional as F
 
 from ..core.classes import NOISE, NUM_SEMANTIC
 from ..core.grid import GridSpec
-from ..core.rays import DepthBins, first_hits, ray_grid
+from ..core.rays import DepthBins, first_hits, ray_grid, ray_occupancy
 from ..core.superquadrics import Superquadrics
 from ..core.views import Views
 from .config import AnchorConfig, RayHeadConfig
@@ -62,11 +63,14 @@ class RayPrediction:
         classes: ``(B, N, C, h, w)`` logits of the first hit's class.
         offset: ``(B, N, K, h, w)`` logits (sigmoid: the fraction of the bin, 0 = its near edge)
             of where in each bin the hit lies, or None without ``ray_head.offset``.
+        occupancy: ``(B, N, K, h, w)`` logits (sigmoid) of the occupied share of each bin along
+            the ray, or None without ``ray_head.occupancy``.
     """
 
     depth: torch.Tensor
     classes: torch.Tensor
     offset: torch.Tensor | None = None
+    occupancy: torch.Tensor | None = None
 
 
 class RayHead(nn.Module):
@@ -75,21 +79,29 @@ class RayHead(nn.Module):
     def __init__(self, dim: int, cfg: RayHeadConfig, num_classes: int = NUM_SEMANTIC):
         super().__init__()
         self.cfg, self.num_classes = cfg, num_classes
+        extra = (cfg.bins if cfg.offset else 0) + (cfg.bins if cfg.occupancy > 0 else 0)
         self.net = nn.Sequential(nn.Conv2d(dim, dim, 3, padding=1), nn.ReLU(inplace=True),
-                                 nn.Conv2d(dim, cfg.bins + 1 + num_classes + (cfg.bins if cfg.offset else 0), 1))
+                                 nn.Conv2d(dim, cfg.bins + 1 + num_classes + extra, 1))
 
     def forward(self, fmap: torch.Tensor) -> RayPrediction:
+        """Channels: depth bins and "no hit", classes, then the offsets and the occupancy if on."""
         B, N = fmap.shape[:2]
         out = self.net(fmap.flatten(0, 1)).unflatten(0, (B, N))
-        k, c = self.cfg.bins + 1, self.num_classes
-        offset = out[:, :, k + c:] if self.cfg.offset else None
-        return RayPrediction(out[:, :, :k], out[:, :, k:k + c], offset)
+        k, c, K = self.cfg.bins + 1, self.num_classes, self.cfg.bins
+        at = k + c
+        offset = occupancy = None
+        if self.cfg.offset:
+            offset, at = out[:, :, at:at + K], at + K
+        if self.cfg.occupancy > 0:
+            occupancy = out[:, :, at:at + K]
+        return RayPrediction(out[:, :, :k], out[:, :, k:k + c], offset, occupancy)
 
 
 def ray_loss(pred: RayPrediction, labels: torch.Tensor, grid: GridSpec, views: Views,
              cfg: RayHeadConfig, log_free: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-    """``{"depth", "class"}`` (and ``"offset"`` with ``ray_head.offset``, ``"render"`` with
-    ``ray_head.render > 0`` and ``log_free`` given) losses against the first hits in ``labels``.
+    """``{"depth", "class"}`` (and ``"offset"`` with ``ray_head.offset``, ``"occupancy"`` with
+    ``ray_head.occupancy > 0``, ``"render"`` with ``ray_head.render > 0`` and ``log_free`` given)
+    losses against the first hits (the occupancy: against the occupancy along the rays) in ``labels``.
 
     Args:
         pred: the head's output for the images of ``views``.
@@ -111,6 +123,12 @@ def ray_loss(pred: RayPrediction, labels: torch.Tensor, grid: GridSpec, views: V
     out = {"depth": depth, "class": cls}
     if pred.offset is not None:
         out["offset"] = _offset_loss(pred.offset, hits.depth, target_bin, bins)
+    if pred.occupancy is not None:
+        with torch.no_grad():
+            target, valid = ray_occupancy(labels, grid, views, (h, w), bins, step=cfg.step)
+        logits = pred.occupancy.float().movedim(2, -1)  # (B, N, h, w, K)
+        out["occupancy"] = F.binary_cross_entropy_with_logits(logits[valid], target[valid]) if valid.any() \
+            else logits.sum() * 0.0
     if cfg.render > 0 and log_free is not None:
         out["render"] = render_loss(log_free, grid, views, (h, w), bins, target_bin, cfg.render_step)
     return out
