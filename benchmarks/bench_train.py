@@ -135,6 +135,11 @@ VARIANTS = {name: nested_settings({**PAPER, **dotted}) for name, dotted in {
     "recipe-flat-offset": {**RECIPE, "model.anchors.placed_thickness": 0.25, "model.ray_head.offset": True},
     # the recipe with the ray head also predicting the occupancy along each ray (past the first hit too)
     "recipe-rayocc": {**RECIPE, "model.ray_head.occupancy": 1.0},
+    # the recipe with twice the placed anchors (864: the one lever of the screens that added primitives where
+    # the cameras see something)
+    "recipe-placed864": {**RECIPE, "model.anchors.placed": [12, 12]},
+    # the recipe on five times the training frames (1,000 generated frames instead of 200)
+    "recipe-frames1000": {**RECIPE, "data.synth_train": 1000},
 }.items()}
 QUICK_MODEL = {"image_size": [48, 96], "dim": 16, "ffn_dim": 32, "blocks": 1, "neck": {"channels": 16},
                "anchors": {"num": 40}, "attention": {"groups": 2}, "prune_split": {"k": 6, "extra_blocks": 1},
@@ -146,14 +151,22 @@ def variant_config(name: str, args):
     from quadtk.train import TrainConfig
 
     model = {"preset": "tiny-paper", **(QUICK_MODEL if args.quick else {})}
-    data = {"synth_root": str(args.data), "val_frames": args.val_frames}
-    if args.quick:
-        data.update(synth_train=4, synth_val=2)
-    return TrainConfig.from_dict(merge_settings({
+    # a variant with more training frames reads its own dataset beside the common one, ``<data>-<frames>``
+    # (the first 200 of its frames are the common set's: frame i's seed depends on (seed, i) only)
+    frames = VARIANTS[name].get("data", {}).get("synth_train")
+    root = f"{args.data}-{frames}" if frames else str(args.data)
+    data = {"synth_root": root, "val_frames": args.val_frames}
+    settings = merge_settings({
         "model": model, "data": data, "steps": args.steps, "seed": 0, "device": "cpu",
         "val_every": args.val_every, "ckpt_every": args.ckpt_every, "log_every": 10,
         "optim": {"warmup": min(500, max(1, args.steps // 10))},
-    }, VARIANTS[name]))
+    }, VARIANTS[name])
+    if args.quick:
+        settings["data"].update(synth_train=4, synth_val=2)
+        placed = settings["model"].get("anchors", {}).get("placed")
+        if placed:  # at most the quick images' ray head level: 6 x 12 pixels per camera
+            settings = merge_settings(settings, {"model": {"anchors": {"placed": [min(placed[0], 6), min(placed[1], 12)]}}})
+    return TrainConfig.from_dict(settings)
 
 
 def _state(run: Path) -> dict:
