@@ -62,26 +62,33 @@ class OccupancyTally:
         out = []
         for c in self.classes:
             s = self.sums[c]
-            p = torch.cat(self.p_occ[c]) if self.p_occ[c] else torch.zeros(0)
             out.append(dict(
                 name=CLASS_NAMES[c], true=s["true"],
                 iou=s["tp"] / max(1, s["pred"] + s["true"] - s["tp"]),
                 recall=s["tp"] / max(1, s["true"]), recall1=s["rec1"] / max(1, s["true"]),
                 precision1=s["prec1"] / max(1, s["pred"]), ratio=s["pred"] / max(1, s["true"]),
-                p_occ=float(p.median()) if p.numel() else float("nan")))
+                p_occ=_median(torch.cat(self.p_occ[c]) if self.p_occ[c] else torch.zeros(0))))
         return out
 
 
-def depth_errors(depth_logits: torch.Tensor, hit: torch.Tensor, hit_depth: torch.Tensor, centres: torch.Tensor):
-    """``(no_hit, error)`` per ray that hits: whether the head's most likely outcome is "no hit"
-    (the last of the ``K + 1`` channels of ``depth_logits`` ``(..., K + 1, h, w)``), and
-    ``|bin centre - true depth|`` (NaN where it says no hit), for the rays where ``hit``."""
-    k = depth_logits.argmax(-3)
-    K = centres.numel()
-    no_hit = k >= K
-    err = (centres.to(hit_depth.dtype)[k.clamp(max=K - 1)] - hit_depth).abs()
-    err = torch.where(no_hit, torch.full_like(err, float("nan")), err)
-    return no_hit[hit], err[hit]
+def depth_errors(depth_logits: torch.Tensor, hit: torch.Tensor, hit_depth: torch.Tensor, bins):
+    """``(no_hit, error)`` per ray that hits (``hit``, ``hit_depth`` ``(B, N, h, w)``): whether the
+    head's most likely outcome for ``depth_logits`` ``(B, N, K + 1, h, w)`` is "no hit", and
+    ``|bin centre - true depth|`` (:func:`quadtk.model.rays.predicted_depth` without offsets;
+    NaN where it says no hit)."""
+    from quadtk.model.rays import predicted_depth
+
+    no_hit = depth_logits.argmax(2) == bins.count
+    err = (predicted_depth(depth_logits, None, bins) - hit_depth).abs()
+    return no_hit[hit], torch.where(no_hit, torch.full_like(err, float("nan")), err)[hit]
+
+
+def _median(t: torch.Tensor, q: float = 0.5) -> float:
+    """The ``q`` quantile of ``t``'s finite values (q = 0.5: ``torch.median``, the lower middle); NaN when there are none."""
+    t = t[torch.isfinite(t)]
+    if not t.numel():
+        return float("nan")
+    return float(t.median() if q == 0.5 else t.quantile(q))
 
 
 def centre_distances(means: torch.Tensor, classes: torch.Tensor, truth: torch.Tensor, centres: torch.Tensor,
@@ -106,23 +113,17 @@ def diagnose(model, cfg, dataset, frames: int, class_names=DEFAULT_CLASSES) -> d
     classes = [CLASS_NAMES.index(n) for n in class_names]
     grid = cfg.model.grid
     voxel_centres = grid.centers()
+    frames = min(frames, len(dataset))
     tally = OccupancyTally(classes)
     depth: dict[int, list[tuple[torch.Tensor, torch.Tensor]]] = {}
-    stages: dict[tuple[int, str], list[torch.Tensor]] = {}
-    sizes: dict[tuple[int, str], list[torch.Tensor]] = {}
-    placed_seen = {}
-    if model.placed is not None:  # capture the anchors placed on the rays, before the first block
-        forward = model.placed.forward
-
-        def capture(*a, **k):
-            out = forward(*a, **k)
-            placed_seen["sq"] = out[0]
-            return out
-
-        model.placed.forward = capture
+    stages: dict[tuple[int, str], list[tuple[torch.Tensor, torch.Tensor]]] = {}  # (distances, longest semi-axes)
+    placed = {}
+    # the anchors placed on the rays, before the first block (PlacedAnchors returns (superquadrics, features))
+    hook = model.placed.register_forward_hook(lambda m, a, out: placed.update(sq=out[0])) \
+        if model.placed is not None else None
     bins = depth_bins(cfg.model.ray_head) if model.ray_head is not None else None
     try:
-        for i in range(min(frames, len(dataset))):
+        for i in range(frames):
             b = dataset[i]
             images, l2i = b["images"][None], b["lidar2img"][None]
             truth = torch.as_tensor(b["labels"])
@@ -133,43 +134,33 @@ def diagnose(model, cfg, dataset, frames: int, class_names=DEFAULT_CLASSES) -> d
             if out.rays is not None:
                 h, w = out.rays.depth.shape[-2:]
                 hits = first_hits(truth[None], grid, Views.of_images(images, l2i), (h, w), step=cfg.model.ray_head.step)
-                no_hit, err = depth_errors(out.rays.depth[0], hits.hit[0], hits.depth[0], bins.centres())
-                cls = hits.classes[0][hits.hit[0]]
+                no_hit, err = depth_errors(out.rays.depth, hits.hit, hits.depth, bins)
+                cls = hits.classes[hits.hit]
                 for c in classes:
                     depth.setdefault(c, []).append((no_hit[cls == c], err[cls == c]))
-            named = ([("placed", placed_seen["sq"])] if "sq" in placed_seen else []) + \
+            named = ([("placed", placed["sq"])] if "sq" in placed else []) + \
                 [(f"block {j}", sq) for j, sq in enumerate(out.layers)]
             for stage, sq in named:
                 pc = sq.semantics[0].argmax(-1)
                 for c in classes:
-                    stages.setdefault((c, stage), []).append(centre_distances(sq.means[0], pc, truth, voxel_centres, c))
-                    sizes.setdefault((c, stage), []).append(sq.scales[0][pc == c].max(-1).values)
+                    stages.setdefault((c, stage), []).append(
+                        (centre_distances(sq.means[0], pc, truth, voxel_centres, c), sq.scales[0][pc == c].max(-1).values))
     finally:
-        if model.placed is not None:
-            model.placed.forward = forward
-    n = max(1, min(frames, len(dataset)))
-    edges = bins.edges() if bins is not None else None
+        if hook is not None:
+            hook.remove()
     depth_rows = []
     for c, parts in depth.items():
-        nh = torch.cat([p[0] for p in parts])
-        e = torch.cat([p[1] for p in parts])
-        e = e[~torch.isnan(e)]
-        if not nh.numel():
-            continue
-        row = dict(name=CLASS_NAMES[c], rays=int(nh.numel()), no_hit=float(nh.float().mean()),
-                   median=float(e.median()) if e.numel() else float("nan"),
-                   p25=float(e.quantile(0.25)) if e.numel() else float("nan"))
-        depth_rows.append(row)
+        nh, e = torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
+        if nh.numel():
+            depth_rows.append(dict(name=CLASS_NAMES[c], rays=int(nh.numel()), no_hit=float(nh.float().mean()),
+                                   median=_median(e), p25=_median(e, 0.25)))
     stage_rows = []
-    for (c, stage), ds in stages.items():
-        d = torch.cat(ds)
-        s = torch.cat(sizes[(c, stage)])
-        stage_rows.append(dict(name=CLASS_NAMES[c], stage=stage, per_frame=sum(len(x) for x in sizes[(c, stage)]) / n,
-                               median=float(d.median()) if d.numel() else float("nan"),
-                               p25=float(d.quantile(0.25)) if d.numel() else float("nan"),
-                               longest=float(s.median()) if s.numel() else float("nan")))
+    for (c, stage), parts in stages.items():
+        d, s = torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
+        stage_rows.append(dict(name=CLASS_NAMES[c], stage=stage, per_frame=s.numel() / max(1, frames),
+                               median=_median(d), p25=_median(d, 0.25), longest=_median(s)))
     return {"occupancy": tally.rows(), "depth": depth_rows, "stages": stage_rows,
-            "bin_edges": None if edges is None else [round(float(x), 2) for x in edges]}
+            "bin_edges": None if bins is None else [round(float(x), 2) for x in bins.edges()]}
 
 
 def render(tables: dict) -> str:
@@ -201,6 +192,8 @@ def main(argv=None) -> None:
     ap.add_argument("--data", type=Path, default=None, help="an info pickle (default: the run's held-out frames)")
     ap.add_argument("--classes", default=",".join(DEFAULT_CLASSES), help="comma-separated class names")
     args = ap.parse_args(argv)
+    if args.frames < 1:
+        raise SystemExit(f"diagnose_train: --frames must be >= 1, got {args.frames}")
     names = tuple(n.strip() for n in args.classes.split(",") if n.strip())
     unknown = [n for n in names if n not in CLASS_NAMES or CLASS_NAMES.index(n) in (NOISE, EMPTY)]
     if unknown:

@@ -7,6 +7,7 @@ import torch
 
 from benchmarks.diagnose_train import OccupancyTally, centre_distances, depth_errors, main
 from quadtk.core.classes import CLASS_NAMES, EMPTY
+from quadtk.core.rays import DepthBins
 from tests.test_train import small_data  # noqa: F401  (the session's small dataset)
 
 MANMADE = CLASS_NAMES.index("manmade")
@@ -28,12 +29,12 @@ def test_a_wall_one_voxel_off_is_missed_but_counted_within_one_voxel():
 
 
 def test_depth_errors_take_the_most_likely_bin_and_mark_no_hit():
-    centres = torch.tensor([1.0, 3.0, 5.0])
-    logits = torch.zeros(4, 1, 2)  # (K + 1, h, w): 3 bins and "no hit"
-    logits[1, 0, 0] = 5.0  # ray 0: bin 1 (3 m)
-    logits[3, 0, 1] = 5.0  # ray 1: no hit
-    hit = torch.tensor([[True, True]])
-    no_hit, err = depth_errors(logits, hit, torch.tensor([[3.5, 2.0]]), centres)
+    bins = DepthBins(3, 0.0, 6.0, "uniform")  # centres 1, 3, 5 m
+    logits = torch.zeros(1, 1, 4, 1, 2)  # (B, N, K + 1, h, w): 3 bins and "no hit"
+    logits[0, 0, 1, 0, 0] = 5.0  # ray 0: bin 1 (3 m)
+    logits[0, 0, 3, 0, 1] = 5.0  # ray 1: no hit
+    hit = torch.tensor([[[[True, True]]]])
+    no_hit, err = depth_errors(logits, hit, torch.tensor([[[[3.5, 2.0]]]]), bins)
     assert no_hit.tolist() == [False, True]
     assert err[0] == pytest.approx(0.5) and math.isnan(err[1])
 
@@ -68,3 +69,5 @@ def test_the_script_refuses_a_missing_checkpoint_and_an_unknown_class(tmp_path):
         main([str(tmp_path / "no_such.pt")])
     with pytest.raises(SystemExit, match="unknown class 'cars'"):
         main([str(tmp_path / "no_such.pt"), "--classes", "cars"])
+    with pytest.raises(SystemExit, match="--frames must be >= 1"):
+        main([str(tmp_path / "no_such.pt"), "--frames", "0"])
