@@ -184,6 +184,10 @@ def one_frame(tmp_path_factory):
 
 @pytest.mark.parametrize("shape", ["superquadric", "gaussian"])
 def test_one_frame_is_overfitted(one_frame, shape):
+    """A fixed 100 steps from a fixed seed: CPU training is bit-reproducible for a thread count
+    (conftest: 2), so the scores are the same every run. Measured on the 2-core AMD EPYC
+    (2026-12-24): loss ratio 0.190 / 0.189 and IoU 0.629 / 0.647 (superquadric / Gaussian);
+    the thresholds leave a margin for other CPUs and builds."""
     from quadtk.metrics import occupancy_metrics
 
     images, l2i, labels = one_frame
@@ -191,14 +195,37 @@ def test_one_frame_is_overfitted(one_frame, shape):
     model = QuadricFormer(micro(shape, dim=32, ffn_dim=64, anchors={"num": 96, "scale": 1.0}))
     opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
     first = None
-    for step in range(300):
+    for _ in range(100):
         L = model.loss(model(images, l2i), labels)
         opt.zero_grad()
         L["loss"].backward()
         opt.step()
         first = first if first is not None else L["loss"].item()
-        if L["loss"].item() * 5 <= first:
-            break
-    assert float(L["loss"]) * 5 <= first, f"loss {first:.3f} -> {float(L['loss']):.3f} in {step + 1} steps"
+    last = L["loss"].item()
+    assert last <= 0.25 * first, f"loss {first:.3f} -> {last:.3f} in 100 steps"
     _, occ = model.predict(images, l2i)
-    assert occupancy_metrics(occ.labels(), labels).iou > 0.5
+    iou = occupancy_metrics(occ.labels(), labels).iou
+    assert iou > 0.5, f"IoU {iou:.3f} after 100 steps"
+
+
+def test_training_steps_are_bit_reproducible_on_the_cpu():
+    """Two runs of the same steps give the same bits (same thread count). Advanced indexing
+    ``x[idx]`` with repeated indices, whose CPU backward adds with atomics in thread order, made
+    them differ in the 6th digit; the model gathers with ``index_select`` instead (docs/design.md §6.6)."""
+    images, l2i = rig_inputs(1)
+    labels = random_labels(1)
+
+    def run():
+        torch.manual_seed(0)
+        model = QuadricFormer(micro(dim=32, ffn_dim=64, anchors={"num": 96, "scale": 1.0}))
+        opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
+        for _ in range(2):
+            L = model.loss(model(images, l2i), labels)
+            opt.zero_grad()
+            L["loss"].backward()
+            opt.step()
+        return model.state_dict()
+
+    a, b = run(), run()
+    differ = [k for k in a if not torch.equal(a[k], b[k])]
+    assert not differ, f"{len(differ)} tensors differ between two identical runs, e.g. {differ[:3]}"

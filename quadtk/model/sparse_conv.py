@@ -114,8 +114,11 @@ def submanifold_conv3d(coords: torch.Tensor, feats: torch.Tensor, weight: torch.
     taps = weight.reshape(O, k ** 3, -1).permute(1, 2, 0).unbind(0)  # k^3 x (I, O); one stack in backward
     tap, out_rows, src = neighbour_pairs(coords, dims, k)
     counts = torch.bincount(tap, minlength=k ** 3).tolist()
-    # split (not slicing): its backward is one concatenation, where each slice's would be a full-size zero fill
-    groups = feats[src].split(counts)  # (H, I) grouped by tap
+    # split (not slicing): its backward is one concatenation, where each slice's would be a full-size zero fill.
+    # index_select, not feats[src]: a row is the source of several taps, and the backward of
+    # advanced indexing on the CPU adds those rows with atomics in thread order (not reproducible);
+    # index_select's backward is index_add, which adds in a fixed order.
+    groups = feats.index_select(0, src).split(counts)  # (H, I) grouped by tap
     parts = [g @ taps[t] for t, g in enumerate(groups) if counts[t]]
     out = feats.new_zeros(coords.shape[0], O)
     if parts:
@@ -176,4 +179,4 @@ class SparseConv3d(nn.Module):
             out = self._spconv_forward(coords, pooled, dims, B)
         else:
             out = submanifold_conv3d(coords, pooled, self.weight, self.bias, dims)
-        return out[owner].reshape(B, P, -1)
+        return out.index_select(0, owner).reshape(B, P, -1)  # fixed-order backward (see above)
