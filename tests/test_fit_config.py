@@ -48,8 +48,8 @@ def test_config_files(tmp_path):
         FitConfig.from_file(tmp_path / "bad2.json")
 
 
-def test_readme_example_states_the_defaults():
-    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+def test_the_usage_guides_example_states_the_defaults():
+    text = (Path(__file__).resolve().parents[1] / "docs" / "usage.md").read_text()
     example = text.split("```toml\n", 1)[1].split("```", 1)[0]
     with warnings.catch_warnings():
         warnings.simplefilter("error")
