@@ -19,8 +19,7 @@ variant's options on top, the same steps and wall budget:
   preset's default: ray head, evidence-placed anchors, residual refine, the last block supervised;
   ``recipe-seed1`` its second seed, and the paper's two ablations on it, two seeds each:
   ``recipe-gaussian(-seed1)``, ``recipe-no-prune-split(-seed1)``;
-- on the recipe: ``recipe-prior`` (learned anchors fitted to the training set's voxel prior, and
-  its ablations), ``recipe-balanced`` (the occupancy NLL's class weights balanced per frame,
+- on the recipe: ``recipe-balanced`` (the occupancy NLL's class weights balanced per frame,
   ``head.class_weights``, empty at 0.5), ``recipe-empty`` (the empty class's NLL weight 0.1
   instead of the reference's 0.5, ``head.empty_weight``), ``recipe-offset`` (the ray head also predicts where in
   its depth bin the hit lies, and the placed anchors sit there, ``ray_head.offset``), ``recipe-render``
@@ -73,7 +72,6 @@ RAYS = {"model.ray_head.enabled": True}
 EVIDENCE = {**RAYS, "model.anchors.placed": [6, 12], "model.anchors.placed_select": "evidence"}
 RESIDUAL = {"model.refine.residual": True}
 LAST = {"model.head.supervise_last": 1}
-PRIOR = {"model.anchors.init": "prior"}
 #: The best recipe of the screening rounds (design §11.5): ray head, 432 evidence-placed anchors
 #: beside the 600 learned, residual refine, the last block supervised.
 RECIPE = {**EVIDENCE, **RESIDUAL, **LAST}
@@ -102,13 +100,6 @@ VARIANTS = {name: nested_settings({**PAPER, **dotted}) for name, dotted in {
     # screening leftovers kept for their options: grid-placed anchors, a frozen trunk stage
     "rays-placed": {**RAYS, "model.anchors.num": 168, "model.anchors.placed": [6, 12]},
     "recipe-frozen1": {**RECIPE, "model.backbone.frozen_stages": 1},
-    # the recipe with its learned anchors fitted to the training set's voxel prior, and the same ablations
-    "recipe-prior": {**RECIPE, **PRIOR},
-    "recipe-prior-seed1": {**RECIPE, **PRIOR, "seed": 1},
-    "recipe-prior-gaussian": {**RECIPE, **PRIOR, "model.shape": "gaussian"},
-    "recipe-prior-gaussian-seed1": {**RECIPE, **PRIOR, "model.shape": "gaussian", "seed": 1},
-    "recipe-prior-no-prune-split": {**RECIPE, **PRIOR, "model.prune_split.k": 0},
-    "recipe-prior-no-prune-split-seed1": {**RECIPE, **PRIOR, "model.prune_split.k": 0, "seed": 1},
     # the recipe with frequency-balanced NLL weights (empty at the reference's 0.5), with the empty
     # class's NLL weight at 0.1 (against 0.5), with in-bin depth offsets
     "recipe-balanced": {**RECIPE, "model.head.class_weights": "balanced", "model.head.empty_weight": 0.5},
@@ -120,19 +111,11 @@ VARIANTS = {name: nested_settings({**PAPER, **dotted}) for name, dotted in {
     # and with the fitting loss (Lovász over the empty voxels too)
     "recipe-eps1": {**RECIPE, "model.ranges.eps_max": 1.0, "model.anchors.eps": 0.9},
     "recipe-fit": {**RECIPE, "model.head.loss_kind": "fit"},
-    # the recipe with its placed anchors one semi-axis behind the surface the ray head sees
-    "recipe-inset": {**RECIPE, "model.anchors.placed_inset": 1.0},
     # the recipe with the head's contribution threshold at 0.05 (tails cut at 6 semi-axes, not 9.2, at eps1 = 2)
     "recipe-tau05": {**RECIPE, "model.head.threshold": 0.05},
     # the recipe at twice the peak learning rate (and final rate): it underfits its own training frames
     "recipe-lr8": {**RECIPE, "optim.lr": 8e-4, "optim.min_lr": 8e-5},
     "recipe-lr16": {**RECIPE, "optim.lr": 1.6e-3, "optim.min_lr": 1.6e-4},
-    # the recipe with the centres' Chamfer term (a pull toward structure no primitive reaches yet)
-    "recipe-chamfer": {**RECIPE, "model.head.chamfer": 1.0},
-    # the recipe with flat placed anchors (one voxel thick: discs on the ground, facing the camera
-    # elsewhere), alone and with the ray head's in-bin depth, which such thin shapes need
-    "recipe-flat": {**RECIPE, "model.anchors.placed_thickness": 0.25},
-    "recipe-flat-offset": {**RECIPE, "model.anchors.placed_thickness": 0.25, "model.ray_head.offset": True},
     # the recipe with the ray head also predicting the occupancy along each ray (past the first hit too)
     "recipe-rayocc": {**RECIPE, "model.ray_head.occupancy": 1.0},
     # the recipe with twice the placed anchors (864: the one lever of the screens that added primitives where
@@ -439,7 +422,8 @@ def report(args, info, states, evals, prior, cmd, curve: dict | None = None) -> 
     start, end = markers(args.section)
     lines = [
         start,
-        f"## Training the tiny network (`benchmarks/bench_train.py`, {date})",
+        # a sub-section of BENCHMARKS.md's "Training the tiny network": one per budget
+        f"### {args.budget:g} minutes of training, {args.steps}-step schedule (`--section {args.section}`, {date})",
         "",
         machine_line(info) + " Synthetic dataset (`quadtk synth` defaults: "
         f"{args.train_frames} train frames seed 0, {args.val_frames_total} held-out val frames seed 1, 224x400 images "
