@@ -7,9 +7,6 @@
   on non-empty ground-truth voxels only (it never sees false positives in empty space).
 - :func:`fit_loss`: the default for fitting: unweighted ``NLL + Lovász`` over every non-noise
   voxel, empty included, so false positives around objects are penalised as much as misses.
-- :func:`centre_chamfer`: a geometric term on the primitives' centres alone, the symmetric
-  Chamfer distance to the ground truth's occupied voxels — a gradient toward structure that no
-  primitive reaches yet, where the occupancy losses have none (§8.6).
 """
 
 from __future__ import annotations
@@ -379,58 +376,6 @@ def _lovasz_candidates(rows, scale, free, ta, cls, skip_below):
         mm = torch.cat([mm, me])
         kk = torch.cat([kk, pos[EMPTY].expand(me.numel())])
     return mm, kk
-
-
-def chamfer_points(target: torch.Tensor, grid, mask: torch.Tensor | None = None, points: int = 4096) -> torch.Tensor:
-    """Up to ``points`` centres ``(M, 3)`` of one scene's occupied voxels (labels ``(X, Y, Z)``:
-    neither empty nor noise, inside ``mask`` if given), the same share for every class present
-    (all of a class's voxels when it has fewer), evenly strided through each class's voxels in
-    flat order — deterministic, no random numbers drawn."""
-    valid = (target != EMPTY) & (target != NOISE)
-    if mask is not None:
-        valid = valid & mask.bool()
-    flat = target.reshape(-1)
-    idx = torch.nonzero(valid.reshape(-1)).reshape(-1)
-    if idx.numel() == 0:
-        return torch.zeros(0, 3)
-    lab = flat[idx]
-    classes = torch.unique(lab)
-    quota = max(1, points // classes.numel())
-    picks = []
-    for c in classes.tolist():
-        ic = idx[lab == c]
-        if ic.numel() > quota:
-            ic = ic[torch.linspace(0, ic.numel() - 1, quota, device=ic.device).round().long()]
-        picks.append(ic)
-    pick = torch.cat(picks)
-    return grid.centers(pick.device, torch.float64).reshape(-1, 3)[pick].float()
-
-
-def centre_chamfer(means: torch.Tensor, target: torch.Tensor, grid, mask: torch.Tensor | None = None,
-                   points: int = 4096) -> torch.Tensor:
-    """Symmetric Chamfer distance in metres between primitive centres and occupied voxels.
-
-    Per scene, with the voxel centres of :func:`chamfer_points`: the mean over those points of the
-    distance to the nearest centre (every structure draws a primitive) plus the mean over the
-    centres of the distance to the nearest point (no primitive floats in empty space); the mean
-    over the scenes (a scene with no occupied voxel adds 0). Distances are ``sqrt(d^2 + 1e-4)``,
-    so the gradient is finite where a centre sits on a voxel centre.
-
-    Args:
-        means: ``(B, P, 3)`` centres; target: ``(B, X, Y, Z)`` labels; grid: their
-            :class:`~quadtk.core.grid.GridSpec`; mask: ``(B, X, Y, Z)`` bool or None.
-    """
-    terms = []
-    for b in range(means.shape[0]):
-        pts = chamfer_points(target[b], grid, None if mask is None else mask[b], points).to(means)
-        if pts.shape[0] == 0:
-            terms.append(means[b].sum() * 0)
-            continue
-        m = means[b]
-        d2 = ((pts * pts).sum(-1)[:, None] + (m * m).sum(-1)[None, :] - 2 * pts @ m.T).clamp_min(0)
-        d = torch.sqrt(d2 + 1e-4)
-        terms.append(d.min(1).values.mean() + d.min(0).values.mean())
-    return torch.stack(terms).mean()
 
 
 LOSSES = {"fit": fit_loss, "head": head_loss}

@@ -5,14 +5,12 @@ import json
 
 #: Variants the quick run trains: between them every option of the variants (shape, prune-split,
 #: loss kind, ray head, grid- and evidence-placed anchors, residual refine, one supervised block,
-#: visible loss, a frozen trunk stage, anchors fitted to the voxel prior, the loss weights, in-bin
-#: offsets, the rendering loss, capped exponents, the inset, the head's threshold, the learning rate,
-#: the centres' Chamfer term, flat placed anchors, the occupancy along the rays, more training
+#: visible loss, a frozen trunk stage, the loss weights, in-bin offsets, the rendering loss, capped
+#: exponents, the head's threshold, the learning rate, the occupancy along the rays, more training
 #: frames); every variant's settings are checked to build.
-QUICK = ("superquadric", "gaussian", "no-prune-split", "fit-loss", "visible-loss", "recipe-prior", "rays-placed",
-         "recipe-frozen1", "recipe-balanced", "recipe-offset", "recipe-render", "recipe-eps1", "recipe-inset",
-         "recipe-tau05", "recipe-lr8", "recipe-chamfer", "recipe-flat", "recipe-rayocc",
-         "recipe-frames1000")
+QUICK = ("superquadric", "gaussian", "no-prune-split", "fit-loss", "visible-loss", "rays-placed",
+         "recipe-frozen1", "recipe-balanced", "recipe-offset", "recipe-render", "recipe-eps1",
+         "recipe-tau05", "recipe-lr8", "recipe-rayocc", "recipe-frames1000")
 
 
 def test_every_variant_builds_and_the_quick_set_covers_every_option():

@@ -256,3 +256,26 @@ def test_eval_help_says_which_wins():
     from quadtk_cli.eval import HELP
 
     assert "the options given here win over them" in " ".join(HELP.split())
+
+
+@pytest.mark.parametrize("table, key, value", [
+    ("head", "chamfer", 1.0), ("anchors", "placed_inset", 0.5), ("anchors", "placed_thickness", 0.25),
+    ("anchors", "init", "prior"),
+])
+def test_a_removed_option_in_a_settings_file_is_one_line(table, key, value, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    f = tmp_path / "old.toml"
+    f.write_text(f"[train.model.{table}]\n{key} = {value!r}\n".replace("'", '"'))
+    res = _quadtk("train", "--config", f, "--out", tmp_path / "run", "--quiet")
+    assert res.exit_code != 0
+    line = _one_error_line(res)
+    assert f"{table}.{key} = {value!r}" in line and "was removed" in line and "docs/experiments.md" in line, line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["old.toml"]
+
+
+def test_a_removed_option_left_off_reads_as_before(tmp_path):
+    """Settings files and checkpoints written before the removal name the options at their off values."""
+    f = tmp_path / "old.toml"
+    f.write_text("[train.model.head]\nchamfer = 0.0\nchamfer_points = 4096\n"
+                 "[train.model.anchors]\nplaced_inset = 0.0\nplaced_thickness = 0.0\n")
+    assert _printed("--config", f)["model"] == _printed()["model"]

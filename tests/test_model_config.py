@@ -8,6 +8,7 @@ from quadtk import GridSpec
 from quadtk.io.settings import ConfigError
 from quadtk.model import PRESETS, ModelConfig, from_overrides, preset
 from quadtk.train import TrainConfig
+from tests.test_model_quadricformer import micro
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
@@ -50,13 +51,8 @@ def test_overrides_on_a_preset_and_a_file_with_a_preset_key(tmp_path):
     ({"ray_head": {"offset_weight": -1}}, "ray_head.offset_weight must be >= 0"),
     ({"ray_head": {"render": -1}}, "ray_head.render must be >= 0"),
     ({"ray_head": {"render_step": 0}}, "ray_head.render_step must be positive"),
-    ({"anchors": {"placed_inset": -1}}, "anchors.placed_inset must be a finite number >= 0"),
-    ({"anchors": {"placed_inset": float("nan")}}, "anchors.placed_inset must be a finite number >= 0"),
-    ({"anchors": {"placed_thickness": -0.1}}, "anchors.placed_thickness must be a finite number >= 0"),
     ({"ray_head": {"enabled": True, "occupancy": -1}}, "ray_head.occupancy must be a finite number >= 0"),
     ({"ray_head": {"enabled": True, "occupancy": float("nan")}}, "ray_head.occupancy must be a finite number >= 0"),
-    ({"anchors": {"placed_thickness": float("inf")}}, "anchors.placed_thickness must be a finite number >= 0"),
-    ({"head": {"chamfer": float("inf")}}, "head.chamfer must be a finite number >= 0"),
 ])
 def test_bad_settings_name_the_problem(data, match):
     with pytest.raises(ValueError, match=match):
@@ -127,3 +123,15 @@ def test_the_grid_ranges_and_position_bound_of_earlier_versions_are_read_under_t
     assert got.grid == cfg.grid and got.refine.position_bound == (2, 2, 0.5) and got.ranges == preset("tiny").ranges
     with pytest.raises(ConfigError, match="'head.grid' given twice"):
         from_overrides({"grid": cfg.grid.to_dict(), "head": {"grid": cfg.grid.to_dict()}})
+
+
+def test_removed_options_are_dropped_when_off_and_refused_when_on():
+    old = micro().to_dict()
+    old["head"] |= {"chamfer": 0.0, "chamfer_points": 2048}
+    old["anchors"] |= {"placed_inset": 0.0, "placed_thickness": 0.0}
+    assert ModelConfig.from_dict(old) == micro()  # a checkpoint's settings from before the removal
+    for table, key, value in (("head", "chamfer", 1.0), ("anchors", "placed_thickness", 0.3), ("anchors", "init", "prior")):
+        bad = micro().to_dict()
+        bad[table] = {**bad[table], key: value}
+        with pytest.raises(ValueError, match=rf"^model setting {table}.{key} = {value!r} was removed \("):
+            ModelConfig.from_dict(bad)

@@ -21,15 +21,13 @@ def rays_model(placed=(3, 4), num=20, anchor_over=None, **over):
 def test_ray_options_round_trip_through_settings_files(tmp_path):
     cfg = micro(ray_head={**RAYS, "spacing": "uniform", "depth_weight": 0.5, "offset": True, "offset_weight": 2.0,
                           "render": 0.5, "render_step": 0.4, "occupancy": 0.3},
-                anchors={"num": 8, "placed": [2, 3], "placed_scale": 0.7, "placed_select": "evidence", "placed_inset": 0.4,
-                         "placed_thickness": 0.3},
+                anchors={"num": 8, "placed": [2, 3], "placed_scale": 0.7, "placed_select": "evidence"},
                 head={"class_weights": "balanced", "empty_weight": 0.25})
     for name in ("m.json", "m.toml"):
         cfg.save(tmp_path / name)
         back = ModelConfig.from_file(tmp_path / name)
         assert back == cfg and back.anchors.placed == (2, 3) and back.ray_head.spacing == "uniform"
-        assert back.anchors.placed_thickness == 0.3
-        assert back.anchors.placed_select == "evidence" and back.anchors.placed_inset == 0.4 and back.ray_head.offset and back.ray_head.offset_weight == 2.0
+        assert back.anchors.placed_select == "evidence" and back.ray_head.offset and back.ray_head.offset_weight == 2.0
         assert back.head.class_weights == "balanced" and back.head.empty_weight == 0.25
         assert back.ray_head.render == 0.5 and back.ray_head.render_step == 0.4 and back.ray_head.occupancy == 0.3
     assert ModelConfig.from_dict(micro().to_dict()).head.empty_weight is None  # unset stays unset
@@ -102,34 +100,6 @@ def test_placed_anchors_lie_on_their_rays_at_the_predicted_depth():
     torch.testing.assert_close(sq.means[inside], want[inside], atol=1e-4, rtol=0)
     assert ((sq.means >= lo) & (sq.means <= hi)).all()  # the others are clamped into it
     torch.testing.assert_close(sq.semantics.sum(-1), torch.ones(1, 72))
-
-
-def test_an_inset_moves_placed_anchors_behind_the_surface_along_their_rays_unless_it_is_ground():
-    from quadtk.model.rays import GROUND_CLASSES
-
-    images, l2i = rig_inputs(1)
-    c, d = ray_grid(Views(l2i, (H, W)), (3, 4))
-    got = {}
-    for inset, cls in ((0.0, 15), (0.8, 15), (0.8, GROUND_CLASSES[0])):
-        torch.manual_seed(0)
-        model = rays_model(placed=(3, 4), anchor_over={"placed_inset": inset}).eval()
-        K = model.cfg.ray_head.bins + 1
-        last = model.ray_head.net[-1]
-        torch.nn.init.zeros_(last.weight)
-        with torch.no_grad():
-            last.bias.zero_()
-            last.bias[2] = 10.0  # depth bin 2 everywhere
-            last.bias[K + cls] = 20.0  # the first hit's class: certain
-        out = model(images, l2i)
-        got[inset, cls] = model.placed(out.rays, model.image_features(images)[0], out.views)[0].means
-    bins = depth_bins(model.cfg.ray_head)
-    at = lambda depth: (c[:, :, None, None] + depth * d).reshape(1, -1, 3)  # noqa: E731
-    lo, hi = torch.tensor(GRID.origin), torch.tensor(GRID.upper)
-    both = ((at(float(bins.centres()[2])) > lo + 1e-3) & (at(float(bins.centres()[2]) + 0.8) < hi - 1e-3)).all(-1)
-    assert both.sum() >= 6
-    torch.testing.assert_close(got[0.0, 15][both], at(float(bins.centres()[2]))[both], atol=1e-4, rtol=0)
-    torch.testing.assert_close(got[0.8, 15][both], at(float(bins.centres()[2]) + 0.8)[both], atol=1e-4, rtol=0)
-    torch.testing.assert_close(got[0.8, GROUND_CLASSES[0]], got[0.0, 15], atol=1e-4, rtol=0)  # the road: no inset
 
 
 def test_with_offsets_placed_anchors_sit_at_the_predicted_fraction_of_their_bin():
@@ -277,7 +247,7 @@ def test_a_run_with_the_ray_head_and_placed_anchors_resumes_exactly(small_data, 
     from tests.test_train import GRID as TRAIN_GRID, _records, micro_run
 
     model = micro(grid=TRAIN_GRID.to_dict(), ray_head={**RAYS, "offset": True, "render": 1.0, "occupancy": 0.5},
-                  anchors={"num": 20, "scale": 1.0, "placed": [2, 3], "placed_thickness": 0.25},
+                  anchors={"num": 20, "scale": 1.0, "placed": [2, 3], "placed_select": "evidence"},
                   head={"class_weights": "balanced", "empty_weight": 0.25})
     cfg = micro_run(small_data, model=model, steps=4, ckpt_every=0, val_every=0,
                     data=DataConfig(train=str(small_data), augment=True))
@@ -291,50 +261,6 @@ def test_a_run_with_the_ray_head_and_placed_anchors_resumes_exactly(small_data, 
     assert any(k.startswith("ray_head.") for k in a) and all(torch.equal(a[k], b[k]) for k in a)
     records = [r for r in _records(tmp_path / "split") if "loss" in r]
     assert all(set(r["rays"]) == {"depth", "class", "offset", "occupancy", "render"} for r in records)
-
-
-def test_flat_placed_anchors_are_discs_on_the_ground_and_facing_the_camera_elsewhere():
-    from quadtk.core.superquadrics import quat_to_matrix
-    from quadtk.model.rays import GROUND_CLASSES
-
-    images, l2i = rig_inputs(1)
-    _, d = ray_grid(Views(l2i, (H, W)), (3, 4))
-    d = d.reshape(1, -1, 3)
-    for cls in (15, GROUND_CLASSES[0]):
-        torch.manual_seed(0)
-        model = rays_model(placed=(3, 4), anchor_over={"placed_scale": 0.9, "placed_thickness": 0.25}).eval()
-        K = model.cfg.ray_head.bins + 1
-        last = model.ray_head.net[-1]
-        torch.nn.init.zeros_(last.weight)
-        with torch.no_grad():
-            last.bias.zero_()
-            last.bias[2] = 10.0
-            last.bias[K + cls] = 20.0
-        out = model(images, l2i)
-        sq = model.placed(out.rays, model.image_features(images)[0], out.views)[0]
-        R = quat_to_matrix(sq.quats)  # (1, M, 3, 3): columns are the local axes in the world
-        if cls == 15:  # upright, thin along the ray's horizontal direction, facing the camera
-            torch.testing.assert_close(sq.scales, torch.tensor([0.25, 0.9, 0.9]).expand_as(sq.scales))
-            horiz = torch.nn.functional.normalize(d * torch.tensor([1.0, 1.0, 0.0]), dim=-1)
-            torch.testing.assert_close(R[..., :, 0], horiz, atol=1e-5, rtol=0)
-            torch.testing.assert_close(R[..., 2, 2], torch.ones(1, 72), atol=1e-6, rtol=0)  # local z stays up
-        else:  # a horizontal disc
-            torch.testing.assert_close(sq.scales, torch.tensor([0.9, 0.9, 0.25]).expand_as(sq.scales))
-            torch.testing.assert_close(R, torch.eye(3).expand_as(R))
-    model = rays_model(placed=(3, 4)).eval()  # off: balls of placed_scale, identity rotation
-    out = model(images, l2i)
-    sq = model.placed(out.rays, model.image_features(images)[0], out.views)[0]
-    assert (sq.scales == model.cfg.anchors.placed_scale).all() and (sq.quats[..., 0] == 1).all()
-
-
-def test_flat_placed_anchors_train_with_finite_gradients():
-    torch.manual_seed(0)
-    model = rays_model(placed=(2, 3), anchor_over={"placed_thickness": 0.25, "placed_select": "evidence"})
-    images, l2i = rig_inputs(1)
-    L = model.loss(model(images, l2i), random_labels(1))
-    L["loss"].backward()
-    assert torch.isfinite(L["loss"])
-    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
 
 
 def test_the_occupancy_along_the_rays_has_its_own_channels_and_loss():

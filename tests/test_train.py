@@ -322,49 +322,6 @@ def test_a_checkpoint_whose_optimizer_does_not_fit_the_model_is_one_error(small_
         train(cfg, tmp_path / "run", log=lambda m: None)
 
 
-def test_prior_anchors_are_fitted_once_cached_next_to_the_infos_and_resume(small_data, tmp_path):
-    """``anchors.init = "prior"``: the run fits the training frames' voxel prior once (cached next to
-    the infos, named by the settings), starts its anchors there, and resumes from the same file."""
-    from dataclasses import replace
-
-    from quadtk.io import load_primitives
-    from quadtk.model import QuadricFormer
-    from quadtk.train.evaluate import VoxelPrior
-    from quadtk.train.frames import open_dataset, resolve_splits
-    from quadtk.train.prior import prior_anchors_path
-
-    model = micro(grid=GRID.to_dict(), anchors={"num": 24, "init": "prior"})
-    with pytest.raises(ValueError, match="anchors.init = 'prior' needs the prior's fit"):
-        QuadricFormer(model)  # outside a training run: nothing has fitted the prior
-    cfg = micro_run(small_data, model=model, steps=2, val_every=0, ckpt_every=1)
-    infos, _ = resolve_splits(cfg.data, model.grid, log=lambda m: None)
-    cache = prior_anchors_path(infos, model)
-    assert cache.parent == infos.parent and not cache.exists()
-    said = []
-    first = train(cfg, tmp_path / "run", until_step=1, log=said.append)
-    assert cache.exists() and any(m.startswith("anchors: fitting 24") for m in said)
-    assert any("the prior's fit reaches IoU" in m for m in said)
-    stored = TrainConfig.from_file(tmp_path / "run" / "config.json").model.anchors
-    assert stored.init == "prior" and Path(stored.file) == cache
-    sq, _, meta = load_primitives(cache)
-    assert sq.num_primitives == 24 and meta["extra"]["iou"] > 0.5
-    # the anchors start at the fit (within the model's ranges), and the fit predicts the prior
-    net = QuadricFormer(replace(model, anchors=stored))
-    start, _ = net.anchors(1)
-    assert torch.allclose(start.means, sq.means, atol=1e-3)
-    prior = VoxelPrior.fit(open_dataset(infos, cfg.data, model.image_size))
-    assert (prior.labels != 17).any()
-    stamp = cache.stat().st_mtime_ns
-    said.clear()
-    rest = train(cfg, tmp_path / "run", log=said.append)  # resumes: the same file, not fitted again
-    assert rest.step == 2 and first.step == 1 and cache.stat().st_mtime_ns == stamp
-    assert not any("fitting" in m for m in said)
-    other = tmp_path / infos.name  # the same name, another frame list: another fit
-    other.write_bytes(infos.read_bytes() + b"\n")
-    assert prior_anchors_path(other, model).name != cache.name
-    cache.unlink()  # the module's other tests build their own runs from the same data
-
-
 def test_stored_settings_without_the_newer_options_read_with_them_off():
     """Run settings written before ``tiny`` took the ray head, placed anchors and residual refine
     lack those keys: read as stored settings they are off (what those runs trained with), while a

@@ -8,7 +8,8 @@ are left out so TOML can hold them). :func:`read_config_file` / :func:`write_con
 do the file part (TOML through ``tomllib`` / ``tomli_w``). :func:`merge_settings` and
 :func:`nested_settings` put one layer of settings over another (a file over a preset, options
 over a file) so that each layer changes only the keys it names; :func:`move_settings` reads
-settings under the names of earlier versions, with a warning each.
+settings under the names of earlier versions, with a warning each; :func:`drop_removed` reads
+settings that were removed: off, they are dropped; on, they are refused with one line.
 """
 
 from __future__ import annotations
@@ -118,6 +119,39 @@ def move_settings(data: dict, moves: dict[str, str], scope: str, stacklevel: int
             raise ConfigError(f"{scope} setting {old!r} given twice (also as {new})")
         target[new_name] = value
         warnings.warn(f"{scope} setting {old!r} is now {new!r}", FutureWarning, stacklevel=stacklevel)
+    return out
+
+
+#: Marks a removed setting whose every value is dropped (it only mattered with another removed one on).
+ANY = object()
+
+
+def drop_removed(data: dict, removed: dict[str, tuple[Any, str]], scope: str) -> dict:
+    """``data`` without the settings that were removed.
+
+    ``removed`` maps a dotted name to ``(off, why)``: a setting found at its ``off`` value (or any
+    value, for ``off = ANY``) did nothing and is dropped, so that files and checkpoints written
+    before the removal still read; at any other value it is a :class:`ConfigError` of one line
+    naming it, the value and ``why``. A dotted name ``"a.b=v"`` removes the value ``v`` of ``a.b``
+    (refused whenever it is given). ``data`` is not changed.
+    """
+    out = dict(data)
+    for name, (off, why) in removed.items():
+        key, _, value = name.partition("=")
+        *path, last = key.split(".")
+        table = out
+        for part in path:
+            table = table.get(part) if isinstance(table, dict) else None
+        if not isinstance(table, dict) or last not in table:
+            continue
+        got = table[last]
+        if value:
+            if got == value:
+                raise ConfigError(f"{scope} setting {key} = {got!r} was removed ({why}); choose another value")
+            continue
+        if off is not ANY and got != off:
+            raise ConfigError(f"{scope} setting {key} = {got!r} was removed ({why}); delete it from the settings")
+        _table(out, path, scope).pop(last)
     return out
 
 

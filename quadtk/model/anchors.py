@@ -85,9 +85,6 @@ class Anchors(nn.Module):
                  num_classes: int = NUM_SEMANTIC):
         super().__init__()
         self.grid, self.ranges, self.gaussian = grid, ranges, gaussian
-        if cfg.init == "prior" and not cfg.file:
-            raise ValueError("anchors.init = 'prior' needs the prior's fit: quadtk.train.train makes it "
-                             "(quadtk.train.prior.prior_anchors) and names it in anchors.file")
         init = file_anchors(cfg, grid, num_classes) if cfg.reads_file else uniform_anchors(cfg, grid, num_classes)
         raw = deactivate(init, grid, ranges)
         self._learned = tuple(name for name in _RAW if not (gaussian and name == "eps"))

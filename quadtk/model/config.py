@@ -29,15 +29,15 @@ from dataclasses import dataclass, field, replace
 from ..core.grid import GridSpec
 from ..core.rays import DEPTH_SPACINGS
 from ..core.superquadrics import SHAPES, ParamRanges
-from ..io.settings import (config_from_dict, config_to_dict, merge_settings, move_settings, read_config_file, require,
-                           write_config_file)
+from ..io.settings import (ANY, config_from_dict, config_to_dict, drop_removed, merge_settings, move_settings,
+                           read_config_file, require, write_config_file)
 from ..losses import LOSS_KINDS
 from ..ops.mixture import BACKENDS
 
 RESNET_DEPTHS = (18, 34, 50, 101)
 SPARSE_IMPLS = ("auto", "torch", "spconv")
 PRUNE_CRITERIA = ("volume", "opacity_volume")
-ANCHOR_INITS = ("uniform", "file", "prior")
+ANCHOR_INITS = ("uniform", "file")
 #: How the rays of the placed anchors are chosen (:attr:`AnchorConfig.placed_select`).
 PLACED_SELECTS = ("grid", "evidence")
 HEAD_CLASS_WEIGHTS = ("default", "balanced")
@@ -46,6 +46,20 @@ HEAD_CLASS_WEIGHTS = ("default", "balanced")
 #: Settings of earlier versions, read under their new names with a warning each.
 RENAMED = {"head.loss": "head.loss_kind", "head.grid": "grid", "head.ranges": "ranges",
            "head.position_bound": "refine.position_bound"}
+
+_SCREENED = "screened negative and removed on 2026-12-24, see docs/experiments.md"
+#: Options that were removed (``quadtk.io.settings.drop_removed``): ``name: (off value, why)``.
+#: Settings files and checkpoints written before that read as long as the option was off.
+REMOVED = {
+    "head.chamfer": (0.0, _SCREENED), "head.chamfer_points": (ANY, _SCREENED),
+    "anchors.placed_inset": (0.0, _SCREENED), "anchors.placed_thickness": (0.0, _SCREENED),
+    "anchors.init=prior": (None, _SCREENED),
+}
+
+
+def _read(d: dict) -> dict:
+    """Settings of earlier versions made current: renamed keys moved, removed ones dropped."""
+    return drop_removed(move_settings(d, RENAMED, "model", stacklevel=4), REMOVED, "model")
 
 
 @dataclass(frozen=True)
@@ -101,11 +115,8 @@ class AnchorConfig:
 
     Attributes:
         num: number of primitives P (``init="file"``: the file is resampled to P; 0 = the file's P).
-        init: ``uniform`` (positions uniform in the grid), ``file`` (a primitives file) or
-            ``prior`` (a fit of the training set's voxel prior, made and cached by
-            :func:`quadtk.train.train`: :mod:`quadtk.train.prior`).
-        file: the primitives file for ``init="file"`` (e.g. ``quadtk fit`` output); for
-            ``init="prior"`` the cached fit, filled in by the training run.
+        init: ``uniform`` (positions uniform in the grid) or ``file`` (a primitives file).
+        file: the primitives file for ``init="file"`` (e.g. ``quadtk fit`` output).
         scale: initial semi-axes in metres (uniform init).
         eps: initial exponents eps1 = eps2 (uniform init).
         opacity: initial opacity (uniform init).
@@ -123,18 +134,6 @@ class AnchorConfig:
             each cell), and the cells are taken in order of hit probability, rays whose first hit
             is not ground first (:func:`quadtk.model.rays.select_rays`).
         placed_cell: edge of the thinning cells of ``placed_select = "evidence"``, metres.
-        placed_inset: metres of depth (along the camera's optical axis) beyond the predicted
-            surface at which a placed anchor's centre goes on its ray, times the probability
-            that the ray's first hit is not ground (an object or a building lies behind the
-            surface a camera sees, the road is a thin layer): ``placed_scale`` puts an anchor's
-            front at the surface. 0: on the surface.
-        placed_thickness: 0 (off): placed anchors are balls of ``placed_scale``. Above 0 they
-            are **flat**: the semi-axis along the guessed normal of the surface their ray sees is
-            ``placed_thickness`` metres, the other two ``placed_scale`` — a horizontal disc where
-            the ray head's most likely first hit is ground (:data:`quadtk.model.rays.GROUND_CLASSES`),
-            elsewhere an upright one facing the camera (its thin axis along the ray's horizontal
-            direction). Occupancy ground truth reconstructed from surfaces (SurroundOcc's, the
-            synthetic one's hollow buildings) is mostly one voxel thick.
     """
 
     num: int = 1600
@@ -148,8 +147,6 @@ class AnchorConfig:
     placed_scale: float = 1.0
     placed_select: str = "grid"
     placed_cell: float = 2.0
-    placed_inset: float = 0.0
-    placed_thickness: float = 0.0
 
     def __post_init__(self) -> None:
         require(self.placed_select in PLACED_SELECTS,
@@ -158,10 +155,6 @@ class AnchorConfig:
         require(len(self.placed) == 2 and min(self.placed) >= 0 and (min(self.placed) > 0 or max(self.placed) == 0),
                 f"anchors.placed must be (h, w) rays per camera, both >= 1, or (0, 0) for none; got {self.placed}")
         require(self.placed_scale > 0, f"anchors.placed_scale must be positive, got {self.placed_scale}")
-        require(math.isfinite(self.placed_inset) and self.placed_inset >= 0,
-                f"anchors.placed_inset must be a finite number >= 0, got {self.placed_inset}")
-        require(math.isfinite(self.placed_thickness) and self.placed_thickness >= 0,
-                f"anchors.placed_thickness must be a finite number >= 0, got {self.placed_thickness}")
         require(self.init in ANCHOR_INITS, f"anchors.init must be one of {ANCHOR_INITS}, got {self.init!r}")
         require(self.init != "file" or self.file, "anchors.init = 'file' needs anchors.file")
         require(self.num >= 1 or (self.init == "file" and self.num == 0), f"anchors.num must be >= 1, got {self.num}")
@@ -170,9 +163,8 @@ class AnchorConfig:
 
     @property
     def reads_file(self) -> bool:
-        """Whether the learned anchors come from a primitives file (``file``, or ``prior``: the fit
-        a training run makes and names in ``file``)."""
-        return self.init in ("file", "prior")
+        """Whether the learned anchors come from a primitives file."""
+        return self.init == "file"
 
 
 @dataclass(frozen=True)
@@ -351,9 +343,6 @@ class HeadConfig:
             :func:`quadtk.losses.balanced_class_weights`; empty 1).
         empty_weight: the empty class's NLL weight in that table, if set (the reference table
             has 0.5); lower makes a missed occupied voxel dearer against a false positive.
-        chamfer: weight of the centres' Chamfer term per supervised block
-            (:func:`quadtk.losses.centre_chamfer`, metres; 0 = off).
-        chamfer_points: occupied voxels per scene that term samples (class-balanced).
     """
 
     threshold: float = 0.01
@@ -362,12 +351,8 @@ class HeadConfig:
     supervise_last: int = 2
     class_weights: str = "default"
     empty_weight: float | None = None
-    chamfer: float = 0.0
-    chamfer_points: int = 4096
 
     def __post_init__(self) -> None:
-        require(math.isfinite(self.chamfer) and self.chamfer >= 0, f"head.chamfer must be a finite number >= 0, got {self.chamfer}")
-        require(self.chamfer_points >= 1, f"head.chamfer_points must be >= 1, got {self.chamfer_points}")
         require(self.loss_kind in LOSS_KINDS, f"head.loss_kind must be one of {LOSS_KINDS}, got {self.loss_kind!r}")
         require(self.backend in BACKENDS, f"head.backend must be one of {BACKENDS}, got {self.backend!r}")
         require(self.supervise_last >= 1, f"head.supervise_last must be >= 1, got {self.supervise_last}")
@@ -453,7 +438,7 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
-        return config_from_dict(cls, move_settings(d, RENAMED, "model"))
+        return config_from_dict(cls, _read(d))
 
     def save(self, path, overwrite: bool = True):
         """Write as ``.json`` or ``.toml`` (a ``[model]`` table)."""
@@ -526,7 +511,7 @@ def preset(name: str) -> ModelConfig:
 
 def from_overrides(d: dict, base: ModelConfig | None = None) -> ModelConfig:
     """``base`` (or ``d["preset"]``, or the defaults) with the nested settings of ``d`` on top."""
-    d = move_settings(d, RENAMED, "model")
+    d = _read(d)
     name = d.pop("preset", None)
     if name is not None:
         base = preset(name)

@@ -32,7 +32,6 @@ import torch.nn as nn
 from ..core.classes import NUM_SEMANTIC
 from ..core.superquadrics import Superquadrics
 from ..core.views import Views
-from ..losses import centre_chamfer
 from ..ops import MixtureOutput
 from .anchors import Anchors
 from .backbone import Neck, ResNetBackbone, load_backbone_weights
@@ -145,18 +144,12 @@ class QuadricFormer(nn.Module):
 
     def loss(self, out: ModelOutput, labels: torch.Tensor, mask: torch.Tensor | None = None) -> dict:
         """``{"loss": total, "layers": [per supervised block], "occupancy": last MixtureOutput,
-        "rays": {"depth", "class"(, "offset", "occupancy", "render")} or None, "chamfer": the last block's centre
-        Chamfer distance or None}``; each block's term adds ``head.chamfer`` x that distance, the
-        total the ray head's weighted terms (the rendering loss on the last supervised block's occupancy)."""
-        terms, occ, chamfer = [], None, None
-        w = self.cfg.head.chamfer
+        "rays": {"depth", "class"(, "offset", "occupancy", "render")} or None}``; the total adds the
+        ray head's weighted terms (the rendering loss on the last supervised block's occupancy)."""
+        terms, occ = [], None
         for sq in self.supervised(out):
             occ = self.head(sq)
-            term = self.head.loss(occ, labels, mask)
-            if w > 0:
-                chamfer = centre_chamfer(sq.means, labels, self.cfg.grid, mask, self.cfg.head.chamfer_points)
-                term = term + w * chamfer
-            terms.append(term)
+            terms.append(self.head.loss(occ, labels, mask))
         total, rays = torch.stack(terms).sum(), None
         if out.rays is not None:
             c = self.cfg.ray_head
@@ -169,8 +162,7 @@ class QuadricFormer(nn.Module):
             if "render" in r:
                 total = total + c.render * r["render"]
             rays = {k: v.detach() for k, v in r.items()}
-        return {"loss": total, "layers": [t.detach() for t in terms], "occupancy": occ, "rays": rays,
-                "chamfer": None if chamfer is None else chamfer.detach()}
+        return {"loss": total, "layers": [t.detach() for t in terms], "occupancy": occ, "rays": rays}
 
     @torch.no_grad()
     def predict(self, images: torch.Tensor, lidar2img: torch.Tensor) -> tuple[Superquadrics, MixtureOutput]:

@@ -26,8 +26,7 @@ bilinearly there), with ``"evidence"`` the pixels of the head's level chosen by
 its most likely depth bin — at the bin's centre, or at the predicted fraction of the bin with
 ``ray_head.offset`` — (the farthest bin's end where "no hit" is most likely),
 clamped into the grid, with the predicted class distribution, semi-axes ``placed_scale``,
-identity rotation (or, with ``anchors.placed_thickness``, flat: a disc on the ground or facing
-the camera, :func:`flat_shapes`) and the anchors' exponents and opacity. Its instance feature is a linear map
+identity rotation and the anchors' exponents and opacity. Its instance feature is a linear map
 of the image feature at the ray. The placement itself carries no gradient (the depth head learns
 from its own loss, as GaussianFormer-2's lifter does); the features do, into the trunk.
 """
@@ -315,8 +314,6 @@ class PlacedAnchors(nn.Module):
             if offset is not None and not evidence:
                 offset = _sample(offset.float(), hw)
             depth = predicted_depth(depth_p, offset, self.bins)  # (B, N, h, w)
-            if self.cfg.placed_inset > 0:  # behind the surface, unless the ray sees ground
-                depth = depth + self.cfg.placed_inset * (1 - cls_p[:, :, list(GROUND_CLASSES)].sum(2))
             origin, dirs = ray_grid(views, hw)
             means = origin[:, :, None, None, :] + depth[..., None] * dirs  # (B, N, h, w, 3)
             lo = torch.tensor(self.grid.origin, device=means.device)
@@ -336,42 +333,13 @@ class PlacedAnchors(nn.Module):
             feats = torch.gather(feats, 1, pick[..., None].expand(-1, -1, feats.shape[-1]))
         M, dt = means.shape[1], fmap.dtype
         ones = torch.ones(B, M, dtype=dt, device=means.device)
-        if self.cfg.placed_thickness > 0:
-            d = dirs.reshape(B, -1, 3)
-            if pick is not None:
-                d = torch.gather(d, 1, pick[..., None].expand(-1, -1, 3))
-            scales, quats = flat_shapes(d, sem, self.cfg.placed_scale, self.cfg.placed_thickness)
-            scales, quats = scales.to(dt), quats.to(dt)
-        else:
-            scales = torch.full((B, M, 3), self.cfg.placed_scale, dtype=dt, device=means.device)
-            quats = torch.zeros(B, M, 4, dtype=dt, device=means.device)
-            quats[..., 0] = 1
+        scales = torch.full((B, M, 3), self.cfg.placed_scale, dtype=dt, device=means.device)
+        quats = torch.zeros(B, M, 4, dtype=dt, device=means.device)
+        quats[..., 0] = 1
         eps = 1.0 if self.gaussian else self.cfg.eps
         sq = Superquadrics(means=means.to(dt), scales=scales, quats=quats, eps1=ones * eps, eps2=ones * eps,
                            opacity=ones * self.cfg.opacity, semantics=sem.to(dt))
         return sq, self.feature(feats)
 
 
-def flat_shapes(dirs: torch.Tensor, sem: torch.Tensor, scale: float, thickness: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Semi-axes ``(B, M, 3)`` and rotations ``(B, M, 4)`` of flat placed anchors (``anchors.placed_thickness``).
-
-    A ray whose most likely first hit is ground (``sem``'s argmax in :data:`GROUND_CLASSES`) gets a
-    horizontal disc (identity rotation, ``thickness`` along z); any other an upright disc facing the
-    camera: local x, the thin axis, along the ray's horizontal direction (a yaw), y and z ``scale``.
-
-    Args:
-        dirs: ``(B, M, 3)`` the rays' directions; sem: ``(B, M, C)`` their first hits' class distributions.
-    """
-    ground = torch.isin(sem.argmax(-1), torch.tensor(GROUND_CLASSES, device=sem.device))
-    yaw = torch.atan2(dirs[..., 1], dirs[..., 0])
-    zero = torch.zeros_like(yaw)
-    upright = torch.stack([torch.cos(yaw / 2), zero, zero, torch.sin(yaw / 2)], -1)
-    flat = torch.tensor([1.0, 0.0, 0.0, 0.0], device=dirs.device).expand_as(upright)
-    quats = torch.where(ground[..., None], flat, upright)
-    thin = torch.tensor([[scale, scale, thickness]], device=dirs.device)  # ground: thin along z
-    wall = torch.tensor([[thickness, scale, scale]], device=dirs.device)  # upright: thin along local x
-    scales = torch.where(ground[..., None], thin, wall)
-    return scales, quats
-
-
-__all__ = ["GROUND_CLASSES", "PlacedAnchors", "flat_shapes", "RayHead", "RayPrediction", "depth_bins", "ray_loss", "select_rays"]
+__all__ = ["GROUND_CLASSES", "PlacedAnchors", "RayHead", "RayPrediction", "depth_bins", "ray_loss", "select_rays"]

@@ -102,27 +102,8 @@ def train(cfg: TrainConfig, run_dir, *, resume=None, until_step: int | None = No
 
 
 def resolve_model_config(cfg: TrainConfig, log: Callable[[str], None] = print, dist: Dist | None = None) -> TrainConfig:
-    """Fill in what the settings leave to the data: the anchors' P when read from a file (``num = 0``);
-    with ``anchors.init = "prior"`` and no ``anchors.file``, the cached fit of the training frames'
-    voxel prior (made now when missing, :mod:`quadtk.train.prior`; in a data-parallel run rank 0
-    generates the frames and fits while the others wait, then they read its file)."""
+    """Fill in what the settings leave to the data: the anchors' P when read from a file (``num = 0``)."""
     a = cfg.model.anchors
-    if a.init == "prior" and not a.file:
-        from .frames import resolve_splits
-        from .prior import prior_anchors
-
-        def fitted(say):
-            train_infos, _ = resolve_splits(cfg.data, cfg.model.grid, log=say)
-            return prior_anchors(train_infos, cfg.data, cfg.model, log=say)
-
-        main = dist is None or dist.main
-        if main:
-            path = fitted(log)
-        if dist is not None:
-            wait_for_main(dist)
-        if not main:
-            path = fitted(lambda m: None)
-        cfg = replace(cfg, model=replace(cfg.model, anchors=replace(a, file=str(path))))
     if a.init == "file" and a.num == 0:
         from ..io import load_primitives
 
