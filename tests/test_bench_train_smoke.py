@@ -44,8 +44,12 @@ def test_bench_train_quick_runs_variants_and_resumes(tmp_path):
     result = json.loads((tmp_path / "res" / "gaussian.json").read_text())
     assert result["steps"] == 2 and result["eval"]["frames"] == 2 and result["curve"]["val"]
     assert (tmp_path / "res" / "prior.json").exists()
-    again = main(args + ["--steps", "3"])  # more steps: the finished runs continue from their checkpoints
-    assert all(r[1] == "3" for r in again["rows"][:-1])
+    # more steps: finished runs continue from their checkpoints (two of them here; the others are shown at step 2)
+    on = ("gaussian", "recipe-offset")
+    again = main([*args[:args.index("--variants")], "--variants", ",".join(on), *args[args.index("--variants") + 2:],
+                  "--steps", "3"])
+    steps = {r[0]: r[1] for r in again["rows"][:-1]}
+    assert all(steps[n] == "3" for n in on) and all(v == "2" for n, v in steps.items() if n not in on), steps
     assert "bench_train:start" in again["markdown"]
 
 
