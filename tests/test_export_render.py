@@ -90,7 +90,7 @@ def test_worker_that_hangs_once_is_retried(renderer, monkeypatch, tmp_path):
         return [sys.executable, "-c", f"open({str(job_dir / 'stage')!r}, 'w').write('3'); import time; time.sleep(600)"]
 
     monkeypatch.setattr(R, "_worker_command", command)
-    monkeypatch.setattr(R, "_attempt_timeout", lambda *a: 30.0)
+    monkeypatch.setattr(R, "_attempt_timeout", lambda *a: 15.0)  # the hung attempt waits this long; a real one takes 1-4 s
     img = R.render_item(_boxes(), width=64, height=48)
     assert flag.exists() and img.shape == (48, 64, 3) and _has_colour(img, PALETTE[4], min_pixels=5)
 

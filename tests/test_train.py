@@ -334,3 +334,41 @@ def test_stored_settings_without_the_newer_options_read_with_them_off():
     assert TrainConfig.from_stored(old) == cfg
     mine = TrainConfig.from_dict(old).model
     assert mine.refine.residual and mine.ray_head.enabled and mine.anchors.placed == (6, 12)
+
+
+def test_learning_rate_multipliers_make_their_own_groups_and_default_to_one():
+    """``optim.lr_mult``: the anchors', refine layers' and heads' rates as factors of ``optim.lr``;
+    all 1 is the paper's single rate in one group (the trunk apart), in the model's order."""
+    from quadtk.model import QuadricFormer
+    from quadtk.train.step import build_optimizer
+
+    torch.manual_seed(0)
+    model = QuadricFormer(micro(grid=GRID.to_dict(), ray_head={"enabled": True}, anchors={"num": 20, "placed": [2, 3]}))
+    groups = model.parameter_groups()
+    assert all(groups[k] for k in ("backbone", "anchors", "refine", "heads", "other"))
+    assert sum(len(v) for v in groups.values()) == sum(1 for p in model.parameters() if p.requires_grad)
+    trunk = {id(p) for p in model.backbone.parameters()}
+    opt, _ = build_optimizer(model, micro_run(Path("."), model=model.cfg, optim=OptimConfig(lr=1e-3)))
+    assert [len(g["params"]) for g in opt.param_groups] == [sum(len(groups[k]) for k in ("anchors", "refine", "heads", "other")),
+                                                             len(groups["backbone"])]
+    assert [id(p) for p in opt.param_groups[0]["params"]] == [id(p) for p in model.parameters()
+                                                              if p.requires_grad and id(p) not in trunk]
+    cfg = micro_run(Path("."), model=model.cfg, optim=OptimConfig(lr=1e-3, lr_mult={"anchors": 10.0, "heads": 3.0}))
+    opt, _ = build_optimizer(model, cfg)
+    got = [(g["initial_lr"], {id(p) for p in g["params"]}) for g in opt.param_groups]
+    ids = lambda k: {id(p) for p in groups[k]}  # noqa: E731
+    assert got[1:] == [(pytest.approx(1e-2), ids("anchors")), (pytest.approx(3e-3), ids("heads")),
+                       (pytest.approx(1e-3 * model.cfg.backbone.lr_mult), ids("backbone"))]
+    assert got[0] == (1e-3, ids("refine") | ids("other"))
+
+
+def test_learning_rate_multipliers_round_trip_refuse_bad_values_and_resume_exactly(small_data, tmp_path):
+    cfg = micro_run(small_data, steps=4, ckpt_every=0, val_every=0,
+                    optim=OptimConfig(warmup=1, lr_mult={"anchors": 10.0, "refine": 3.0}))
+    assert TrainConfig.from_dict(cfg.to_dict()) == cfg and cfg.optim.lr_mult.anchors == 10.0
+    with pytest.raises(ValueError, match="optim.lr_mult.heads must be a finite number > 0"):
+        TrainConfig.from_dict({"optim": {"lr_mult": {"heads": 0}}})
+    whole = train(cfg, tmp_path / "whole", log=lambda m: None)
+    first = train(cfg, tmp_path / "split", until_step=2, log=lambda m: None)
+    rest = train(cfg, tmp_path / "split", log=lambda m: None)
+    assert first.losses + rest.losses == whole.losses

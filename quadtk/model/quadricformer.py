@@ -172,12 +172,20 @@ class QuadricFormer(nn.Module):
 
     # -- bookkeeping ---------------------------------------------------------------------------
     def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
-        """Trainable parameters of the trunk (``backbone``) and of everything else (``other``)."""
-        trunk = {id(p) for p in self.backbone.parameters()}
-        groups = {"backbone": [], "other": []}
+        """Trainable parameters by group: the trunk (``backbone``), the learned ``anchors``, the
+        blocks' ``refine`` layers, the ``heads`` (ray head, placed anchors' features) and
+        everything else (``other``: neck, attention, FFNs, sparse convolution, norms, embeddings)."""
+        owner = {}
+        parts = {"backbone": [self.backbone], "anchors": [self.anchors], "refine": [b.refine for b in self.blocks],
+                 "heads": [m for m in (self.ray_head, self.placed) if m is not None]}
+        for group, modules in parts.items():
+            for m in modules:
+                for p in m.parameters():
+                    owner[id(p)] = group
+        groups = {"backbone": [], "anchors": [], "refine": [], "heads": [], "other": []}
         for p in self.parameters():
             if p.requires_grad:
-                groups["backbone" if id(p) in trunk else "other"].append(p)
+                groups[owner.get(id(p), "other")].append(p)
         return groups
 
     def parameter_counts(self) -> dict[str, int]:

@@ -23,6 +23,8 @@ have the same settings except those in :data:`RESUMABLE_CHANGES`.
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, field, replace
 
 from ..core.device import DEVICES
@@ -80,15 +82,40 @@ class DataConfig:
 
 
 @dataclass(frozen=True)
+class LrMultipliers:
+    """Factors of ``optim.lr`` (and of the whole schedule) per group of parameters; the trunk's is
+    ``model.backbone.lr_mult``. The paper's rate (4e-4) was set for ~560,000 frame presentations:
+    a learned anchor, stored in a logit space, moves about ``lr`` per Adam step, which a run of a
+    few thousand steps cannot afford (design §11.6).
+
+    Attributes:
+        anchors: the learned anchors' raw attributes and instance features (``model.anchors``).
+        refine: every block's refine layer (the attributes it predicts or adds).
+        heads: the ray head and the placed anchors' feature map.
+    """
+
+    anchors: float = 1.0
+    refine: float = 1.0
+    heads: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("anchors", "refine", "heads"):
+            v = getattr(self, name)
+            require(math.isfinite(v) and v > 0, f"optim.lr_mult.{name} must be a finite number > 0, got {v}")
+
+
+@dataclass(frozen=True)
 class OptimConfig:
     """AdamW with a linear warm-up and a cosine decay to ``min_lr``; the trunk's learning rate is
-    multiplied by ``model.backbone.lr_mult``.
+    multiplied by ``model.backbone.lr_mult``, those of the anchors, refine layers and heads by
+    ``lr_mult``.
 
     Attributes:
         lr, min_lr: peak and final learning rate; weight_decay: AdamW's.
         warmup: steps of linear warm-up from ``lr / 100``.
         grad_clip: clip the global gradient norm (0 = off).
         accumulate: micro-batches per optimizer step (gradient accumulation).
+        lr_mult: :class:`LrMultipliers` (all 1: the paper's single rate).
     """
 
     lr: float = 4e-4
@@ -97,8 +124,11 @@ class OptimConfig:
     warmup: int = 500
     grad_clip: float = 35.0
     accumulate: int = 1
+    lr_mult: LrMultipliers = field(default_factory=LrMultipliers)
 
     def __post_init__(self) -> None:
+        if isinstance(self.lr_mult, dict):  # OptimConfig(lr_mult={"anchors": 10.0})
+            object.__setattr__(self, "lr_mult", LrMultipliers(**self.lr_mult))
         require(self.lr > 0 and 0 <= self.min_lr <= self.lr, f"need 0 <= optim.min_lr <= optim.lr, lr > 0; got {self.min_lr}, {self.lr}")
         require(self.warmup >= 0 and self.grad_clip >= 0 and self.weight_decay >= 0, "optim.warmup, grad_clip and weight_decay must be >= 0")
         require(self.accumulate >= 1, f"optim.accumulate must be >= 1, got {self.accumulate}")

@@ -38,13 +38,20 @@ def lr_lambda(cfg: TrainConfig) -> Callable[[int], float]:
 
 
 def build_optimizer(model: QuadricFormer, cfg: TrainConfig):
-    """AdamW over the network's parameters (the trunk's lr times ``backbone.lr_mult``; a factor of
-    0 leaves it out) and its :func:`lr_lambda` schedule."""
+    """AdamW over the network's parameters and its :func:`lr_lambda` schedule: the trunk's lr
+    times ``backbone.lr_mult`` (a factor of 0 leaves it out), the anchors', refine layers' and
+    heads' times ``optim.lr_mult``. The first group holds every parameter at the base rate in the
+    model's order (with all factors 1, the one group of earlier versions, so their optimizer
+    states still fit); each other factor has a group of its own."""
     groups = model.parameter_groups()
-    mult = cfg.model.backbone.lr_mult
-    params = [{"params": groups["other"], "lr": cfg.optim.lr}]
-    if groups["backbone"] and mult > 0:
-        params.append({"params": groups["backbone"], "lr": cfg.optim.lr * mult})
+    m = cfg.optim.lr_mult
+    mult = {"anchors": m.anchors, "refine": m.refine, "heads": m.heads, "other": 1.0}
+    base = {id(p) for k, f in mult.items() if f == 1.0 for p in groups[k]}
+    params = [{"params": [p for p in model.parameters() if id(p) in base], "lr": cfg.optim.lr}]
+    params += [{"params": groups[k], "lr": cfg.optim.lr * f} for k, f in mult.items() if f != 1.0 and groups[k]]
+    trunk = cfg.model.backbone.lr_mult
+    if groups["backbone"] and trunk > 0:
+        params.append({"params": groups["backbone"], "lr": cfg.optim.lr * trunk})
     opt = torch.optim.AdamW(params, lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
     return opt, sched
