@@ -48,6 +48,8 @@ VARIANTS = {name: nested_settings(dotted) for name, dotted in {
     "lr-heads3": {"optim.lr_mult.heads": 3.0},
     "lr-x3": {"optim.lr": 1.2e-3, "optim.min_lr": 1.2e-4},
     "lr-x3-anchors10": {"optim.lr": 1.2e-3, "optim.min_lr": 1.2e-4, "optim.lr_mult.anchors": 10.0},
+    # every placed anchor pulled to its ray's ground-truth first hit (design §10.9)
+    "pull1": {"model.anchors.placed_pull": 1.0},
 }.items()}
 #: The rows of a plain call: (frames, steps).
 ROWS = ((1, 300), (10, 600))

@@ -121,6 +121,8 @@ VARIANTS = {name: nested_settings({**PAPER, **dotted}) for name, dotted in {
     # the recipe with twice the placed anchors (864: the one lever of the screens that added primitives where
     # the cameras see something)
     "recipe-placed864": {**RECIPE, "model.anchors.placed": [12, 12]},
+    # the recipe with every placed anchor pulled to its ray's ground-truth first hit after every block
+    "recipe-pull": {**RECIPE, "model.anchors.placed_pull": 1.0},
     # the recipe on five times the training frames (1,000 generated frames instead of 200)
     "recipe-frames1000": {**RECIPE, "data.synth_train": 1000},
 }.items()}

@@ -7,10 +7,10 @@ import json
 #: loss kind, ray head, grid- and evidence-placed anchors, residual refine, one supervised block,
 #: visible loss, a frozen trunk stage, the loss weights, in-bin offsets, the rendering loss, capped
 #: exponents, the head's threshold, the learning rate, the occupancy along the rays, more training
-#: frames); every variant's settings are checked to build.
+#: frames, the placed anchors' pull); every variant's settings are checked to build.
 QUICK = ("superquadric", "gaussian", "no-prune-split", "fit-loss", "visible-loss", "rays-placed",
          "recipe-frozen1", "recipe-balanced", "recipe-offset", "recipe-render", "recipe-eps1",
-         "recipe-tau05", "recipe-lr8", "recipe-rayocc", "recipe-frames1000")
+         "recipe-tau05", "recipe-lr8", "recipe-rayocc", "recipe-frames1000", "recipe-pull")
 
 
 def test_every_variant_builds_and_the_quick_set_covers_every_option():

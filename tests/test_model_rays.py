@@ -21,12 +21,14 @@ def rays_model(placed=(3, 4), num=20, anchor_over=None, **over):
 def test_ray_options_round_trip_through_settings_files(tmp_path):
     cfg = micro(ray_head={**RAYS, "spacing": "uniform", "depth_weight": 0.5, "offset": True, "offset_weight": 2.0,
                           "render": 0.5, "render_step": 0.4, "occupancy": 0.3},
-                anchors={"num": 8, "placed": [2, 3], "placed_scale": 0.7, "placed_select": "evidence"},
+                anchors={"num": 8, "placed": [2, 3], "placed_scale": 0.7, "placed_select": "evidence",
+                         "placed_pull": 0.5},
                 head={"class_weights": "balanced", "empty_weight": 0.25})
     for name in ("m.json", "m.toml"):
         cfg.save(tmp_path / name)
         back = ModelConfig.from_file(tmp_path / name)
         assert back == cfg and back.anchors.placed == (2, 3) and back.ray_head.spacing == "uniform"
+        assert back.anchors.placed_pull == 0.5
         assert back.anchors.placed_select == "evidence" and back.ray_head.offset and back.ray_head.offset_weight == 2.0
         assert back.head.class_weights == "balanced" and back.head.empty_weight == 0.25
         assert back.ray_head.render == 0.5 and back.ray_head.render_step == 0.4 and back.ray_head.occupancy == 0.3
@@ -91,7 +93,7 @@ def test_placed_anchors_lie_on_their_rays_at_the_predicted_depth():
     rays = out.rays
     assert rays.depth.shape[2] == model.cfg.ray_head.bins + 1
     assert out.views.lidar2img is l2i and out.views.image_hw == (H, W)
-    sq, _ = model.placed(rays, model.image_features(images)[0], out.views)
+    sq, _, _ = model.placed(rays, model.image_features(images)[0], out.views)
     c, d = ray_grid(Views(l2i, (H, W)), (3, 4))
     want = (c[:, :, None, None] + float(bins.centres()[j]) * d).reshape(1, -1, 3)
     lo, hi = torch.tensor(GRID.origin), torch.tensor(GRID.upper)
@@ -118,7 +120,7 @@ def test_with_offsets_placed_anchors_sit_at_the_predicted_fraction_of_their_bin(
     images, l2i = rig_inputs(1)
     out = model(images, l2i)
     assert out.rays.offset.shape[2] == K
-    sq, _ = model.placed(out.rays, model.image_features(images)[0], out.views)
+    sq, _, _ = model.placed(out.rays, model.image_features(images)[0], out.views)
     e = bins.edges()
     c, d = ray_grid(Views(l2i, (H, W)), (3, 4))
     want = (c[:, :, None, None] + float(e[j] + frac * (e[j + 1] - e[j])) * d).reshape(1, -1, 3)
@@ -195,7 +197,7 @@ def test_evidence_placed_anchors_sit_on_the_head_pixels_that_see_a_hit():
     depth[:, :, -1] = 10.0
     depth[:, :, 3, 1, 2] = 20.0
     out.rays.depth = depth
-    sq, feats = model.placed(out.rays, level, out.views)
+    sq, feats, _ = model.placed(out.rays, level, out.views)
     c, d = ray_grid(out.views, (h, w))
     want = c[0] + float(bins.centres()[3]) * d[0, :, 1, 2]  # (N, 3)
     lo, hi = torch.tensor(GRID.origin), torch.tensor(GRID.upper)
@@ -247,7 +249,8 @@ def test_a_run_with_the_ray_head_and_placed_anchors_resumes_exactly(small_data, 
     from tests.test_train import GRID as TRAIN_GRID, _records, micro_run
 
     model = micro(grid=TRAIN_GRID.to_dict(), ray_head={**RAYS, "offset": True, "render": 1.0, "occupancy": 0.5},
-                  anchors={"num": 20, "scale": 1.0, "placed": [2, 3], "placed_select": "evidence"},
+                  anchors={"num": 20, "scale": 1.0, "placed": [2, 3], "placed_select": "evidence",
+                           "placed_pull": 1.0},
                   head={"class_weights": "balanced", "empty_weight": 0.25})
     cfg = micro_run(small_data, model=model, steps=4, ckpt_every=0, val_every=0,
                     data=DataConfig(train=str(small_data), augment=True))
@@ -260,7 +263,7 @@ def test_a_run_with_the_ray_head_and_placed_anchors_resumes_exactly(small_data, 
     b = load_checkpoint(tmp_path / "split" / "checkpoints" / "last.pt")["model"]
     assert any(k.startswith("ray_head.") for k in a) and all(torch.equal(a[k], b[k]) for k in a)
     records = [r for r in _records(tmp_path / "split") if "loss" in r]
-    assert all(set(r["rays"]) == {"depth", "class", "offset", "occupancy", "render"} for r in records)
+    assert all(set(r["rays"]) == {"depth", "class", "offset", "occupancy", "render", "pull"} for r in records)
 
 
 def test_the_occupancy_along_the_rays_has_its_own_channels_and_loss():
@@ -287,3 +290,30 @@ def test_the_occupancy_along_the_rays_has_its_own_channels_and_loss():
     want = torch.nn.functional.binary_cross_entropy_with_logits(logits, target[valid])
     got = ray_loss(out.rays, labels, both.cfg.grid, out.views, both.cfg.ray_head)["occupancy"]
     torch.testing.assert_close(got, want)
+
+
+def test_the_placed_pull_reaches_the_blocks_and_skips_split_slots():
+    torch.manual_seed(0)
+    model = rays_model(placed=(2, 3), anchor_over={"placed_pull": 1.0}, prune_split={"k": 6, "extra_blocks": 1})
+    images, l2i = rig_inputs(1)
+    labels = random_labels(1)
+    out = model(images, l2i)
+    assert out.placed is not None and out.placed.index.shape == (1, 36) and out.prune_split is not None
+    L = model.loss(out, labels)
+    assert "pull" in L["rays"] and torch.isfinite(L["rays"]["pull"]) and float(L["rays"]["pull"]) > 0
+    L["loss"].backward()
+    assert model.blocks[0].refine.mlp[-1].weight.grad.abs().sum() > 0
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+    off = rays_model(placed=(2, 3), prune_split={"k": 6, "extra_blocks": 1})
+    off.load_state_dict(model.state_dict())
+    assert "pull" not in off.loss(off(images, l2i), labels)["rays"]
+    # a slot that pruning-and-splitting changed has no target after the step
+    from quadtk.model.rays import surface_loss, surface_targets
+
+    side = out.prune_split[1][:, model.anchors.num:]
+    assert (side != 0).any() and len(out.layers) == 2  # the step changed some placed slots (9 of 36 here)
+    t = surface_targets(labels, model.cfg.grid, out.views, out.placed)
+    last, n = out.final, model.anchors.num
+    want = surface_loss(last.means[:, n:], last.semantics[:, n:], t, t[2] & (side == 0))
+    first = surface_loss(out.layers[0].means[:, n:], out.layers[0].semantics[:, n:], t, t[2])
+    torch.testing.assert_close(model.placed_pull(out, labels), (first + want) / 2)

@@ -251,3 +251,33 @@ def test_occupancy_along_rays_that_leave_the_grid_is_not_scored_there():
     centre = valid[0, 0, H // 2, W // 2]
     assert centre[:18].all() and not centre[20:].any()  # inside to x = 20 m, beyond it nothing
     assert not occ.any()
+
+
+def test_placed_anchors_surface_targets_on_a_wall_at_a_known_depth():
+    """``anchors.placed_pull``'s targets: each placed anchor's ray meets the wall's face (x = 10 m)
+    with the wall's class; the loss is zero at the targets, and its gradient pulls a displaced anchor
+    toward its target."""
+    from quadtk.model.rays import PlacedRays, surface_loss, surface_targets
+
+    lab = wall_grid(x_index=20, label=15, z_top=6)  # face at x = 10 m, top at z = 1 m
+    views = forward_camera(0.25)
+    hw = (6, 8)
+    index = torch.tensor([[0, 9, 20, 27, 40, 47]])  # six of the 48 rays, some above the wall's top
+    points, cls, hit = surface_targets(lab, GRID, views, PlacedRays(hw, index))
+    hits = first_hits(lab, GRID, views, hw)
+    assert torch.equal(hit[0], hits.hit.reshape(-1)[index[0]]) and hit.any() and not hit.all()
+    assert (points[hit][:, 0] - 10.0).abs().max() <= 0.25 + 1e-4  # on the face, within the march's step
+    assert (cls[hit] == 15).all()
+    c, d = ray_grid(views, hw)
+    on_ray = (c[0, 0] + (points[0] - c[0, 0])[:, :1] * d[0, 0].reshape(-1, 3)[index[0]])  # depth along x = 1 per unit
+    torch.testing.assert_close(points[0][hit[0]], on_ray[hit[0]])
+    sem = torch.nn.functional.one_hot(cls, 17).float()
+    at = surface_loss(points.clone(), sem, (points, cls, hit), hit)
+    assert float(at) == pytest.approx(0.0, abs=1e-5)
+    means = (points + torch.tensor([2.0, -0.5, 0.3])).requires_grad_(True)
+    surface_loss(means, sem, (points, cls, hit), hit).backward()
+    g = means.grad[hit]
+    assert (g[:, 0] > 0).all() and (g[:, 1] < 0).all() and (g[:, 2] > 0).all()  # descent moves it back
+    assert (means.grad[~hit] == 0).all()  # rays that hit nothing pull nothing
+    none = surface_loss(means, sem, (points, cls, hit), torch.zeros_like(hit))
+    assert float(none) == 0.0

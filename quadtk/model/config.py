@@ -134,6 +134,12 @@ class AnchorConfig:
             each cell), and the cells are taken in order of hit probability, rays whose first hit
             is not ground first (:func:`quadtk.model.rays.select_rays`).
         placed_cell: edge of the thinning cells of ``placed_select = "evidence"``, metres.
+        placed_pull: weight of a primitive-level target for the placed anchors (0 = off): after
+            every block, each placed anchor that still stands on its ray is pulled toward the
+            point where that ray first meets the ground truth, and its class toward that voxel's
+            (:func:`quadtk.model.rays.surface_loss`; design §10.9). The ground truth's own rays
+            give every placed anchor a target, where the voxel loss gives a misplaced one only a
+            reason to shrink.
     """
 
     num: int = 1600
@@ -147,11 +153,14 @@ class AnchorConfig:
     placed_scale: float = 1.0
     placed_select: str = "grid"
     placed_cell: float = 2.0
+    placed_pull: float = 0.0
 
     def __post_init__(self) -> None:
         require(self.placed_select in PLACED_SELECTS,
                 f"anchors.placed_select must be one of {PLACED_SELECTS}, got {self.placed_select!r}")
         require(self.placed_cell > 0, f"anchors.placed_cell must be positive, got {self.placed_cell}")
+        require(math.isfinite(self.placed_pull) and self.placed_pull >= 0,
+                f"anchors.placed_pull must be a finite number >= 0, got {self.placed_pull}")
         require(len(self.placed) == 2 and min(self.placed) >= 0 and (min(self.placed) > 0 or max(self.placed) == 0),
                 f"anchors.placed must be (h, w) rays per camera, both >= 1, or (0, 0) for none; got {self.placed}")
         require(self.placed_scale > 0, f"anchors.placed_scale must be positive, got {self.placed_scale}")

@@ -39,7 +39,7 @@ from .blocks import EncoderBlock
 from .config import ModelConfig
 from .head import OccupancyHead
 from .prune_split import prune_and_split
-from .rays import PlacedAnchors, RayHead, RayPrediction, ray_loss
+from .rays import PlacedAnchors, PlacedRays, RayHead, RayPrediction, ray_loss, surface_loss, surface_targets
 
 
 @dataclass
@@ -51,12 +51,15 @@ class ModelOutput:
         prune_split: ``(source, side)`` of the pruning-and-splitting step (``(B, P)`` each), or None.
         rays: the ray head's prediction (``ray_head.enabled``), else None.
         views: the cameras and image size the output was computed for (the ray loss marches them).
+        placed: the rays of the placed anchors (:class:`~quadtk.model.rays.PlacedRays`), which
+            sit in the slots after the learned ones, or None.
     """
 
     layers: list[Superquadrics]
     prune_split: tuple[torch.Tensor, torch.Tensor] | None = None
     rays: RayPrediction | None = None
     views: Views | None = None
+    placed: PlacedRays | None = None
 
     @property
     def final(self) -> Superquadrics:
@@ -123,12 +126,12 @@ class QuadricFormer(nn.Module):
         maps = self.image_features(images)
         views = Views.of_images(images, lidar2img)
         sq, x = self.anchors(images.shape[0])
-        rays = None
+        rays = placed = None
         if self.ray_head is not None:
             level = maps[self.cfg.ray_head.level]
             rays = self.ray_head(level)
             if self.placed is not None:
-                placed_sq, placed_x = self.placed(rays, level, views)
+                placed_sq, placed_x, placed = self.placed(rays, level, views)
                 sq = Superquadrics(**{k: torch.cat([v, placed_sq.tensors()[k].to(v.dtype)], 1) for k, v in sq.tensors().items()})
                 x = torch.cat([x, placed_x], 1)
         layers, plan = [], None
@@ -137,15 +140,17 @@ class QuadricFormer(nn.Module):
                 sq, x, plan = prune_and_split(sq, x, self.cfg.prune_split.k, self.cfg.prune_split.criterion)
             sq, x = block(sq, x, maps, views)
             layers.append(sq)
-        return ModelOutput(layers=layers, prune_split=plan, rays=rays, views=views)
+        return ModelOutput(layers=layers, prune_split=plan, rays=rays, views=views, placed=placed)
 
     def supervised(self, out: ModelOutput) -> list[Superquadrics]:
         return out.layers[-self.cfg.head.supervise_last:]
 
     def loss(self, out: ModelOutput, labels: torch.Tensor, mask: torch.Tensor | None = None) -> dict:
         """``{"loss": total, "layers": [per supervised block], "occupancy": last MixtureOutput,
-        "rays": {"depth", "class"(, "offset", "occupancy", "render")} or None}``; the total adds the
-        ray head's weighted terms (the rendering loss on the last supervised block's occupancy)."""
+        "rays": {"depth", "class"(, "offset", "occupancy", "render", "pull")} or None}``; the total adds
+        the ray head's weighted terms (the rendering loss on the last supervised block's occupancy)
+        and, with ``anchors.placed_pull``, the placed anchors' pull toward their rays' first hits
+        (:meth:`placed_pull`)."""
         terms, occ = [], None
         for sq in self.supervised(out):
             occ = self.head(sq)
@@ -161,8 +166,27 @@ class QuadricFormer(nn.Module):
                 total = total + c.occupancy * r["occupancy"]
             if "render" in r:
                 total = total + c.render * r["render"]
+            if self.cfg.anchors.placed_pull > 0 and out.placed is not None:
+                r["pull"] = self.placed_pull(out, labels)
+                total = total + self.cfg.anchors.placed_pull * r["pull"]
             rays = {k: v.detach() for k, v in r.items()}
         return {"loss": total, "layers": [t.detach() for t in terms], "occupancy": occ, "rays": rays}
+
+    def placed_pull(self, out: ModelOutput, labels: torch.Tensor) -> torch.Tensor:
+        """The placed anchors' pull toward the ground truth's first hit on their rays
+        (:func:`quadtk.model.rays.surface_loss`), averaged over every block's output: the anchors
+        in the slots after the learned ones, those whose ray hits something, and after
+        pruning-and-splitting only those the step left in place."""
+        targets = surface_targets(labels, self.cfg.grid, out.views, out.placed, step=self.cfg.ray_head.step)
+        hit = targets[2]
+        L, M = self.anchors.num, out.placed.index.shape[1]
+        terms = []
+        for i, sq in enumerate(out.layers):
+            valid = hit
+            if out.prune_split is not None and i >= self.cfg.blocks:  # after the step: unchanged slots only
+                valid = valid & (out.prune_split[1][:, L:L + M] == 0)
+            terms.append(surface_loss(sq.means[:, L:L + M], sq.semantics[:, L:L + M], targets, valid))
+        return torch.stack(terms).mean()
 
     @torch.no_grad()
     def predict(self, images: torch.Tensor, lidar2img: torch.Tensor) -> tuple[Superquadrics, MixtureOutput]:

@@ -301,9 +301,10 @@ class PlacedAnchors(nn.Module):
     def count(self, cams: int) -> int:
         return cams * self.cfg.placed[0] * self.cfg.placed[1]
 
-    def forward(self, pred: RayPrediction, fmap: torch.Tensor, views: Views) -> tuple[Superquadrics, torch.Tensor]:
-        """``(Superquadrics (B, M), features (B, M, D))`` with ``M = N h w``, from the ray head's
-        prediction for ``views`` and the ``(B, N, D, h_l, w_l)`` features it was made from."""
+    def forward(self, pred: RayPrediction, fmap: torch.Tensor, views: Views
+                ) -> tuple[Superquadrics, torch.Tensor, "PlacedRays"]:
+        """``(Superquadrics (B, M), features (B, M, D), their rays)`` with ``M = N h w``, from the
+        ray head's prediction for ``views`` and the ``(B, N, D, h_l, w_l)`` features it was made from."""
         B, N = views.batch_size, views.cams
         evidence = self.cfg.placed_select == "evidence"
         hw = tuple(fmap.shape[-2:]) if evidence else tuple(self.cfg.placed)
@@ -339,7 +340,53 @@ class PlacedAnchors(nn.Module):
         eps = 1.0 if self.gaussian else self.cfg.eps
         sq = Superquadrics(means=means.to(dt), scales=scales, quats=quats, eps1=ones * eps, eps2=ones * eps,
                            opacity=ones * self.cfg.opacity, semantics=sem.to(dt))
-        return sq, self.feature(feats)
+        index = pick if pick is not None else torch.arange(M, device=means.device).expand(B, M)
+        return sq, self.feature(feats), PlacedRays(hw, index)
 
 
-__all__ = ["GROUND_CLASSES", "PlacedAnchors", "RayHead", "RayPrediction", "depth_bins", "ray_loss", "select_rays"]
+@dataclass
+class PlacedRays:
+    """Which ray each placed anchor was put on: ``index (B, M)`` into the ``N x h x w`` rays of an
+    ``(h, w)`` grid per camera (:func:`quadtk.core.rays.ray_grid`, flattened camera-major)."""
+
+    hw: tuple[int, int]
+    index: torch.Tensor
+
+
+def surface_targets(labels: torch.Tensor, grid: GridSpec, views: Views, rays: PlacedRays, step: float = 0.25):
+    """The ground truth's first hit on each placed anchor's ray: ``(points (B, M, 3), classes
+    (B, M), hit (B, M) bool)`` — the point where the ray first meets an occupied voxel (noise
+    excluded) and that voxel's class."""
+    hits = first_hits(labels, grid, views, rays.hw, step=step)
+    origin, dirs = ray_grid(views.to(labels.device), rays.hw)
+    B = labels.shape[0]
+    depth = hits.depth.reshape(B, -1).gather(1, rays.index)
+    cls = hits.classes.reshape(B, -1).gather(1, rays.index)
+    d = dirs.reshape(B, -1, 3).gather(1, rays.index[..., None].expand(-1, -1, 3))
+    o = origin[:, :, None, None, :].expand(*dirs.shape).reshape(B, -1, 3).gather(1, rays.index[..., None].expand(-1, -1, 3))
+    hit = torch.isfinite(depth) & (cls >= 0) & (cls != NOISE)
+    points = o + torch.where(hit, depth, torch.zeros_like(depth))[..., None] * d
+    return points, cls.clamp_min(0), hit
+
+
+def surface_loss(means: torch.Tensor, semantics: torch.Tensor, targets, valid: torch.Tensor) -> torch.Tensor:
+    """The pull of placed anchors toward their rays' ground-truth first hits (``anchors.placed_pull``):
+    the mean over the valid anchors of a smooth-L1 distance in metres (quadratic within 1 m, so a
+    far anchor is pulled at a bounded rate) plus the cross-entropy of their class distribution
+    against the hit's class; 0 (with a gradient of 0) when no anchor is valid.
+
+    Args:
+        means: ``(B, M, 3)``; semantics: ``(B, M, C)`` class probabilities; targets: what
+            :func:`surface_targets` returns; valid: ``(B, M)`` bool, the anchors that still stand
+            on their ray (not split, not pruned) and whose ray hits something.
+    """
+    points, cls, _ = targets
+    if not bool(valid.any()):
+        return means.sum() * 0.0
+    dist = F.smooth_l1_loss(means[valid].float(), points[valid].float(), beta=1.0, reduction="none").sum(-1)
+    nll = -torch.log(semantics[valid].float().gather(1, cls[valid][:, None])[:, 0].clamp_min(1e-6))
+    return (dist + nll).mean()
+
+
+__all__ = ["GROUND_CLASSES", "PlacedAnchors", "PlacedRays", "RayHead", "RayPrediction", "depth_bins", "ray_loss",
+           "select_rays", "surface_loss", "surface_targets"]
