@@ -280,4 +280,4 @@ def test_placed_anchors_surface_targets_on_a_wall_at_a_known_depth():
     assert (g[:, 0] > 0).all() and (g[:, 1] < 0).all() and (g[:, 2] > 0).all()  # descent moves it back
     assert (means.grad[~hit] == 0).all()  # rays that hit nothing pull nothing
     none = surface_loss(means, sem, (points, cls, hit), torch.zeros_like(hit))
-    assert float(none) == 0.0
+    assert float(none.detach()) == 0.0
