@@ -206,8 +206,9 @@ def main(argv=None) -> dict:
     for p in sorted(args.results.glob("ceiling-*.json")):
         c = json.loads(p.read_text())
         ceilings.setdefault(c["frames"], c)
-    md = report(args, table, ceilings, command_line("benchmarks.bench_memorise", argv if argv is not None else sys.argv[1:],
-                                                    int(machine()["threads"])))
+    given = list(argv if argv is not None else sys.argv[1:])
+    shown_argv = [a for i, a in enumerate(given) if a != "--note" and (i == 0 or given[i - 1] != "--note")]  # notes go below
+    md = report(args, table, ceilings, command_line("benchmarks.bench_memorise", shown_argv, int(machine()["threads"])))
     console.print(md)
     if not args.no_write:
         write_section(args.output, args.section, md)
