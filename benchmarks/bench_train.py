@@ -148,6 +148,7 @@ def variant_config(name: str, args):
     }, VARIANTS[name])
     if args.quick:
         settings["data"].update(synth_train=4, synth_val=2)
+        settings["keep_checkpoints"] = 0  # a smoke run: last.pt alone (the resume reads it)
         placed = settings["model"].get("anchors", {}).get("placed")
         if placed:  # at most the quick images' ray head level: 6 x 12 pixels per camera
             settings = merge_settings(settings, {"model": {"anchors": {"placed": [min(placed[0], 6), min(placed[1], 12)]}}})

@@ -30,7 +30,7 @@ def test_every_variant_builds_and_the_quick_set_covers_every_option():
 def test_bench_train_quick_runs_variants_and_resumes(tmp_path):
     from benchmarks.bench_train import VARIANTS, main
 
-    args = ["--quick", "--steps", "2", "--val-every", "1", "--val-frames", "1", "--no-write", "--variants", ",".join(QUICK),
+    args = ["--quick", "--steps", "2", "--val-every", "2", "--ckpt-every", "2", "--val-frames", "1", "--no-write", "--variants", ",".join(QUICK),
             "--runs", str(tmp_path / "runs"), "--data", str(tmp_path / "data"), "--results", str(tmp_path / "res")]
     res = main(args)
     names = [r[0] for r in res["rows"]]

@@ -147,9 +147,13 @@ def test_gradcheck_float64(backend):
     ]
     raw = [t.requires_grad_(True) for t in raw]
 
+    # the class channels projected on fixed random weights: every channel's gradient still counts
+    # (a cancellation would need these weights exactly), at a third of the backward passes
+    mix = torch.rand(6, generator=gen, dtype=torch.float64) + 0.5
+
     def f(m, s, q, e1, e2, a, c):
         out = superquadric_mixture(Superquadrics(m, s, q, e1, e2, a, c), grid, backend=backend, check=False)
-        return out.occupancy, out.probs
+        return out.occupancy, torch.einsum("bc...,c->b...", out.probs, mix)
 
     assert torch.autograd.gradcheck(f, raw, eps=1e-6, atol=1e-6, rtol=1e-4)
 

@@ -110,6 +110,18 @@ def test_gradients_reach_every_part_and_stay_finite_over_20_steps():
 
 
 @pytest.mark.parametrize("shape", ["superquadric", "gaussian"])
+def test_every_parameter_takes_part_in_the_graph(shape):
+    """What distributed training needs (DDP waits for every parameter's gradient): one loss reaches
+    every trainable parameter, for each shape."""
+    torch.manual_seed(4)
+    model = QuadricFormer(micro(shape))
+    images, l2i = rig_inputs(1)
+    model.loss(model(images, l2i), random_labels(1))["loss"].backward()
+    missing = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
+    assert not missing, missing
+
+
+@pytest.mark.parametrize("shape", ["superquadric", "gaussian"])
 def test_residual_refine_starts_as_the_identity_and_learns(shape):
     torch.manual_seed(3)
     model = QuadricFormer(micro(shape, refine={"residual": True}, prune_split={"k": 0}))

@@ -157,14 +157,14 @@ def test_sigterm_finishes_the_step_writes_a_checkpoint_and_the_run_continues(sma
     assert [r["step"] for r in _records(run)] == list(range(1, n + 3))
 
 
-@pytest.mark.parametrize("shape, port", [("superquadric", 29517), ("gaussian", 29518)])
-def test_two_process_torchrun_on_cpu_keeps_ranks_in_sync(small_data, tmp_path, shape, port):
-    # every parameter takes part in the graph, or DDP stops at step 2 waiting for its gradient
-    cfg = micro_run(small_data, model=micro(shape, grid=GRID.to_dict()), steps=2, batch_size=1, val_every=0,
-                    ckpt_every=0)
+def test_two_process_torchrun_on_cpu_keeps_ranks_in_sync(small_data, tmp_path):
+    # every parameter takes part in the graph, or DDP stops at step 2 waiting for its gradient (both
+    # shapes: test_model_quadricformer.py::test_every_parameter_takes_part_in_the_graph)
+    cfg = micro_run(small_data, model=micro("superquadric", grid=GRID.to_dict()), steps=2, batch_size=1,
+                    val_every=0, ckpt_every=0)
     cfg.save(tmp_path / "train.json")
     env = dict(os.environ, QUADTK_THREADS="1", OMP_NUM_THREADS="1")
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", str(port),
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29517",
            "-m", "quadtk_cli", "train", "--config", str(tmp_path / "train.json"), "--out", str(tmp_path / "run"), "--quiet"]
     res = subprocess.run(cmd, cwd=str(ROOT), env=env, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
