@@ -48,8 +48,16 @@ VARIANTS = {name: nested_settings(dotted) for name, dotted in {
     "lr-heads3": {"optim.lr_mult.heads": 3.0},
     "lr-x3": {"optim.lr": 1.2e-3, "optim.min_lr": 1.2e-4},
     "lr-x3-anchors10": {"optim.lr": 1.2e-3, "optim.min_lr": 1.2e-4, "optim.lr_mult.anchors": 10.0},
+    "lr-x6": {"optim.lr": 2.4e-3, "optim.min_lr": 2.4e-4},
     # every placed anchor pulled to its ray's ground-truth first hit (design §10.9)
     "pull1": {"model.anchors.placed_pull": 1.0},
+    # the set loss toward each frame's fitted primitives (design §11.7; the fits are made once)
+    "teacher1": {"teacher.weight": 1.0},
+    "lr-x3-teacher1": {"optim.lr": 1.2e-3, "optim.min_lr": 1.2e-4, "teacher.weight": 1.0},
+    "lr-x3-teacher01": {"optim.lr": 1.2e-3, "optim.min_lr": 1.2e-4, "teacher.weight": 0.1},
+    "lr-x6-teacher01": {"optim.lr": 2.4e-3, "optim.min_lr": 2.4e-4, "teacher.weight": 0.1},
+    "lr-x3-teacher03": {"optim.lr": 1.2e-3, "optim.min_lr": 1.2e-4, "teacher.weight": 0.3},
+    "lr-x3-teacher01-keep": {"optim.lr": 1.2e-3, "optim.min_lr": 1.2e-4, "teacher.weight": 0.1, "teacher.unmatched": 0.0},
 }.items()}
 #: The rows of a plain call: (frames, steps).
 ROWS = ((1, 300), (10, 600))
@@ -69,13 +77,32 @@ def row_config(name: str, frames: int, steps: int, args):
     base = TrainConfig.from_dict({"model": model, "data": {"synth_root": str(frames_root(args, frames)),
                                                            "synth_train": frames, "synth_val": 1}})
     train_infos, _ = resolve_splits(base.data, base.model.grid, log=args.log)  # generated once
+    extra = {}
+    if VARIANTS[name].get("teacher", {}).get("weight", 0) > 0:
+        extra = {"teacher": {"folder": str(teachers(base, train_infos, frames, args))}}
     settings = merge_settings({
         "model": model, "steps": steps, "seed": 0, "device": "cpu", "log_every": max(1, min(10, steps // 10)),
         "val_every": max(1, steps // 3), "ckpt_every": max(1, min(100, steps // 3)),
         "data": {"train": str(train_infos), "val": str(train_infos), "augment": False},
         "optim": {"warmup": max(1, steps // 10)},
+        **extra,
     }, VARIANTS[name])
     return TrainConfig.from_dict(settings)
+
+
+def teachers(base, train_infos: Path, frames: int, args) -> Path:
+    """The teacher fits of a frame set (made once, beside its dataset; the network's budget and
+    ranges, :func:`quadtk.train.teacher.teacher_fit_config`)."""
+    from quadtk.train import open_dataset
+    from quadtk.train.teacher import fit_teachers, teacher_fit_config
+
+    folder = frames_root(args, frames) / f"teachers-{base.model.anchors.num}{'-quick' if args.quick else ''}"
+    frames_set = open_dataset(train_infos, base.data, base.model.image_size)
+    rep = fit_teachers(frames_set, folder, teacher_fit_config(base.model, iters=20 if args.quick else None),
+                       on_frame=lambda n, st: args.log(f"teacher {n}: {st}"))
+    if rep.failed:
+        raise SystemExit(f"{folder}: {len(rep.failed)} teacher fits failed (first: {next(iter(rep.failed.items()))})")
+    return folder
 
 
 def row_name(name: str, frames: int, steps: int) -> str:
@@ -113,11 +140,9 @@ def train_row(name: str, frames: int, steps: int, args) -> dict:
 
 def ceiling(frames: int, args) -> dict:
     """The fitter on each of the frames with the network's learned-primitive budget and ranges."""
-    from dataclasses import replace
-
-    from quadtk.fit import FitConfig, fit
-    from quadtk.fit.config import FIT_RANGES
+    from quadtk.fit import fit
     from quadtk.train import open_dataset
+    from quadtk.train.teacher import teacher_fit_config
 
     out = args.results / f"ceiling-{frames}f.json"
     if out.exists():
@@ -125,10 +150,7 @@ def ceiling(frames: int, args) -> dict:
     cfg = row_config("tiny", frames, 1, args)
     m = cfg.model
     r = m.ranges
-    ranges = replace(FIT_RANGES, scale_min=max(FIT_RANGES.scale_min, r.scale_min), scale_max=r.scale_max,
-                     eps_min=r.eps_min, eps_max=r.eps_max)
-    fit_cfg = FitConfig(primitives=m.anchors.num, shape=m.shape, ranges=ranges, seed=0,
-                        **({"optim": {"iters": 20}} if args.quick else {}))
+    fit_cfg = teacher_fit_config(m, iters=20 if args.quick else None)
     ds = open_dataset(Path(cfg.data.train), cfg.data, m.image_size)
     ious, mious, secs = [], [], []
     for i in range(len(ds)):

@@ -69,7 +69,7 @@ def _options(
 
 
 def _register() -> None:
-    from . import eval as eval_, export, fit, predict, render, synth, train
+    from . import eval as eval_, export, fit, predict, render, synth, teachers, train
 
     fit.register(app)
     train.register(app)
@@ -78,6 +78,7 @@ def _register() -> None:
     export.register(app)
     render.register(app)
     synth.register(app)
+    teachers.register(app)
 
 
 _register()

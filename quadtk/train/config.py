@@ -105,6 +105,31 @@ class LrMultipliers:
 
 
 @dataclass(frozen=True)
+class TeacherConfig:
+    """The set loss toward the fitter's primitives of each training frame
+    (:mod:`quadtk.train.teacher`, design §11.7).
+
+    Attributes:
+        weight: the set loss's weight per supervised block (0 = off).
+        folder: the teacher fits, ``<folder>/<token>/primitives.safetensors``
+            (:func:`quadtk.train.teacher.fit_teachers`: ``quadtk fit`` of the training infos with
+            the network's budget and ranges); every training frame needs one.
+        unmatched: weight of the opacity of predicted primitives left without a teacher.
+    """
+
+    weight: float = 0.0
+    folder: str | None = None
+    unmatched: float = 1.0
+
+    def __post_init__(self) -> None:
+        require(math.isfinite(self.weight) and self.weight >= 0,
+                f"teacher.weight must be a finite number >= 0, got {self.weight}")
+        require(math.isfinite(self.unmatched) and self.unmatched >= 0,
+                f"teacher.unmatched must be a finite number >= 0, got {self.unmatched}")
+        require(self.weight == 0 or self.folder, "teacher.weight > 0 needs teacher.folder (the teacher fits)")
+
+
+@dataclass(frozen=True)
 class OptimConfig:
     """AdamW with a linear warm-up and a cosine decay to ``min_lr``; the trunk's learning rate is
     multiplied by ``model.backbone.lr_mult``, those of the anchors, refine layers and heads by
@@ -153,6 +178,7 @@ class TrainConfig:
         visible_loss: score the occupancy loss only on the voxels the cameras see (traced for each
             training frame through its ground truth with the cameras of its augmented images,
             :func:`quadtk.data.raycast.camera_visibility`; inside the dataset's own mask, if any).
+        teacher: the set loss toward each frame's fitted primitives (:class:`TeacherConfig`).
     """
 
     model: ModelConfig = field(default_factory=lambda: preset(DEFAULT_PRESET))
@@ -167,6 +193,7 @@ class TrainConfig:
     log_every: int = 10
     keep_checkpoints: int = 2
     visible_loss: bool = False
+    teacher: TeacherConfig = field(default_factory=TeacherConfig)
 
     def __post_init__(self) -> None:
         require(self.steps >= 1, f"steps must be >= 1, got {self.steps}")

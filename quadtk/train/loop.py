@@ -194,9 +194,11 @@ class MetricsLogger:
         if self.log_every and (step % self.log_every == 0 or step == self.steps):
             fps = self.frames_since / max(time.perf_counter() - self.t_log, 1e-9)
             rec = {"step": step, "loss": res.loss, "layers": res.layers, "lr": res.lr, "frames_per_s": fps,
-                   "epoch": progress.epoch, "time": time.time(), **({"rays": res.rays} if res.rays else {})}
+                   "epoch": progress.epoch, "time": time.time(), **({"rays": res.rays} if res.rays else {}),
+                   **({"teacher": res.teacher} if res.teacher is not None else {})}
             self.write(rec, {"train/loss": res.loss, "train/lr": res.lr, "train/frames_per_s": fps,
-                             **{f"train/ray_{k}": v for k, v in res.rays.items()}})
+                             **{f"train/ray_{k}": v for k, v in res.rays.items()},
+                             **({"train/teacher": res.teacher} if res.teacher is not None else {})})
             self.t_log, self.frames_since = time.perf_counter(), 0
 
     def validation(self, step: int, res: EvalResult) -> None:
@@ -263,6 +265,20 @@ def _open_frames(cfg: TrainConfig, dist: Dist, log) -> tuple[SeededAugment, Occu
     return train_set, val_set
 
 
+def _check_teachers(cfg: TrainConfig, train_set: OccupancyDataset) -> None:
+    """Every training frame has its teacher fit, or the run does not start (one line)."""
+    from .teacher import TeacherError, TeacherStore
+
+    try:
+        store = TeacherStore(cfg.teacher.folder)
+    except TeacherError as e:
+        raise RunError(str(e)) from None
+    missing = store.missing(str(fr["token"]) for _, fr in train_set.frames)
+    if missing:
+        raise RunError(f"{store.folder}: {len(missing)} of {len(train_set)} training frames have no teacher fit "
+                       f"(first: {missing[0]}); fit them with quadtk.train.teacher.fit_teachers")
+
+
 class _Trainer:
     """A run's parts, set up in the run folder (restored from a checkpoint when it has one), and
     the loop that calls them."""
@@ -276,6 +292,8 @@ class _Trainer:
         if dist.main and not (run_dir / "config.json").exists():
             cfg.save(run_dir / "config.json", overwrite=False)
         self.train_set, val_set = _open_frames(cfg, dist, log)
+        if cfg.teacher.weight > 0:
+            _check_teachers(cfg, self.train_set.base)
         per_step = cfg.batch_size * cfg.optim.accumulate * dist.world_size
         self.order = FrameOrder(len(self.train_set), cfg.seed, per_step, dist.rank, dist.world_size)
 

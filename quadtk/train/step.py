@@ -60,13 +60,15 @@ def build_optimizer(model: QuadricFormer, cfg: TrainConfig):
 @dataclass
 class StepResult:
     """What one optimizer step gives: the loss (mean over micro-batches and ranks), each supervised
-    block's term of this rank (mean over micro-batches), the learning rate after the step, and the
-    ray head's terms of this rank (``{"depth", "class"}``, mean over micro-batches; empty without it)."""
+    block's term of this rank (mean over micro-batches), the learning rate after the step, the
+    ray head's terms of this rank (``{"depth", "class"}``, mean over micro-batches; empty without it)
+    and the teacher set loss of this rank (unweighted, mean over micro-batches; None without it)."""
 
     loss: float
     layers: list[float]
     lr: float
     rays: dict[str, float] = field(default_factory=dict)
+    teacher: float | None = None
 
 
 class TrainStep:
@@ -83,6 +85,12 @@ class TrainStep:
         self.dist, self.device = dist, dist.device
         self.accumulate, self.grad_clip = cfg.optim.accumulate, cfg.optim.grad_clip
         self.visible_loss, self.grid = cfg.visible_loss, cfg.model.grid
+        self.teacher = cfg.teacher
+        self.teachers = None
+        if cfg.teacher.weight > 0:
+            from .teacher import TeacherStore
+
+            self.teachers = TeacherStore(cfg.teacher.folder)
         self.ddp = model
         if dist.enabled:
             from torch.nn.parallel import DistributedDataParallel
@@ -103,7 +111,24 @@ class TrainStep:
                                                       Views.of_images(batch["images"], batch["lidar2img"])))
             mask = seen if mask is None else seen & mask.bool()
         mask = None if mask is None else mask.to(self.device)
-        return self.model.loss(out, batch["labels"].to(self.device), mask)
+        terms = self.model.loss(out, batch["labels"].to(self.device), mask)
+        if self.teachers is not None:
+            terms["teacher"] = self.teacher_loss(out, batch)
+            terms["loss"] = terms["loss"] + self.teacher.weight * terms["teacher"]
+        return terms
+
+    def teacher_loss(self, out: ModelOutput, batch: dict) -> torch.Tensor:
+        """The set loss toward the frames' teacher primitives (:func:`quadtk.train.teacher.set_loss`),
+        summed over the supervised blocks and averaged over the scenes of the batch."""
+        from .teacher import set_loss
+
+        tokens = batch["token"] if isinstance(batch["token"], (list, tuple)) else [batch["token"]]
+        total = 0.0
+        for sq in self.model.supervised(out):
+            for b, token in enumerate(tokens):
+                one = sq.map(lambda t, b=b: t[b : b + 1])
+                total = total + set_loss(one, self.teachers.get(str(token)), self.teacher.unmatched)["loss"] / len(tokens)
+        return total
 
     def __call__(self, micro_batches: Iterator[dict], step: int) -> StepResult:
         """Optimizer step number ``step`` (counted from 1) on the next ``accumulate`` micro-batches.
@@ -112,7 +137,7 @@ class TrainStep:
             FloatingPointError: the loss is not finite (nothing is stepped).
         """
         n = self.accumulate
-        total, layers, rays = 0.0, None, {}
+        total, layers, rays, teacher = 0.0, None, {}, None
         for m in range(n):
             batch = next(micro_batches)
             sync = nullcontext() if (not self.dist.enabled or m == n - 1) else self.ddp.no_sync()
@@ -125,6 +150,8 @@ class TrainStep:
             layers = per_layer if layers is None else layers + per_layer
             for k, v in (terms.get("rays") or {}).items():
                 rays[k] = rays.get(k, 0.0) + float(v) / n
+            if "teacher" in terms:
+                teacher = (teacher or 0.0) + float(terms["teacher"].detach()) / n
         if not math.isfinite(total):
             raise FloatingPointError(f"step {step}: the loss is {total}; stopping (last checkpoint kept)")
         if self.grad_clip > 0:
@@ -136,4 +163,4 @@ class TrainStep:
             t = torch.tensor([total], dtype=torch.float64, device=self.device)
             torch.distributed.all_reduce(t)
             total = float(t) / self.dist.world_size
-        return StepResult(total, [float(v) for v in layers], self.optimizer.param_groups[0]["lr"], rays)
+        return StepResult(total, [float(v) for v in layers], self.optimizer.param_groups[0]["lr"], rays, teacher)
