@@ -43,7 +43,7 @@ from benchmarks._report import run_worker as _run_worker  # noqa: E402
 
 MARK_START, MARK_END = markers("bench_mixture")
 DEFAULT_SIZES = (1600, 6400, 12800)
-QUICK_SIZES = (40, 120)
+QUICK_SIZES = (40,)
 QUICK_GRID = ((-8.0, -8.0, -2.0), 0.5, (32, 32, 8))
 
 

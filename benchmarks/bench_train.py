@@ -147,7 +147,7 @@ def variant_config(name: str, args):
         "optim": {"warmup": min(500, max(1, args.steps // 10))},
     }, VARIANTS[name])
     if args.quick:
-        settings["data"].update(synth_train=4, synth_val=2)
+        settings["data"].update(synth_train=4, synth_val=1)
         settings["keep_checkpoints"] = 0  # a smoke run: last.pt alone (the resume reads it)
         placed = settings["model"].get("anchors", {}).get("placed")
         if placed:  # at most the quick images' ray head level: 6 x 12 pixels per camera

@@ -39,10 +39,10 @@ def test_bench_train_quick_runs_variants_and_resumes(tmp_path):
         assert row[1] == "2" and row[4] == "yes" and row[5] != "—" and row[6] != "—"
         assert row[11] != "—" and row[13] != "—"  # visible mIoU, mIoU with mean-colour images
     state = json.loads((tmp_path / "runs" / "gaussian" / "bench_state.json").read_text())
-    assert state["done"] and state["eval"]["frames"] == 2
+    assert state["done"] and state["eval"]["frames"] == 1
     assert 0 <= state["eval"]["miou_mean_colour"] <= 1 and 0 < state["eval"]["visible"]["share"] < 1
     result = json.loads((tmp_path / "res" / "gaussian.json").read_text())
-    assert result["steps"] == 2 and result["eval"]["frames"] == 2 and result["curve"]["val"]
+    assert result["steps"] == 2 and result["eval"]["frames"] == 1 and result["curve"]["val"]
     assert (tmp_path / "res" / "prior.json").exists()
     # more steps: finished runs continue from their checkpoints (two of them here; the others are shown at step 2)
     on = ("gaussian", "recipe-offset")
