@@ -276,7 +276,7 @@ def _check_teachers(cfg: TrainConfig, train_set: OccupancyDataset) -> None:
     missing = store.missing(str(fr["token"]) for _, fr in train_set.frames)
     if missing:
         raise RunError(f"{store.folder}: {len(missing)} of {len(train_set)} training frames have no teacher fit "
-                       f"(first: {missing[0]}); fit them with quadtk.train.teacher.fit_teachers")
+                       f"(first: {missing[0]}); fit them with `quadtk teachers --config <settings>`")
 
 
 class _Trainer:
