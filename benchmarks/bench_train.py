@@ -25,6 +25,9 @@ variant's options on top, the same steps and wall budget:
   its depth bin the hit lies, and the placed anchors sit there, ``ray_head.offset``), ``recipe-render``
   (the rendering loss at weight 1: the predicted occupancy marched along the ray head's rays,
   scored against their first hits, ``ray_head.render``);
+- ``recipe-teacher01`` and ``recipe-lr12-teacher01``: the teacher primitives at weight 0.1
+  (design §11.7), at the base rate and three times it; their teacher fits (``quadtk teachers``,
+  into ``<data>/teachers-600``) are made first where missing;
 - kept for their options: ``rays-placed`` (432 of the 600 anchors placed on a regular grid of
   rays, 6 x 12 per camera) and ``recipe-frozen1`` (the trunk's stem and first stage frozen).
 
@@ -125,6 +128,10 @@ VARIANTS = {name: nested_settings({**PAPER, **dotted}) for name, dotted in {
     "recipe-pull": {**RECIPE, "model.anchors.placed_pull": 1.0},
     # the recipe on five times the training frames (1,000 generated frames instead of 200)
     "recipe-frames1000": {**RECIPE, "data.synth_train": 1000},
+    # the recipe with the teacher primitives at a tenth of the voxel loss (design §11.7), at the base rate
+    # and at three times it (the memorisation screen's best pair)
+    "recipe-teacher01": {**RECIPE, "teacher.weight": 0.1},
+    "recipe-lr12-teacher01": {**RECIPE, "optim.lr": 1.2e-3, "optim.min_lr": 1.2e-4, "teacher.weight": 0.1},
 }.items()}
 QUICK_MODEL = {"image_size": [48, 96], "dim": 16, "ffn_dim": 32, "blocks": 1, "neck": {"channels": 16},
                "anchors": {"num": 40}, "attention": {"groups": 2}, "prune_split": {"k": 6, "extra_blocks": 1},
@@ -147,12 +154,29 @@ def variant_config(name: str, args):
         "optim": {"warmup": min(500, max(1, args.steps // 10))},
     }, VARIANTS[name])
     if args.quick:
-        settings["data"].update(synth_train=4, synth_val=1)
+        settings["data"].update(synth_train=4, synth_val=1, synth_shift=2)
         settings["keep_checkpoints"] = 0  # a smoke run: last.pt alone (the resume reads it)
         placed = settings["model"].get("anchors", {}).get("placed")
         if placed:  # at most the quick images' ray head level: 6 x 12 pixels per camera
             settings = merge_settings(settings, {"model": {"anchors": {"placed": [min(placed[0], 6), min(placed[1], 12)]}}})
+    if settings.get("teacher", {}).get("weight") and not settings["teacher"].get("folder"):
+        # the teachers of a dataset sit beside it, one folder per primitive budget (quadtk teachers' default)
+        budget = TrainConfig.from_dict(merge_settings(settings, {"teacher": {"weight": 0.0}})).model.anchors.num
+        settings = merge_settings(settings, {"teacher": {"folder": f"{root}/teachers-{budget}"}})
     return TrainConfig.from_dict(settings)
+
+
+def fit_missing_teachers(cfg, args, log) -> None:
+    """The teacher fits of a variant with ``teacher.weight > 0`` that are not there yet (the fitter
+    at its default 200 steps, 20 with ``--quick``); kept beside the dataset and shared by variants."""
+    from quadtk.train import open_dataset, resolve_splits
+    from quadtk.train.teacher import fit_teachers, teacher_fit_config
+
+    train_infos, _ = resolve_splits(cfg.data, cfg.model.grid, log=log)
+    frames = open_dataset(train_infos, cfg.data, cfg.model.image_size)
+    report = fit_teachers(frames, cfg.teacher.folder, teacher_fit_config(cfg.model, iters=20 if args.quick else None))
+    if report.done:
+        log(f"teachers: {len(report.done)} frames fitted into {cfg.teacher.folder} ({report.seconds:.0f} s)")
 
 
 def _state(run: Path) -> dict:
@@ -221,6 +245,8 @@ def train_variant(name: str, args, deadline: float, log) -> dict:
     limit = min(budget_left, call_left)
     if limit <= 0:
         return state
+    if cfg.teacher.weight > 0:
+        fit_missing_teachers(cfg, args, log)
     log(f"{name}: training (budget left {budget_left / 60:.1f} min, this call {call_left / 60:.1f} min)")
     t0, base = time.monotonic(), state["train_seconds"]
 
@@ -239,35 +265,50 @@ def train_variant(name: str, args, deadline: float, log) -> dict:
     return state
 
 
+def _control_scores(scored) -> dict:
+    """A CheckpointEval's scores with its frames' own images, with mean-colour images and (when it
+    has them) with the next frame's images."""
+    out = {"step": scored.step, **scored.result.to_dict(), "miou_mean_colour": scored.mean_colour.metrics.miou,
+           "iou_mean_colour": scored.mean_colour.metrics.iou}
+    if scored.other_frame is not None:
+        out.update(miou_other_frame=scored.other_frame.metrics.miou, iou_other_frame=scored.other_frame.metrics.iou)
+    return out
+
+
 def evaluate_variant(name: str, args, log) -> dict:
-    """Score the variant's last checkpoint on every validation frame (cached in bench_state.json)."""
+    """Score the variant's last checkpoint on every validation frame and every frame of the synthetic
+    layout-shift split, each with its own, mean-colour and the next frame's images (cached in
+    bench_state.json)."""
     from quadtk.train import evaluate_checkpoint
 
     run = args.runs / name
     state = _state(run)
-    if "eval" in state and state["eval"].get("step") == state.get("step") and "miou_mean_colour" in state["eval"]:
+    if "eval" in state and state["eval"].get("step") == state.get("step") and "shift" in state["eval"]:
         return state["eval"]
-    log(f"{name}: evaluating step {state.get('step')} on every validation frame")
-    scored = evaluate_checkpoint(run / "checkpoints" / "last.pt", log=log, visible=True, mean_colour_images=True)
-    flat = scored.mean_colour.metrics
-    state["eval"] = {"step": scored.step, **scored.result.to_dict(), "miou_mean_colour": flat.miou,
-                     "iou_mean_colour": flat.iou}
+    ckpt = run / "checkpoints" / "last.pt"
+    log(f"{name}: evaluating step {state.get('step')} on every validation frame and the layout-shift split")
+    scored = evaluate_checkpoint(ckpt, log=log, visible=True, mean_colour_images=True,
+                                 other_frame_images=variant_config(name, args).data.synth_val >= 2)
+    shifted = evaluate_checkpoint(ckpt, split="shift", log=log, mean_colour_images=True, other_frame_images=True)
+    state["eval"] = {**_control_scores(scored), "shift": _control_scores(shifted)}
     _save_state(run, state)
     return state["eval"]
 
 
 def prior_baseline(args, log) -> dict:
     from quadtk.train import VoxelPrior, evaluate, open_dataset, resolve_splits
+    from quadtk.train.frames import shift_split
 
     cfg = variant_config("superquadric", args)
     path = args.results / "prior.json"
-    if path.exists() and "visible" in (kept := json.loads(path.read_text())):
+    if path.exists() and "shift" in (kept := json.loads(path.read_text())):
         return kept
     train_infos, val_infos = resolve_splits(cfg.data, cfg.model.grid, log=log)
     log("voxel prior: counting the training labels")
     prior = VoxelPrior.fit(open_dataset(train_infos, cfg.data, cfg.model.image_size))
     res = evaluate(prior, open_dataset(val_infos, cfg.data, cfg.model.image_size), visible=True)
-    out = res.to_dict()
+    shifted = evaluate(prior, open_dataset(shift_split(cfg.data, cfg.model.grid, log=log), cfg.data, cfg.model.image_size))
+    out = {**res.to_dict(), "shift": shifted.to_dict()}
     args.results.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=2) + "\n")
     return out
@@ -397,11 +438,14 @@ SHOWN_CLASSES = ("car", "pedestrian", "manmade", "vegetation")
 
 
 def _scores(ev: dict | None) -> list[str]:
-    """IoU, mIoU, the shown classes, the visible-voxel IoU / mIoU and the mean-colour mIoU of an eval."""
+    """Of an eval: IoU, mIoU, the shown classes, the visible-voxel IoU / mIoU, the mIoU with
+    mean-colour and with the next frame's images; then the layout-shift split's IoU, mIoU and its
+    two image controls ("—" where an eval has no such figure)."""
     ev = ev or {}
-    per, vis = ev.get("per_class_iou") or {}, ev.get("visible") or {}
+    per, vis, sh = ev.get("per_class_iou") or {}, ev.get("visible") or {}, ev.get("shift") or {}
     return [_f(ev.get("iou")), _f(ev.get("miou")), *(_f(per.get(c), 3) for c in SHOWN_CLASSES),
-            _f(vis.get("iou")), _f(vis.get("miou")), _f(ev.get("miou_mean_colour"))]
+            _f(vis.get("iou")), _f(vis.get("miou")), _f(ev.get("miou_mean_colour")), _f(ev.get("miou_other_frame")),
+            _f(sh.get("iou")), _f(sh.get("miou")), _f(sh.get("miou_mean_colour")), _f(sh.get("miou_other_frame"))]
 
 
 def shown(args, states: dict) -> list[str]:
@@ -418,9 +462,10 @@ def report(args, info, states, evals, prior, cmd, curve: dict | None = None) -> 
         rows.append([name, str(st.get("step", 0)), f"{st.get('train_seconds', 0) / 60:.1f}", _f(per_step, 2),
                      "yes" if st.get("done") else "no", *_scores(ev), _f(ev and ev["latency_s"], 3)])
     if prior:
-        rows.append(["voxel prior (no images)", "—", "—", "—", "—", *_scores(prior)[:-1], "—", "—"])
+        rows.append(["voxel prior (no images)", "—", "—", "—", "—", *_scores(prior), "—"])
     headers = ["variant", "steps", "train min", "s/step", "finished", "IoU", "mIoU", *SHOWN_CLASSES,
-               "visible IoU", "visible mIoU", "mIoU, mean-colour images", "eval s/frame"]
+               "visible IoU", "visible mIoU", "mIoU, mean-colour images", "mIoU, next frame's images",
+               "shift IoU", "shift mIoU", "shift mIoU, mean-colour", "shift mIoU, next frame's", "eval s/frame"]
     date = _dt.datetime.now().strftime("%Y-%m-%d %H:%M")
     start, end = markers(args.section)
     lines = [
@@ -434,7 +479,10 @@ def report(args, info, states, evals, prior, cmd, curve: dict | None = None) -> 
         f"P = 600 learned primitives) with the variant's options on top, a {args.steps}-step schedule"
         + (f" trained to step {args.stop_step}" if args.stop_step else "")
         + f", at most {args.budget:.0f} min of training; scores of the last checkpoint on all held-out frames (SurroundOcc IoU and "
-        "mIoU over classes 1-16); eval s/frame = median inference latency, batch 1, warm.",
+        "mIoU over classes 1-16), with their own images, with mean-colour images and with the next frame's; *shift*: the same on "
+        f"the layout-shift split ({args.shift_frames} frames of the `boulevard` layout, seed 2: 3-4 lanes per direction, 5-7 m "
+        "sidewalks, a median and a crossing road every time — `quadtk eval --split shift`); eval s/frame = median inference "
+        "latency, batch 1, warm.",
         "",
         f"Command: `{cmd}`",
         "",
@@ -483,7 +531,8 @@ def main(argv=None) -> dict:
             ap.error(f"unknown variant {n!r}; known: {', '.join(VARIANTS)}")
     args.names = names
     args.curves = ROOT / "docs" / ("train_curves.png" if args.section == "bench_train" else f"{args.section}_curves.png")
-    args.train_frames, args.val_frames_total = (4, 2) if args.quick else (200, 50)
+    args.train_frames, args.val_frames_total = (4, 1) if args.quick else (200, 50)
+    args.shift_frames = 2 if args.quick else 50
     from rich.console import Console
 
     console = Console(width=max(Console().width, 140))

@@ -23,6 +23,8 @@ def synth(
     split: Annotated[str, typer.Option(help="Split name: writes synth_infos_<split>.pkl; splits can share a root.")] = "train",
     resolution: Annotated[str, typer.Option(help="Image size HxW; intrinsics are scaled from nuScenes 1600x900.")] = "224x400",
     image_format: Annotated[ImageFormat, typer.Option("--image-format", help="jpg or png.")] = ImageFormat.jpg,
+    layout: Annotated[str, typer.Option(help="Scene layout: default (the busy street every training split uses) or boulevard "
+                                             "(wide avenues in dense blocks, a layout the default never makes: for a layout-shift split).")] = "default",
     force: Annotated[bool, typer.Option("--force", help="Regenerate the split even if it exists (complete or with other settings).")] = False,
 ) -> None:
     """Generate a synthetic multi-camera occupancy dataset that the real-data loader reads.
@@ -30,11 +32,12 @@ def synth(
     Rerunning an interrupted run with the same settings resumes it.
     """
     from quadtk.data.cameras import parse_resolution
+    from quadtk.data.scenes import layout as scene_layout
     from quadtk.data.synth import SplitExistsError, SynthConfig, SynthError, generate_dataset
 
     try:
         config = SynthConfig(scenes=scenes, seed=seed, split=split, resolution=parse_resolution(resolution),
-                             image_format=image_format.value)
+                             image_format=image_format.value, scene=scene_layout(layout))
     except ValueError as e:
         fail(e, code=2)
 

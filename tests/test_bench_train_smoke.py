@@ -7,10 +7,10 @@ import json
 #: loss kind, ray head, grid- and evidence-placed anchors, residual refine, one supervised block,
 #: visible loss, a frozen trunk stage, the loss weights, in-bin offsets, the rendering loss, capped
 #: exponents, the head's threshold, the learning rate, the occupancy along the rays, more training
-#: frames, the placed anchors' pull); every variant's settings are checked to build.
+#: frames, the placed anchors' pull, the teacher primitives); every variant's settings are checked to build.
 QUICK = ("superquadric", "gaussian", "no-prune-split", "fit-loss", "visible-loss", "rays-placed",
          "recipe-frozen1", "recipe-balanced", "recipe-offset", "recipe-render", "recipe-eps1",
-         "recipe-tau05", "recipe-lr8", "recipe-rayocc", "recipe-frames1000", "recipe-pull")
+         "recipe-tau05", "recipe-lr8", "recipe-rayocc", "recipe-frames1000", "recipe-pull", "recipe-teacher01")
 
 
 def test_every_variant_builds_and_the_quick_set_covers_every_option():
@@ -38,9 +38,12 @@ def test_bench_train_quick_runs_variants_and_resumes(tmp_path):
     for row in res["rows"][:-1]:
         assert row[1] == "2" and row[4] == "yes" and row[5] != "—" and row[6] != "—"
         assert row[11] != "—" and row[13] != "—"  # visible mIoU, mIoU with mean-colour images
+        assert row[14] == "—"  # the next frame's images: the quick validation split has one frame
+        assert all(v != "—" for v in row[15:19])  # the layout-shift split, its mean-colour and next frame's images
     state = json.loads((tmp_path / "runs" / "gaussian" / "bench_state.json").read_text())
     assert state["done"] and state["eval"]["frames"] == 1
     assert 0 <= state["eval"]["miou_mean_colour"] <= 1 and 0 < state["eval"]["visible"]["share"] < 1
+    assert state["eval"]["shift"]["frames"] == 2 and 0 <= state["eval"]["shift"]["miou_other_frame"] <= 1
     result = json.loads((tmp_path / "res" / "gaussian.json").read_text())
     assert result["steps"] == 2 and result["eval"]["frames"] == 1 and result["curve"]["val"]
     assert (tmp_path / "res" / "prior.json").exists()

@@ -241,7 +241,7 @@ def test_eval_options_win_over_the_runs_settings(checkpoint, args, split, frames
 
 @pytest.mark.parametrize("args,needle", [
     (["--frames", "-1"], "--frames must be >= 0"),
-    (["--split", "test"], "--split must be val or train"),
+    (["--split", "test"], "--split must be one of val, train, shift"),
     (["--threads", "-1"], "threads must be >= 0"),
     (["--device", "gpu"], "device must be"),
 ])
@@ -249,6 +249,24 @@ def test_eval_bad_options_are_one_line_and_exit_2(checkpoint, args, needle, tmp_
     path, _ = checkpoint
     res = _quadtk("eval", path, *args, "--out", tmp_path / "r.json", "--quiet")
     assert res.exit_code == 2 and needle in _one_error_line(res)
+    assert not (tmp_path / "r.json").exists()
+
+
+def test_eval_controls_score_mean_colour_and_other_frames_images(checkpoint, tmp_path):
+    path, _ = checkpoint
+    out = tmp_path / "report.json"
+    res = _quadtk("eval", path, "--controls", "--no-visible", "--out", out, "--device", "cpu", "--quiet")
+    assert res.exit_code == 0, res.output
+    report = json.loads(out.read_text())
+    for key in ("mean_colour_images", "other_frame_images"):
+        assert 0 <= report[key]["iou"] <= 1 and 0 <= report[key]["miou"] <= 1 and len(report[key]["per_class_iou"]) == 16
+    assert "with the next frame's images: IoU" in res.output
+
+
+def test_eval_of_the_shift_split_needs_a_synthetic_run(checkpoint, tmp_path):
+    path, _ = checkpoint  # this run names its training data
+    res = _quadtk("eval", path, "--split", "shift", "--out", tmp_path / "r.json", "--quiet")
+    assert res.exit_code == 1 and "layout-shift split is synthetic" in _one_error_line(res)
     assert not (tmp_path / "r.json").exists()
 
 

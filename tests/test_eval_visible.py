@@ -76,3 +76,19 @@ def test_visible_loss_scores_the_head_loss_on_what_the_cameras_see(small_data): 
     assert not torch.isclose(got, model.loss(out, batch["labels"])["loss"])
     assert TrainStep(model, opt, sched, cfg.replace(visible_loss=False), Dist()).loss(out, batch)["loss"] == \
         model.loss(out, batch["labels"])["loss"]
+
+
+def test_other_frame_images_give_each_frame_the_next_frames_images(small_data):  # noqa: F811
+    from quadtk.train import OtherFrameImages, open_dataset
+
+    ds = open_dataset(small_data / "synth_infos_train.pkl", DataConfig(), (48, 96))
+    other = OtherFrameImages(ds, frames=3)
+    assert len(other) == 3 and other.grid == ds.grid
+    for i, j in ((0, 1), (1, 2), (2, 0)):  # the first three frames in a ring
+        got, own, theirs = other[i], ds[i], ds[j]
+        torch.testing.assert_close(got["images"], theirs["images"])
+        torch.testing.assert_close(got["lidar2img"], own["lidar2img"])
+        assert torch.equal(torch.as_tensor(got["labels"]), torch.as_tensor(own["labels"]))
+    assert not torch.equal(other[0]["images"], ds[0]["images"])
+    with pytest.raises(ValueError, match="at least two frames"):
+        OtherFrameImages(ds, frames=1)

@@ -226,3 +226,17 @@ def test_occ3d_and_cropped_grids():
     small = generate_scene(1, crop)
     assert small.shape == (64, 48, 16)
     assert np.isin(small[:, :, 6], GROUND_CLASSES).mean() > 0.5
+
+
+def test_the_boulevard_layout_is_outside_the_default_ranges():
+    from quadtk.data.scenes import LAYOUTS, layout
+
+    assert layout("default") == SceneConfig() and set(LAYOUTS) >= {"default", "boulevard"}
+    for seed in range(3):
+        default, wide = build_scene(seed), build_scene(seed, config=layout("boulevard"))
+        assert default.roads[0].lanes_per_direction <= 2 and default.roads[0].sidewalk_width <= 4.5
+        main = wide.roads[0]
+        assert main.lanes_per_direction in (3, 4) and main.median_half_width > 0 and main.sidewalk_width >= 5.0
+        assert len(wide.roads) == 2  # a crossing road every time
+    with pytest.raises(ValueError, match="unknown scene layout 'ring'; known: default, boulevard"):
+        layout("ring")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import pickle
@@ -307,3 +308,30 @@ def test_cli_synth(tmp_path):
     assert res.output.strip().endswith("; use --force to regenerate it")
     res = runner.invoke(app, ["synth", "--out", str(tmp_path), "--scenes", "1", "--resolution", "big"])
     assert res.exit_code == 2 and "HxW" in res.output
+
+
+def test_cli_synth_layout_and_the_shift_split(tmp_path):
+    from typer.testing import CliRunner
+
+    from quadtk.data.scenes import layout
+    from quadtk.train import DataConfig
+    from quadtk.train.frames import shift_split
+    from quadtk_cli.main import app
+
+    runner = CliRunner()
+    res = runner.invoke(app, ["synth", "--out", str(tmp_path), "--scenes", "1", "--resolution", "32x56", "--layout", "boulevard"])
+    assert res.exit_code == 0, res.output
+    manifest = json.loads((tmp_path / "synth_train.manifest.json").read_text())
+    assert manifest["config"]["scene"]["lanes_per_direction"] == [3, 4]  # the layout's settings are the split's
+    res = runner.invoke(app, ["synth", "--out", str(tmp_path), "--scenes", "1", "--resolution", "32x56", "--layout", "ring"])
+    assert res.exit_code == 2 and "unknown scene layout 'ring'" in res.output
+    grid = GridSpec((-12.0, -12.0, -5.0), 0.5, (48, 48, 16))
+    said = []
+    infos = shift_split(DataConfig(synth_root=str(tmp_path / "s"), synth_shift=1), grid, log=said.append)
+    assert infos == tmp_path / "s" / "synth_infos_shift.pkl" and infos.is_file() and len(said) == 1
+    assert shift_split(DataConfig(synth_root=str(tmp_path / "s"), synth_shift=1), grid, log=said.append) == infos
+    assert len(said) == 1  # generated once, then reused
+    shifted = json.loads((tmp_path / "s" / "synth_shift.manifest.json").read_text())["config"]
+    assert shifted["scene"] == json.loads(json.dumps(dataclasses.asdict(layout("boulevard")))) and shifted["seed"] == 2
+    with pytest.raises(ValueError, match="layout-shift split is synthetic"):
+        shift_split(DataConfig(train=str(tmp_path)))

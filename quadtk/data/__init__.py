@@ -13,6 +13,7 @@ from .datasets import OccupancyDataset, collate_occupancy
 from .raycast import RenderResult, RenderStyle, raycast
 from .scenes import (
     GROUND_CLASSES,
+    LAYOUTS,
     VEHICLE_CLASSES,
     Road,
     Scene,
@@ -21,15 +22,16 @@ from .scenes import (
     build_scene,
     default_scene,
     generate_scene,
+    layout,
     resolve_ground,
 )
 from .synth import SynthConfig, SynthError, generate_dataset, synth_frame
 from .transforms import ImageAugConfig, MultiViewTransform, apply_image_affine
 
 __all__ = [
-    "CAMERA_NAMES", "Camera", "DatasetError", "GROUND_CLASSES", "ImageAugConfig", "MultiViewTransform",
+    "CAMERA_NAMES", "Camera", "DatasetError", "GROUND_CLASSES", "ImageAugConfig", "LAYOUTS", "MultiViewTransform",
     "OccupancyDataset", "RenderResult", "RenderStyle", "Road", "Scene", "SceneConfig", "SceneObject",
     "SynthConfig", "SynthError", "VEHICLE_CLASSES", "apply_image_affine", "build_scene", "collate_occupancy",
-    "default_scene", "generate_dataset", "generate_scene", "lidar2img", "load_infos",
+    "default_scene", "generate_dataset", "generate_scene", "layout", "lidar2img", "load_infos",
     "nuscenes_rig", "raycast", "resolve_ground", "resolve_path", "synth_frame",
 ]

@@ -14,7 +14,7 @@ Layout (all sizes in metres, so any :class:`~quadtk.core.grid.GridSpec` works):
   SurroundOcc grid (z in [-2.0, -1.5) m) and 2 on the Occ3D grid. The ground slab is
   :attr:`SceneConfig.ground_layers` voxels thick ending at that layer; objects start on the layer
   above it.
-* **Roads.** A main road through the ego position (1-3 lanes per direction, optional median
+* **Roads.** A main road through the ego position (1-2 lanes per direction, optional median
   of other_flat or terrain) and, usually, a crossing road (a four-way or T junction). Roads are
   driveable_surface, flat; lane markings are not a class. Sidewalk strips line every road and
   are raised by :attr:`SceneConfig.kerb_layers` voxels (the kerb).
@@ -32,6 +32,13 @@ Layout (all sizes in metres, so any :class:`~quadtk.core.grid.GridSpec` works):
 * **Noise.** A small fraction (:attr:`SceneConfig.noise_fraction`, default 0.1 % of the
   occupied voxels) of static-surface voxels is relabelled 0 (noise), like the mislabelled
   LiDAR returns of real ground truth.
+
+Named layouts (:data:`LAYOUTS`, :func:`layout`): ``default`` is the busy street above, the one
+every synthetic training split uses; ``boulevard`` is a layout the default never makes — a wide
+avenue (3-4 lanes per direction, always a median and a crossing road, 5-7 m sidewalks) with
+busier traffic (more cars and pedestrians), fewer park trees and the buildings further from the
+ego (the road takes their room) — for scoring a network trained on
+the default on streets laid out otherwise (the layout-shift split, ``quadtk synth --layout``).
 
 Object counts in :class:`SceneConfig` are for the 100 m x 100 m SurroundOcc area and scale
 with the grid's ground area. Everything is drawn from ``numpy.random.default_rng(seed)``, so the
@@ -200,6 +207,28 @@ class SceneConfig:
             raise ValueError(f"SceneConfig.lanes_per_direction must be 1 <= lo <= hi, got {(lo, hi)}")
         if not (self.lane_width > 0 and 0 < self.sidewalk_width[0] <= self.sidewalk_width[1]):
             raise ValueError("SceneConfig.lane_width and sidewalk_width must be positive ranges")
+
+
+# Named generator settings (module docstring). "boulevard" differs from "default" where the
+# default's ranges never reach: lanes (3-4 per direction against 1-2), sidewalks (5-7 m against
+# 2.5-4.5), a median and a crossing road every time, and what stands beside the road.
+LAYOUTS: dict[str, SceneConfig] = {
+    "default": SceneConfig(),
+    "boulevard": SceneConfig(lanes_per_direction=(3, 4), median_probability=1.0, crossing_road_probability=1.0,
+                             sidewalk_width=(5.0, 7.0), buildings=28, street_trees=36, park_trees=8, hedges=4,
+                             bushes=6, cars=28, parked_cars=14, pedestrians=30),
+}
+
+
+def layout(name: str) -> SceneConfig:
+    """The generator settings of the named layout (:data:`LAYOUTS`).
+
+    Raises:
+        ValueError: an unknown name (the message lists the known ones).
+    """
+    if name not in LAYOUTS:
+        raise ValueError(f"unknown scene layout {name!r}; known: {', '.join(LAYOUTS)}")
+    return LAYOUTS[name]
 
 
 @dataclass(frozen=True)

@@ -18,13 +18,14 @@ docs/design.md §11.
 from .checkpoint import CheckpointError, RunError, SettingsDiffer, load_checkpoint, load_model, save_checkpoint
 from .config import DataConfig, OptimConfig, TrainConfig
 from .distributed import Dist, select_device, setup
-from .evaluate import CheckpointEval, EvalResult, VoxelPrior, evaluate, evaluate_checkpoint, mean_colour, model_predictor
+from .evaluate import (CheckpointEval, EvalResult, OtherFrameImages, VoxelPrior, evaluate, evaluate_checkpoint, mean_colour,
+                       model_predictor)
 from .frames import open_dataset, resolve_splits
 from .loop import TrainResult, train
 from .predict import predict_frames
 
 __all__ = [
     "CheckpointError", "CheckpointEval", "DataConfig", "Dist", "EvalResult", "OptimConfig", "RunError", "SettingsDiffer",
-    "TrainConfig", "TrainResult", "VoxelPrior", "evaluate", "evaluate_checkpoint", "load_checkpoint", "load_model", "mean_colour", "model_predictor",
+    "OtherFrameImages", "TrainConfig", "TrainResult", "VoxelPrior", "evaluate", "evaluate_checkpoint", "load_checkpoint", "load_model", "mean_colour", "model_predictor",
     "open_dataset", "predict_frames", "resolve_splits", "save_checkpoint", "select_device", "setup", "train",
 ]

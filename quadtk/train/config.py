@@ -58,6 +58,8 @@ class DataConfig:
         occ_format: ``auto``, ``surroundocc`` or ``occ3d``.
         synth_root, synth_train, synth_val: the generated synthetic dataset (train / val frames;
             val uses seed 1, train seed 0).
+        synth_shift: frames of the synthetic layout-shift split (``boulevard`` layout, seed 2),
+            generated when an evaluation asks for it (``quadtk eval --split shift``).
         augment: random resize / crop / flip / colour jitter of the training images.
         workers: DataLoader worker processes.
         val_frames: validate on the first N frames only (0 = all).
@@ -71,13 +73,15 @@ class DataConfig:
     synth_root: str = "data/synth"
     synth_train: int = 200
     synth_val: int = 50
+    synth_shift: int = 50
     augment: bool = True
     workers: int = 0
     val_frames: int = 0
 
     def __post_init__(self) -> None:
         require(self.occ_format in ("auto", "surroundocc", "occ3d"), f"data.occ_format must be auto, surroundocc or occ3d, got {self.occ_format!r}")
-        require(self.synth_train >= 1 and self.synth_val >= 1, "data.synth_train and data.synth_val must be >= 1")
+        require(self.synth_train >= 1 and self.synth_val >= 1 and self.synth_shift >= 1,
+                "data.synth_train, data.synth_val and data.synth_shift must be >= 1")
         require(self.workers >= 0 and self.val_frames >= 0, "data.workers and data.val_frames must be >= 0")
 
 

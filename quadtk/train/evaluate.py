@@ -1,8 +1,8 @@
 """Evaluation: SurroundOcc IoU / mIoU over a dataset, inference latency and memory, and the
 voxel-prior baseline.
 
-:func:`evaluate_checkpoint` scores a checkpoint on its run's validation (or training) frames or
-on an info pickle: the network rebuilt from the checkpoint, the frames found and opened as the
+:func:`evaluate_checkpoint` scores a checkpoint on its run's validation (or training, or synthetic
+layout-shift: :func:`~quadtk.train.frames.shift_split`) frames or on an info pickle: the network rebuilt from the checkpoint, the frames found and opened as the
 run's settings say, then :func:`evaluate`.
 
 :func:`evaluate` runs a predictor frame by frame (batch 1), adds up one 18x18 confusion matrix
@@ -20,7 +20,10 @@ The all-voxel figures follow the SurroundOcc convention (comparable with the pap
 ones leave out what no camera could show, where a prior that ignores the images scores for free.
 
 :func:`mean_colour` wraps a predictor so that every image is replaced by its mean colour: the
-drop from the normal score is what the images' content carries.
+drop from the normal score is what the images' content carries. :class:`OtherFrameImages` gives
+every frame the images of the next one (the last the first's), with its own ground truth and
+camera matrices: the drop says how much of the score the images of *this* scene earn, beyond
+what any street's images do.
 
 :class:`VoxelPrior` is the baseline that sees no image: every voxel gets the label it has most
 often in the training ground truth.
@@ -42,7 +45,7 @@ from ..core.views import Views
 from ..metrics import OccupancyMetrics, confusion_matrix
 from .checkpoint import load_model
 from .distributed import Dist, all_reduce_sum
-from .frames import open_dataset, resolve_splits
+from .frames import open_dataset, resolve_splits, shift_split
 
 
 @dataclass
@@ -108,6 +111,26 @@ def mean_colour(predict: Callable[[dict], torch.Tensor]) -> Callable[[dict], tor
         return predict({**batch, "images": images.mean(dim=(-2, -1), keepdim=True).expand_as(images).contiguous()})
 
     return flat
+
+
+class OtherFrameImages:
+    """``dataset`` (its first ``frames`` frames, 0 = all) with frame ``i`` given the images of frame
+    ``(i + 1) mod n`` — its own ground truth, mask and camera matrices (module docstring)."""
+
+    def __init__(self, dataset, frames: int = 0):
+        self.dataset = dataset
+        self.n = len(dataset) if frames <= 0 else min(frames, len(dataset))
+        if self.n < 2:
+            raise ValueError("another frame's images need at least two frames")
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i: int) -> dict:
+        return {**self.dataset[i], "images": self.dataset[(i + 1) % self.n]["images"]}
+
+    def __getattr__(self, name):  # grid, ground_truth, ... of the wrapped dataset
+        return getattr(self.dataset, name)
 
 
 def _visible(batch: dict, grid) -> torch.Tensor:
@@ -176,34 +199,48 @@ class CheckpointEval:
     data: Path
     result: EvalResult
     mean_colour: EvalResult | None = None  # the scores with mean-colour images (``mean_colour_images``)
+    other_frame: EvalResult | None = None  # the scores with the next frame's images (``other_frame_images``)
+
+
+SPLITS = ("val", "train", "shift")  # the run's splits evaluate_checkpoint knows by name
 
 
 def evaluate_checkpoint(path, data=None, *, split: str = "val", frames: int = 0, device: str = "cpu",
                         progress: Callable[[int, int], None] | None = None,
                         log: Callable[[str], None] = print, visible: bool = False,
-                        mean_colour_images: bool = False) -> CheckpointEval:
+                        mean_colour_images: bool = False, other_frame_images: bool = False) -> CheckpointEval:
     """Score the network of checkpoint ``path`` (module docstring).
 
     Args:
-        data: an info pickle to evaluate on; None: the ``split`` (``"val"`` or ``"train"``) of the
-            run's data settings (the synthetic dataset is generated if it is missing).
+        data: an info pickle to evaluate on; None: the ``split`` of the run's data settings —
+            ``"val"``, ``"train"`` or, for a run on the synthetic dataset, ``"shift"`` (the
+            layout-shift split); synthetic splits are generated if they are missing.
         frames: the first N frames only (0 = all); device: ``"cpu"`` or ``"cuda"``;
         progress: called as ``progress(done, total)`` after each frame; log: one-line messages.
         visible: also score the camera-visible voxels (:func:`evaluate`).
         mean_colour_images: score a second time with every image replaced by its mean colour
             (:func:`mean_colour`), into ``CheckpointEval.mean_colour``.
+        other_frame_images: score once more with every frame given the next frame's images
+            (:class:`OtherFrameImages`), into ``CheckpointEval.other_frame``.
     Raises:
         CheckpointError: the checkpoint cannot be used; FileNotFoundError: the frames are missing.
     """
-    if split not in ("val", "train"):
-        raise ValueError(f"split must be val or train, got {split!r}")
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {', '.join(SPLITS)}, got {split!r}")
     model, cfg, ckpt = load_model(path, device)
-    infos = Path(data) if data is not None else resolve_splits(cfg.data, cfg.model.grid, log=log)[split == "val"]
+    if data is not None:
+        infos = Path(data)
+    elif split == "shift":
+        infos = shift_split(cfg.data, cfg.model.grid, log=log)
+    else:
+        infos = resolve_splits(cfg.data, cfg.model.grid, log=log)[split == "val"]
     dataset = open_dataset(infos, cfg.data, cfg.model.image_size)
     predictor = model_predictor(model, device)
     res = evaluate(predictor, dataset, frames=frames, device=device, progress=progress, visible=visible)
     flat = evaluate(mean_colour(predictor), dataset, frames=frames, device=device) if mean_colour_images else None
-    return CheckpointEval(Path(path), ckpt["step"], infos, res, flat)
+    other = (evaluate(predictor, OtherFrameImages(dataset, frames), device=device) if other_frame_images else None)
+    return CheckpointEval(Path(path), ckpt["step"], infos, res, flat, other)
+
 
 
 class VoxelPrior:

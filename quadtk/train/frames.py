@@ -1,7 +1,8 @@
 """Frames for training and validation, in a resumable order with reproducible augmentation.
 
 - :func:`resolve_splits` finds the train / val info pickles, generating the synthetic dataset
-  (:func:`quadtk.data.generate_dataset`) when no data is named.
+  (:func:`quadtk.data.generate_dataset`) when no data is named; :func:`shift_split` the synthetic
+  layout-shift split (frames of the ``boulevard`` layout, which the training split never has).
 - :class:`FrameOrder` is the order frames are drawn in: epoch ``e`` is a permutation of the
   frames seeded by ``(seed, e)``; optimizer step ``s`` of an epoch takes the next
   ``batch x accumulate x world`` positions, each rank its own slice. The order depends only on
@@ -19,7 +20,7 @@ from pathlib import Path
 import torch
 from torch.utils.data import Dataset
 
-from ..data import ImageAugConfig, MultiViewTransform, OccupancyDataset, SynthConfig, generate_dataset
+from ..data import ImageAugConfig, MultiViewTransform, OccupancyDataset, SynthConfig, generate_dataset, layout
 from ..data.transforms import IMAGENET
 from .config import DataConfig
 
@@ -48,6 +49,25 @@ def resolve_splits(cfg: DataConfig, grid=None, log=print) -> tuple[Path, Path]:
         if not p.is_file():
             raise FileNotFoundError(f"{p}: {what} info file not found")
     return train, val
+
+
+SHIFT_LAYOUT, SHIFT_SEED = "boulevard", 2
+
+
+def shift_split(cfg: DataConfig, grid=None, log=print) -> Path:
+    """The info pickle of the synthetic layout-shift split: ``cfg.synth_shift`` frames (seed 2) of
+    the ``boulevard`` layout (:data:`quadtk.data.LAYOUTS`) under ``cfg.synth_root``, generated on
+    first use. Only for runs on the synthetic dataset (``cfg.train`` is None)."""
+    if cfg.train is not None:
+        raise ValueError("the layout-shift split is synthetic: it exists for runs on the synthetic dataset only "
+                         "(this run trains on " + str(cfg.train) + ")")
+    root = Path(cfg.synth_root)
+    synth = SynthConfig(scenes=cfg.synth_shift, seed=SHIFT_SEED, split="shift", scene=layout(SHIFT_LAYOUT),
+                        **({"grid": grid} if grid is not None else {}))
+    report = generate_dataset(root, synth, progress=None)
+    if report.rendered:
+        log(f"synthetic layout-shift split: {report.rendered} frames generated in {root} ({report.seconds:.0f} s)")
+    return root / "synth_infos_shift.pkl"
 
 
 def open_dataset(infos: Path, cfg: DataConfig, image_size) -> OccupancyDataset:
