@@ -386,14 +386,16 @@ def plot(curve: dict, prior: dict | None, path: Path, val_frames: int = 0, all_f
     plt.close(fig)
 
 
-def bev_figure(args, names: list[str], path: Path, frame: int = 0) -> Path | None:
-    """Bird's-eye views of one held-out frame: its ground truth beside each named variant's
-    prediction from its last checkpoint (variants without a run folder are left out)."""
+def bev_figure(args, names: list[str], path: Path, frame: int = 0, split: str = "val") -> Path | None:
+    """Bird's-eye views of one frame of ``split`` (``val``: held out; ``shift``: the layout-shift
+    split): its ground truth beside each named variant's prediction from its last checkpoint
+    (variants without a run folder are left out)."""
     import torch
 
     from quadtk.data import collate_occupancy
     from quadtk.export.render import bev_image, compose_side_by_side, save_png
     from quadtk.train import load_model, open_dataset, resolve_splits
+    from quadtk.train.frames import shift_split
 
     images, titles, ds = [], [], None
     for name in names:
@@ -402,10 +404,13 @@ def bev_figure(args, names: list[str], path: Path, frame: int = 0) -> Path | Non
             continue
         model, cfg, meta = load_model(ckpt, "cpu")
         if ds is None:
-            ds = open_dataset(resolve_splits(cfg.data, cfg.model.grid, log=lambda m: None)[1], cfg.data, cfg.model.image_size)
+            quiet = lambda m: None  # noqa: E731
+            infos = shift_split(cfg.data, cfg.model.grid, log=quiet) if split == "shift" else \
+                resolve_splits(cfg.data, cfg.model.grid, log=quiet)[1]
+            ds = open_dataset(infos, cfg.data, cfg.model.image_size)
             batch = collate_occupancy([ds[frame]])
             images.append(bev_image(batch["labels"][0].numpy(), scale=2))
-            titles.append(f"ground truth (held-out frame {frame})")
+            titles.append(f"ground truth ({'layout-shift' if split == 'shift' else 'held-out'} frame {frame})")
         with torch.no_grad():
             _, occ = model.predict(batch["images"], batch["lidar2img"])
         images.append(bev_image(occ.labels()[0].numpy(), scale=2))
@@ -524,6 +529,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--note", action="append", default=[], help="a line added to the section (how the run went)")
     ap.add_argument("--bev", default="", help="variants whose prediction of held-out frame 0 docs/train_bev.png shows "
                                               "beside its ground truth (bird's-eye view), e.g. superquadric,rays-placed")
+    ap.add_argument("--bev-split", choices=("val", "shift"), default="val",
+                    help="the split of that frame: val (held out) or shift (the layout-shift split)")
     args = ap.parse_args(argv)
     names = [v for v in args.variants.split(",") if v]
     for n in names:
@@ -570,7 +577,8 @@ def main(argv=None) -> dict:
         plot(curve, prior, args.curves, args.val_frames, args.val_frames_total)
         write_section(args.output, args.section, md)
         console.print(f"wrote {args.output} and {args.curves.relative_to(ROOT)}")
-        if args.bev and bev_figure(args, [n for n in args.bev.split(",") if n], ROOT / "docs" / "train_bev.png"):
+        if args.bev and bev_figure(args, [n for n in args.bev.split(",") if n], ROOT / "docs" / "train_bev.png",
+                                 split=args.bev_split):
             console.print("wrote docs/train_bev.png")
     return {"rows": rows, "markdown": md, "states": states, "evals": evals, "prior": prior}
 

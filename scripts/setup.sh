@@ -34,7 +34,9 @@ fi
 echo "setup: installing quadtk and its dependencies into $VENV (first run takes a few minutes)"
 "$VENV/bin/python" -m pip install -q --upgrade pip >/dev/null 2>&1 || true
 log="$VENV/setup.log"
-if ! "$VENV/bin/python" -m pip install -q -c constraints.txt -e ".[dev]" >"$log" 2>&1; then
+# --no-compile: Python compiles each module the first time it is imported (torch alone ships
+# thousands it never loads here): about 70 s instead of about 120 s on a 2-core machine (2026-12-24).
+if ! "$VENV/bin/python" -m pip install -q --no-compile -c constraints.txt -e ".[dev]" >"$log" 2>&1; then
   tail -n 30 "$log" >&2
   echo "setup: pip install failed (full log: $log)" >&2
   exit 1

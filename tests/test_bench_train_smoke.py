@@ -47,6 +47,12 @@ def test_bench_train_quick_runs_variants_and_resumes(tmp_path):
     result = json.loads((tmp_path / "res" / "gaussian.json").read_text())
     assert result["steps"] == 2 and result["eval"]["frames"] == 1 and result["curve"]["val"]
     assert (tmp_path / "res" / "prior.json").exists()
+    from argparse import Namespace
+
+    from benchmarks.bench_train import bev_figure
+
+    bev = bev_figure(Namespace(runs=tmp_path / "runs"), ["gaussian", "no-such-run"], tmp_path / "bev.png", split="shift")
+    assert bev is not None and bev.stat().st_size > 0  # a layout-shift frame's ground truth beside the prediction
     # more steps: finished runs continue from their checkpoints (two of them here; the others are shown at step 2)
     on = ("gaussian", "recipe-offset")
     again = main([*args[:args.index("--variants")], "--variants", ",".join(on), *args[args.index("--variants") + 2:],
