@@ -34,9 +34,10 @@ fi
 echo "setup: installing quadtk and its dependencies into $VENV (first run takes a few minutes)"
 "$VENV/bin/python" -m pip install -q --upgrade pip >/dev/null 2>&1 || true
 log="$VENV/setup.log"
-# --no-compile: Python compiles each module the first time it is imported (torch alone ships
-# thousands it never loads here): about 70 s instead of about 120 s on a 2-core machine (2026-12-24).
-if ! "$VENV/bin/python" -m pip install -q --no-compile -c constraints.txt -e ".[dev]" >"$log" 2>&1; then
+# Byte-compiled at install (pip's default): where PYTHONDONTWRITEBYTECODE is set, as on the
+# development machine, a venv installed with --no-compile recompiles torch in every process
+# (the suite took 761 s instead of about 600 s on 2026-12-24).
+if ! "$VENV/bin/python" -m pip install -q -c constraints.txt -e ".[dev]" >"$log" 2>&1; then
   tail -n 30 "$log" >&2
   echo "setup: pip install failed (full log: $log)" >&2
   exit 1

@@ -130,6 +130,8 @@ class OtherFrameImages:
         return {**self.dataset[i], "images": self.dataset[(i + 1) % self.n]["images"]}
 
     def __getattr__(self, name):  # grid, ground_truth, ... of the wrapped dataset
+        if name == "dataset":  # not set yet (an unpickled copy): no recursion
+            raise AttributeError(name)
         return getattr(self.dataset, name)
 
 
