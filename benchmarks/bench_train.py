@@ -279,7 +279,7 @@ def evaluate_variant(name: str, args, log) -> dict:
     """Score the variant's last checkpoint on every validation frame and every frame of the synthetic
     layout-shift split, each with its own, mean-colour and the next frame's images (cached in
     bench_state.json)."""
-    from quadtk.train import evaluate_checkpoint
+    from quadtk.train import evaluate_checkpoint, load_model
 
     run = args.runs / name
     state = _state(run)
@@ -287,9 +287,11 @@ def evaluate_variant(name: str, args, log) -> dict:
         return state["eval"]
     ckpt = run / "checkpoints" / "last.pt"
     log(f"{name}: evaluating step {state.get('step')} on every validation frame and the layout-shift split")
+    loaded = load_model(ckpt, "cpu")  # one network for both splits
     scored = evaluate_checkpoint(ckpt, log=log, visible=True, mean_colour_images=True,
-                                 other_frame_images=variant_config(name, args).data.synth_val >= 2)
-    shifted = evaluate_checkpoint(ckpt, split="shift", log=log, mean_colour_images=True, other_frame_images=True)
+                                 other_frame_images=variant_config(name, args).data.synth_val >= 2, loaded=loaded)
+    shifted = evaluate_checkpoint(ckpt, split="shift", log=log, mean_colour_images=True, other_frame_images=True,
+                                  loaded=loaded)
     state["eval"] = {**_control_scores(scored), "shift": _control_scores(shifted)}
     _save_state(run, state)
     return state["eval"]

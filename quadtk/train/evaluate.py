@@ -210,7 +210,8 @@ SPLITS = ("val", "train", "shift")  # the run's splits evaluate_checkpoint knows
 def evaluate_checkpoint(path, data=None, *, split: str = "val", frames: int = 0, device: str = "cpu",
                         progress: Callable[[int, int], None] | None = None,
                         log: Callable[[str], None] = print, visible: bool = False,
-                        mean_colour_images: bool = False, other_frame_images: bool = False) -> CheckpointEval:
+                        mean_colour_images: bool = False, other_frame_images: bool = False,
+                        loaded=None) -> CheckpointEval:
     """Score the network of checkpoint ``path`` (module docstring).
 
     Args:
@@ -224,12 +225,14 @@ def evaluate_checkpoint(path, data=None, *, split: str = "val", frames: int = 0,
             (:func:`mean_colour`), into ``CheckpointEval.mean_colour``.
         other_frame_images: score once more with every frame given the next frame's images
             (:class:`OtherFrameImages`), into ``CheckpointEval.other_frame``.
+        loaded: what :func:`~quadtk.train.checkpoint.load_model` returned for ``path`` on
+            ``device``, to score one network on several splits without rebuilding it.
     Raises:
         CheckpointError: the checkpoint cannot be used; FileNotFoundError: the frames are missing.
     """
     if split not in SPLITS:
         raise ValueError(f"split must be one of {', '.join(SPLITS)}, got {split!r}")
-    model, cfg, ckpt = load_model(path, device)
+    model, cfg, ckpt = loaded if loaded is not None else load_model(path, device)
     if data is not None:
         infos = Path(data)
     elif split == "shift":
