@@ -541,7 +541,7 @@ def main(argv=None) -> dict:
     args.names = names
     args.curves = ROOT / "docs" / ("train_curves.png" if args.section == "bench_train" else f"{args.section}_curves.png")
     args.train_frames, args.val_frames_total = (4, 1) if args.quick else (200, 50)
-    args.shift_frames = 2 if args.quick else 50
+    args.shift_frames = variant_config("superquadric", args).data.synth_shift  # for the table's text
     from rich.console import Console
 
     console = Console(width=max(Console().width, 140))

@@ -24,7 +24,7 @@ def synth(
     resolution: Annotated[str, typer.Option(help="Image size HxW; intrinsics are scaled from nuScenes 1600x900.")] = "224x400",
     image_format: Annotated[ImageFormat, typer.Option("--image-format", help="jpg or png.")] = ImageFormat.jpg,
     layout: Annotated[str, typer.Option(help="Scene layout: default (the busy street every training split uses) or boulevard "
-                                             "(wide avenues in dense blocks, a layout the default never makes: for a layout-shift split).")] = "default",
+                                             "(3-4 lanes per direction, 5-7 m sidewalks: a layout the default never makes, for a layout-shift split).")] = "default",
     force: Annotated[bool, typer.Option("--force", help="Regenerate the split even if it exists (complete or with other settings).")] = False,
 ) -> None:
     """Generate a synthetic multi-camera occupancy dataset that the real-data loader reads.

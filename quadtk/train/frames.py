@@ -35,12 +35,8 @@ def resolve_splits(cfg: DataConfig, grid=None, log=print) -> tuple[Path, Path]:
     ``cfg.train`` is None. A folder as ``cfg.train`` means its ``synth_infos_train.pkl``."""
     if cfg.train is None:
         root = Path(cfg.synth_root)
-        for split, n, seed in (("train", cfg.synth_train, 0), ("val", cfg.synth_val, 1)):
-            synth = SynthConfig(scenes=n, seed=seed, split=split, **({"grid": grid} if grid is not None else {}))
-            report = generate_dataset(root, synth, progress=None)
-            if report.rendered:
-                log(f"synthetic {split} split: {report.rendered} frames generated in {root} ({report.seconds:.0f} s)")
-        return root / "synth_infos_train.pkl", root / "synth_infos_val.pkl"
+        return (_synthetic_split(root, "train", cfg.synth_train, 0, grid, log),
+                _synthetic_split(root, "val", cfg.synth_val, 1, grid, log))
     train = Path(cfg.train)
     if train.is_dir():
         train = train / "synth_infos_train.pkl"
@@ -61,13 +57,18 @@ def shift_split(cfg: DataConfig, grid=None, log=print) -> Path:
     if cfg.train is not None:
         raise ValueError("the layout-shift split is synthetic: it exists for runs on the synthetic dataset only "
                          "(this run trains on " + str(cfg.train) + ")")
-    root = Path(cfg.synth_root)
-    synth = SynthConfig(scenes=cfg.synth_shift, seed=SHIFT_SEED, split="shift", scene=layout(SHIFT_LAYOUT),
-                        **({"grid": grid} if grid is not None else {}))
+    return _synthetic_split(Path(cfg.synth_root), "shift", cfg.synth_shift, SHIFT_SEED, grid, log,
+                            "layout-shift", scene=layout(SHIFT_LAYOUT))
+
+
+def _synthetic_split(root: Path, split: str, frames: int, seed: int, grid, log, what: str | None = None, **settings) -> Path:
+    """``root``'s info pickle of a synthetic split, generated (or resumed) unless it is complete;
+    ``settings``: more :class:`~quadtk.data.SynthConfig` fields (the scene layout)."""
+    synth = SynthConfig(scenes=frames, seed=seed, split=split, **({"grid": grid} if grid is not None else {}), **settings)
     report = generate_dataset(root, synth, progress=None)
     if report.rendered:
-        log(f"synthetic layout-shift split: {report.rendered} frames generated in {root} ({report.seconds:.0f} s)")
-    return root / "synth_infos_shift.pkl"
+        log(f"synthetic {what or split} split: {report.rendered} frames generated in {root} ({report.seconds:.0f} s)")
+    return root / f"synth_infos_{split}.pkl"
 
 
 def open_dataset(infos: Path, cfg: DataConfig, image_size) -> OccupancyDataset:
