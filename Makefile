@@ -4,6 +4,9 @@
 #   make gpu-check   on a machine with an NVIDIA GPU: the GPU acceptance check (scripts/gpu_check.sh)
 VENV ?= .venv
 export QUADTK_THREADS ?= 2
+# make test: pytest-xdist workers, QUADTK_THREADS shared between them (tests/conftest.py); tests
+# of one file run in one worker (their module fixtures are built once)
+TEST_WORKERS ?= 2
 
 .PHONY: setup fit test bench gpu-check
 
@@ -14,7 +17,7 @@ fit: setup
 	$(VENV)/bin/quadtk fit --out out/default --force $(ARGS)
 
 test: setup
-	$(VENV)/bin/python -m pytest -q $(ARGS)
+	$(VENV)/bin/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile $(ARGS)
 
 bench: setup
 	$(VENV)/bin/python benchmarks/bench_mixture.py $(ARGS)

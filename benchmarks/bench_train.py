@@ -138,6 +138,37 @@ QUICK_MODEL = {"image_size": [48, 96], "dim": 16, "ffn_dim": 32, "blocks": 1, "n
                "grid": {"origin": [-12.0, -12.0, -5.0], "voxel_size": [0.5, 0.5, 0.5], "shape": [48, 48, 16]}}
 
 
+def is_variant(name: str) -> bool:
+    """A variant of :data:`VARIANTS`, or a combination of them joined by ``+`` (``recipe-offset+recipe-pull``)."""
+    return name in VARIANTS or ("+" in name and all(part in VARIANTS for part in name.split("+")))
+
+
+def variant_settings(name: str) -> dict:
+    """A variant's settings over the common ones; a combination ``a+b`` merges its parts' in order
+    (a later part's value wins where two set the same key)."""
+    from quadtk.io.settings import merge_settings
+
+    if name in VARIANTS:
+        return VARIANTS[name]
+    if not is_variant(name):
+        raise KeyError(f"unknown variant {name!r}")
+    merged: dict = {}
+    for part in name.split("+"):
+        merged = merge_settings(merged, VARIANTS[part])
+    return merged
+
+
+def known_variants(args) -> list[str]:
+    """Every variant the table may show: :data:`VARIANTS`, then the combinations named in this call
+    or with a result (``--results``) or a run folder (``--runs``) from an earlier one."""
+    combos = [n for n in getattr(args, "names", []) if n not in VARIANTS]
+    for folder, found in ((args.results, lambda p: p.suffix == ".json" and p.stem),
+                          (args.runs, lambda p: p.is_dir() and p.name)):
+        if folder.is_dir():
+            combos += sorted(n for p in folder.iterdir() if (n := found(p)) and "+" in n and is_variant(n))
+    return list(VARIANTS) + list(dict.fromkeys(combos))
+
+
 def variant_config(name: str, args):
     from quadtk.io.settings import merge_settings
     from quadtk.train import TrainConfig
@@ -145,14 +176,14 @@ def variant_config(name: str, args):
     model = {"preset": "tiny-paper", **(QUICK_MODEL if args.quick else {})}
     # a variant with more training frames reads its own dataset beside the common one, ``<data>-<frames>``
     # (the first 200 of its frames are the common set's: frame i's seed depends on (seed, i) only)
-    frames = VARIANTS[name].get("data", {}).get("synth_train")
+    frames = variant_settings(name).get("data", {}).get("synth_train")
     root = f"{args.data}-{frames}" if frames else str(args.data)
     data = {"synth_root": root, "val_frames": args.val_frames}
     settings = merge_settings({
         "model": model, "data": data, "steps": args.steps, "seed": 0, "device": "cpu",
         "val_every": args.val_every, "ckpt_every": args.ckpt_every, "log_every": 10,
         "optim": {"warmup": min(500, max(1, args.steps // 10))},
-    }, VARIANTS[name])
+    }, variant_settings(name))
     if args.quick:
         settings["data"].update(synth_train=4, synth_val=1, synth_shift=2)
         settings["keep_checkpoints"] = 0  # a smoke run: last.pt alone (the resume reads it)
@@ -318,7 +349,7 @@ def prior_baseline(args, log) -> dict:
 
 def curves(args) -> dict:
     """Per variant with a curve: ``{"loss": [(step, loss)], "val": [(step, miou, iou)]}``."""
-    return {name: c for name in VARIANTS if (c := variant_curve(args, name)) is not None}
+    return {name: c for name in known_variants(args) if (c := variant_curve(args, name)) is not None}
 
 
 def variant_curve(args, name: str) -> dict | None:
@@ -333,7 +364,7 @@ def _other_loss(name: str) -> bool:
     another scale)."""
     from quadtk.model.config import HeadConfig
 
-    return VARIANTS[name].get("model", {}).get("head", {}).get("loss_kind", HeadConfig.loss_kind) != HeadConfig.loss_kind
+    return variant_settings(name).get("model", {}).get("head", {}).get("loss_kind", HeadConfig.loss_kind) != HeadConfig.loss_kind
 
 
 def run_curve(run: Path) -> dict | None:
@@ -458,7 +489,7 @@ def _scores(ev: dict | None) -> list[str]:
 def shown(args, states: dict) -> list[str]:
     """The variants of the table: those named in this call and those with a result or a run folder
     that has trained (so a table shows its own rows, not every variant ever defined)."""
-    return [n for n in VARIANTS if n in args.names or states.get(n, {}).get("step")]
+    return [n for n in known_variants(args) if n in args.names or states.get(n, {}).get("step")]
 
 
 def report(args, info, states, evals, prior, cmd, curve: dict | None = None) -> tuple[list[list[str]], str]:
@@ -508,7 +539,9 @@ def report(args, info, states, evals, prior, cmd, curve: dict | None = None) -> 
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated subset of the variants")
+    ap.add_argument("--variants", default=",".join(VARIANTS),
+                    help="comma-separated subset of the variants; a+b trains the combination of variants a and b "
+                         "(their settings merged in order)")
     ap.add_argument("--steps", type=int, default=3600, help="steps per variant (default 3600)")
     ap.add_argument("--stop-step", type=int, default=0,
                     help="train each variant only to this step of the --steps schedule (0 = all of it); with it, "
@@ -536,8 +569,8 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
     names = [v for v in args.variants.split(",") if v]
     for n in names:
-        if n not in VARIANTS:
-            ap.error(f"unknown variant {n!r}; known: {', '.join(VARIANTS)}")
+        if not is_variant(n):
+            ap.error(f"unknown variant {n!r} (a variant or variants joined by +); known: {', '.join(VARIANTS)}")
     args.names = names
     args.curves = ROOT / "docs" / ("train_curves.png" if args.section == "bench_train" else f"{args.section}_curves.png")
     args.train_frames, args.val_frames_total = (4, 1) if args.quick else (200, 50)
@@ -557,7 +590,7 @@ def main(argv=None) -> dict:
             save_result(args, name, _state(args.runs / name), machine())
     prior = prior_baseline(args, log)
     states, evals = {}, {}
-    for n in VARIANTS:  # every variant's standing: its committed result, else its run folder
+    for n in known_variants(args):  # every variant's standing: its committed result, else its run folder
         r = _result(args, n)
         states[n] = ({"step": r["step"], "train_seconds": r["train_seconds"], "done": _reached(args, r)}
                      if r else _state(args.runs / n))

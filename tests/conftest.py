@@ -1,4 +1,4 @@
-"""Shared test settings: two threads, Taichi on the CPU with IEEE math, helpers for both backends,
+"""Shared test settings: two threads (shared between pytest-xdist workers), Taichi on the CPU with IEEE math, helpers for both backends,
 the offscreen renderer's availability, one small synthetic dataset for the readers' tests, and the
 ``quadtk`` command of this checkout as ``quadtk_cli``."""
 
@@ -8,6 +8,10 @@ import sys
 from pathlib import Path
 
 os.environ.setdefault("QUADTK_THREADS", "2")
+# under pytest-xdist (``make test`` runs two workers) the workers share the threads: one each of two
+_workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+if _workers > 1:
+    os.environ["QUADTK_THREADS"] = str(max(1, int(os.environ["QUADTK_THREADS"]) // _workers))
 os.environ.setdefault("QUADTK_FAST_MATH", "0")
 
 import pytest  # noqa: E402

@@ -7,10 +7,11 @@ import json
 #: loss kind, ray head, grid- and evidence-placed anchors, residual refine, one supervised block,
 #: visible loss, a frozen trunk stage, the loss weights, in-bin offsets, the rendering loss, capped
 #: exponents, the head's threshold, the learning rate, the occupancy along the rays, more training
-#: frames, the placed anchors' pull, the teacher primitives); every variant's settings are checked to build.
-QUICK = ("superquadric", "gaussian", "no-prune-split", "fit-loss", "visible-loss", "rays-placed",
-         "recipe-frozen1", "recipe-balanced", "recipe-offset", "recipe-render", "recipe-eps1",
-         "recipe-tau05", "recipe-lr8", "recipe-rayocc", "recipe-frames1000", "recipe-pull", "recipe-teacher01")
+#: frames, the placed anchors' pull, the teacher primitives), most of them as combinations (``a+b``:
+#: one short run covers several options); every variant's settings are checked to build.
+QUICK = ("superquadric", "gaussian", "rays-placed", "no-prune-split+fit-loss+visible-loss",
+         "recipe-frozen1+recipe-balanced+recipe-offset+recipe-render+recipe-eps1+recipe-tau05+recipe-lr8",
+         "recipe-rayocc+recipe-frames1000+recipe-pull+recipe-teacher01")
 
 
 def test_every_variant_builds_and_the_quick_set_covers_every_option():
@@ -24,7 +25,27 @@ def test_every_variant_builds_and_the_quick_set_covers_every_option():
         variant_config(name, args)
     keys = lambda d, pre="": {k2 for k, v in d.items() for k2 in (keys(v, pre + k + ".") if isinstance(v, dict) else {pre + k})}  # noqa: E731
     every = set().union(*(keys(VARIANTS[n]) for n in VARIANTS)) - {"seed"}  # a seed has no code path of its own
-    assert every == set().union(*(keys(VARIANTS[n]) for n in QUICK))
+    assert every == set().union(*(keys(VARIANTS[part]) for n in QUICK for part in n.split("+")))
+    for name in QUICK:  # a combination keeps every part's options
+        cfg = variant_config(name, args).to_dict()
+        for part in name.split("+"):
+            ok = variant_config(part, args).to_dict()
+            for key in keys(VARIANTS[part]) - {"model.preset"}:  # resolved into the model's tables
+                a, b = cfg, ok
+                for k in key.split("."):
+                    a, b = a[k], b[k]
+                assert a == b, (name, part, key)
+
+
+def test_a_combination_merges_its_parts_and_unknown_names_are_refused(tmp_path):
+    import pytest
+
+    from benchmarks.bench_train import main, variant_settings
+
+    both = variant_settings("recipe-offset+recipe-pull")
+    assert both["model"]["ray_head"]["offset"] is True and both["model"]["anchors"]["placed_pull"] == 1.0
+    with pytest.raises(SystemExit):
+        main(["--quick", "--no-write", "--variants", "recipe-offset+no-such", "--runs", str(tmp_path)])
 
 
 def test_bench_train_quick_runs_variants_and_resumes(tmp_path):
@@ -34,7 +55,8 @@ def test_bench_train_quick_runs_variants_and_resumes(tmp_path):
             "--runs", str(tmp_path / "runs"), "--data", str(tmp_path / "data"), "--results", str(tmp_path / "res")]
     res = main(args)
     names = [r[0] for r in res["rows"]]
-    assert names[:-1] == [n for n in VARIANTS if n in QUICK] and names[-1].startswith("voxel prior")  # untrained: not shown
+    order = [n for n in VARIANTS if n in QUICK] + [n for n in QUICK if n not in VARIANTS]  # combinations after
+    assert names[:-1] == order and names[-1].startswith("voxel prior")  # untrained variants are not shown
     for row in res["rows"][:-1]:
         assert row[1] == "2" and row[4] == "yes" and row[5] != "—" and row[6] != "—"
         assert row[11] != "—" and row[13] != "—"  # visible mIoU, mIoU with mean-colour images
@@ -54,7 +76,7 @@ def test_bench_train_quick_runs_variants_and_resumes(tmp_path):
     bev = bev_figure(Namespace(runs=tmp_path / "runs"), ["gaussian", "no-such-run"], tmp_path / "bev.png", split="shift")
     assert bev is not None and bev.stat().st_size > 0  # a layout-shift frame's ground truth beside the prediction
     # more steps: finished runs continue from their checkpoints (two of them here; the others are shown at step 2)
-    on = ("gaussian", "recipe-offset")
+    on = ("gaussian", QUICK[-1])
     again = main([*args[:args.index("--variants")], "--variants", ",".join(on), *args[args.index("--variants") + 2:],
                   "--steps", "3"])
     steps = {r[0]: r[1] for r in again["rows"][:-1]}

@@ -197,9 +197,10 @@ def one_frame(tmp_path_factory):
 @pytest.mark.parametrize("shape", ["superquadric", "gaussian"])
 def test_one_frame_is_overfitted(one_frame, shape):
     """A fixed 100 steps from a fixed seed: CPU training is bit-reproducible for a thread count
-    (conftest: 2), so the scores are the same every run. Measured on the 2-core AMD EPYC
-    (2026-12-24): loss ratio 0.190 / 0.189 and IoU 0.629 / 0.647 (superquadric / Gaussian);
-    the thresholds leave a margin for other CPUs and builds."""
+    (conftest: 2 threads, 1 under ``make test``'s two workers), so the scores are the same every
+    run. Measured on the 2-core AMD EPYC (2026-12-25), superquadric / Gaussian: 1 thread loss
+    ratio 0.208 / 0.222, IoU 0.596 / 0.626; 2 threads 0.190 / 0.221, IoU 0.561 / 0.579. The
+    thresholds (0.25, 0.5) leave a margin for other CPUs and builds."""
     from quadtk.metrics import occupancy_metrics
 
     images, l2i, labels = one_frame
