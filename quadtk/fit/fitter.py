@@ -51,6 +51,7 @@ from .auto import fit_auto
 
 
 from ..parallel import select_device
+from .adam import Adam
 from .config import FitConfig
 from .edits import coverage, leave_one_out_worth, mispredicted, reseed, split_halves
 from .init import initialize
@@ -122,10 +123,9 @@ class _Model:
                  "semantics": lr.semantics}
         if cfg.shape == "superquadric":
             rates["eps"] = lr.eps
-        self.opt = torch.optim.Adam([{"params": [self.params[k]], "lr": r} for k, r in rates.items()],
-                                    eps=cfg.optim.adam_eps)
-        steps = max(cfg.optim.iters, 1)
-        self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, lambda i: 0.1 ** min(i / steps, 1.0))
+        self.opt = Adam([{"params": [self.params[k]], "lr": r} for k, r in rates.items()], eps=cfg.optim.adam_eps)
+        self.base_lrs = [g["lr"] for g in self.opt.param_groups]
+        self.steps_done = 0
 
     def _encode(self, sq: Superquadrics) -> dict[str, torch.Tensor]:
         raw = deactivate(sq, self.grid, self.ranges)
@@ -155,8 +155,12 @@ class _Model:
         )
 
     def step(self) -> None:
+        """One Adam step, then the next step's rates: ``lr * 0.1 ** min(i / iters, 1)`` after i steps."""
         self.opt.step()
-        self.sched.step()
+        self.steps_done += 1
+        decay = 0.1 ** min(self.steps_done / max(self.cfg.optim.iters, 1), 1.0)
+        for group, base in zip(self.opt.param_groups, self.base_lrs):
+            group["lr"] = base * decay
 
     def reset_state(self, slots: torch.Tensor) -> None:
         for group in self.opt.param_groups:
@@ -294,7 +298,7 @@ def fit(
             loss = loss_fn(out, prepared, weights=weights, sharpness=1.0 + (loss_cfg.sharpness - 1.0) * ramp)
         else:
             loss = loss_fn(out, prepared)
-        model.opt.zero_grad(set_to_none=True)
+        model.opt.zero_grad()
         loss.backward()
         model.step()
         lv = float(loss.detach())
