@@ -29,7 +29,9 @@ variant's options on top, the same steps and wall budget:
   (design §11.7), at the base rate and three times it; their teacher fits (``quadtk teachers``,
   into ``<data>/teachers-600``) are made first where missing;
 - kept for their options: ``rays-placed`` (432 of the 600 anchors placed on a regular grid of
-  rays, 6 x 12 per camera) and ``recipe-frozen1`` (the trunk's stem and first stage frozen).
+  rays, 6 x 12 per camera) and ``recipe-frozen1`` (the trunk's stem and first stage frozen);
+- combinations: ``a+b`` (any variants joined by ``+``) trains their settings merged in order, a
+  later part's value winning where two set the same key (``recipe-offset+recipe-pull``).
 
 Each variant trains in its own run folder (``--runs``, default ``out/bench_train``) until
 ``--steps`` steps (or only to step ``--stop-step`` of that schedule, so that variants trained on a

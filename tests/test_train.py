@@ -253,10 +253,14 @@ def test_cli_train_eval_predict_and_bad_inputs(small_data, tmp_path):
     bad.write_bytes(ckpt.read_bytes()[:1000])
     foreign = tmp_path / "foreign.pt"
     torch.save({"state_dict": {"w": torch.zeros(1)}}, foreign)
+    early = tmp_path / "early"  # a run folder before its first validation: last.pt, no best.pt yet
+    early.mkdir()
+    (early / "last.pt").write_bytes(ckpt.read_bytes())
     for args, match in [
         (("eval", bad), "truncated or corrupt"),
         (("eval", foreign), "not a quadtk checkpoint"),
         (("eval", tmp_path / "none.pt"), "checkpoint not found"),
+        (("eval", early / "best.pt"), "best.pt is written at the run's first validation"),
         (("train", "--config", tmp_path / "train.toml", "--out", run, "--resume", bad, "--quiet"), "truncated or corrupt"),
         (("train", "--config", tmp_path / "train.toml", "--out", run, "--lr", "1e-3", "--quiet"), "settings differ"),
         (("train", "--data", tmp_path / "missing.pkl", "--out", tmp_path / "run2", "--quiet"), "not found"),
