@@ -1,9 +1,9 @@
 """Adam for the fitter, without ``torch.optim``.
 
 Building a ``torch.optim`` optimiser imports ``torch._dynamo`` (``add_param_group`` is wrapped
-to disable the compiler, and the wrapper imports it on its first call): about 2 s of every fit
-process on the 2-core development CPU, 7 % of ``make fit`` (profile in docs/design.md §9.6). The
-fitter needs none of what ``torch.optim`` adds, so it steps with this class instead. On the CPU it
+to disable the compiler, and the wrapper imports it on its first call): 0.6 s of every fit
+process on the 2-core development CPU (BENCHMARKS.md, the ``make fit`` section; docs/design.md
+§9.2). The fitter needs none of what ``torch.optim`` adds, so it steps with this class instead. On the CPU it
 computes exactly what ``torch.optim.Adam`` (no weight decay, no AMSGrad) computes there — its
 single-tensor path, operation for operation: the same bits (tests/test_fit_adam.py checks it).
 """
