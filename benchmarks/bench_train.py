@@ -349,9 +349,9 @@ def prior_baseline(args, log) -> dict:
     return out
 
 
-def curves(args) -> dict:
-    """Per variant with a curve: ``{"loss": [(step, loss)], "val": [(step, miou, iou)]}``."""
-    return {name: c for name in known_variants(args) if (c := variant_curve(args, name)) is not None}
+def curves(args, names: list[str]) -> dict:
+    """Per named variant with a curve: ``{"loss": [(step, loss)], "val": [(step, miou, iou)]}``."""
+    return {name: c for name in names if (c := variant_curve(args, name)) is not None}
 
 
 def variant_curve(args, name: str) -> dict | None:
@@ -490,8 +490,9 @@ def _scores(ev: dict | None) -> list[str]:
 
 def shown(args, states: dict) -> list[str]:
     """The variants of the table: those named in this call and those with a result or a run folder
-    that has trained (so a table shows its own rows, not every variant ever defined)."""
-    return [n for n in known_variants(args) if n in args.names or states.get(n, {}).get("step")]
+    that has trained (so a table shows its own rows, not every variant ever defined). ``states``:
+    every known variant's standing, in table order (:func:`known_variants`, read once by ``main``)."""
+    return [n for n in states if n in args.names or states[n].get("step")]
 
 
 def report(args, info, states, evals, prior, cmd, curve: dict | None = None) -> tuple[list[list[str]], str]:
@@ -606,7 +607,7 @@ def main(argv=None) -> dict:
             continue
         args_shown.append(a)
     cmd = command_line("benchmarks.bench_train", args_shown, info["threads"])
-    curve = {n: c for n, c in curves(args).items() if n in shown(args, states)}  # the table and the plot: the same
+    curve = curves(args, shown(args, states))  # the table and the plot: the same variants
     rows, md = report(args, info, states, evals, prior, cmd, curve)
     for r in rows:
         console.print(" | ".join(r))

@@ -76,33 +76,43 @@ def fail_on(error: Exception, options=()) -> NoReturn:
 
 class ProgressBar:
     """A rich progress bar — label, bar, done/total, an info text, elapsed and remaining time —
-    or nothing at all when ``quiet``; use as a context manager and call :meth:`update`."""
+    or nothing at all when ``quiet``; use as a context manager and call :meth:`update`. With
+    ``total = 0`` (a count known only once the work starts) the bar appears at the first update,
+    so work that fails before it leaves its one-line error alone on the screen."""
 
     def __init__(self, label: str, total: int, quiet: bool = False):
         self.label, self.total, self.quiet = label, total, quiet
+        self.bar = None
+
+    def _show(self) -> None:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+        self.bar = Progress(TextColumn(self.label), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+                            TimeElapsedColumn(), TimeRemainingColumn(), console=console)
+        self.bar.__enter__()
+        self.task = self.bar.add_task(self.label, total=self.total, info="")
 
     def __enter__(self) -> "ProgressBar":
-        if not self.quiet:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-            self.bar = Progress(TextColumn(self.label), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
-                                TimeElapsedColumn(), TimeRemainingColumn(), console=console)
-            self.bar.__enter__()
-            self.task = self.bar.add_task(self.label, total=self.total, info="")
+        if not self.quiet and self.total:
+            self._show()
         return self
 
     def update(self, completed: int, info: str = "", total: int | None = None) -> None:
         """Show ``completed`` (of ``total`` when given: a count known only once the work starts)."""
         if not self.quiet:
+            if self.bar is None:
+                self._show()
             self.bar.update(self.task, completed=completed, info=info, **({} if total is None else {"total": total}))
 
     def restart(self, total: int, label: str | None = None) -> None:
         """Start over at 0 of ``total`` (a new stage of the same job), optionally relabelled."""
         self.total = total
         if not self.quiet:
+            if self.bar is None:
+                self._show()
             self.bar.reset(self.task, total=total, description=label or self.label)
 
     def __exit__(self, *exc) -> bool:
-        if not self.quiet:
+        if self.bar is not None:
             self.bar.__exit__(*exc)
         return False

@@ -51,11 +51,6 @@ def eval_command(
         fail("--frames must be >= 0", code=2)
     checked(set_threads, threads)
     dev = checked(select_device, device)
-    if not Path(checkpoint).is_file():  # before the progress bar: the error alone on the screen
-        last = Path(checkpoint).with_name("last.pt")
-        hint = (f" (best.pt is written at the run's first validation; {last} is there)"
-                if Path(checkpoint).name == "best.pt" and last.is_file() else "")
-        fail(f"{checkpoint}: checkpoint not found{hint}")
     with ProgressBar("eval", 0, quiet) as bar:
         scored = evaluate_checkpoint(checkpoint, data, split=split, frames=frames, device=dev, visible=visible,
                                      log=console.print, progress=lambda done, total: bar.update(done, total=total),

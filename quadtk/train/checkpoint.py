@@ -110,7 +110,10 @@ def load_checkpoint(path, map_location="cpu") -> dict:
     """Read and check a checkpoint; raises :class:`CheckpointError` (one line) when unusable."""
     p = Path(path)
     if not p.is_file():
-        raise CheckpointError(f"{p}: checkpoint not found")
+        last = p.with_name("last.pt")
+        hint = (f" (best.pt is written at the run's first validation; {last} is there)"
+                if p.name == "best.pt" and last.is_file() else "")
+        raise CheckpointError(f"{p}: checkpoint not found{hint}")
     try:
         data = torch.load(p, map_location=map_location, weights_only=True)
     except Exception as e:  # noqa: BLE001 - any failure to read is a bad file
