@@ -56,6 +56,28 @@ def test_taichi_matches_twin_forward_and_backward(dtype):
         assert err <= limit, f"{name}: max gradient difference {err:.3g} (scale {scale:.3g})"
 
 
+def test_taichi_matches_twin_with_gradient_on_some_voxels_only():
+    """A loss that reads only some voxels (as the fit loss leaves the faint empty ones out):
+    the backward skips the pairs of voxels without upstream gradient, and still equals the twin's
+    (float64), through both the log_free / occupancy path and the class rows."""
+    sq = scene(torch.float64)
+    grads = {}
+    for backend in ("torch", "taichi"):
+        s = requires_grad(sq)
+        out = superquadric_mixture(s, SMALL, backend=backend)
+        gen = torch.Generator().manual_seed(1)
+        keep = torch.rand(out.occupancy.shape, generator=gen) < 0.4  # 60 % of the voxels read nothing
+        w_occ = torch.randn(out.occupancy.shape, generator=gen, dtype=torch.float64) * keep
+        w_cls = torch.randn(out.probs.shape, generator=gen, dtype=torch.float64) * keep[:, None]
+        ((out.occupancy * w_occ).sum() + (out.probs * w_cls).sum()).backward()
+        grads[backend] = {k: v.grad for k, v in s.tensors().items()}
+    for name, ref in grads["torch"].items():
+        scale = ref.abs().max().item()
+        assert scale > 0, f"no gradient reached {name}"
+        err = (grads["taichi"][name] - ref).abs().max().item()
+        assert err <= 1e-9 * scale, f"{name}: max gradient difference {err:.3g} (scale {scale:.3g})"
+
+
 def test_backend_functions_share_signature_and_return(backend):
     """One function per backend: the same arguments, the same (log_free, weight, occupancy,
     index, sem): class distributions only at the voxels with evidence."""

@@ -26,11 +26,15 @@ def coverage(sq: Superquadrics, grid: GridSpec, threshold: float, wrong: torch.T
 
     Both come from the gradient of ``sum_v w(v) * weight(v)`` with respect to the opacities
     (``weight = sum_i a_i q_i``), for ``w = 1`` and ``w = wrong``; call it with gradients enabled.
+    The op runs with the class rows and a zero gradient on them: the kernels a fit has already
+    compiled (a class-free variant would be compiled anew in every process, ~0.9 s on the CPU),
+    and the backward skips the zero rows, so the sums are those of the class-free kernels.
     """
     opacity = sq.opacity.clone().requires_grad_(True)
-    out = superquadric_mixture(sq.replace(opacity=opacity), grid, threshold=threshold, semantics=False, check=False)
-    (mass,) = torch.autograd.grad(out.weight.sum(), opacity, retain_graph=True)
-    (err,) = torch.autograd.grad((out.weight[0] * wrong.to(out.weight)).sum(), opacity)
+    out = superquadric_mixture(sq.replace(opacity=opacity), grid, threshold=threshold, check=False)
+    rows = out.sem.sum() * 0.0 if out.sem is not None and out.sem.requires_grad else 0.0
+    (mass,) = torch.autograd.grad(out.weight.sum() + rows, opacity, retain_graph=True)
+    (err,) = torch.autograd.grad((out.weight[0] * wrong.to(out.weight)).sum() + rows, opacity)
     return mass[0].detach().cpu(), err[0].detach().cpu()
 
 

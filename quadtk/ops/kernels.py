@@ -4,8 +4,9 @@ Forward (``fwd``): one thread per *column chunk* (one (x, y) voxel column, ``ZC`
 tall) walks the primitives binned to its tile (:func:`quadtk.ops.support.bin_tiles`, tiles
 ``tx x ty x ZC``). For each primitive it intersects the column with the oriented support box
 and the ellipsoid bound (:mod:`quadtk.ops.support`) analytically, tests each voxel of that
-range cheaply (box, ellipsoid: no logarithm), evaluates the cut occupancy and accumulates
-``prod(1 - q)``, ``a q`` and ``a q c`` in thread-local arrays (no memory traffic per pair).
+range cheaply (box, ellipsoid: no logarithm), evaluates the cut occupancy of the voxels it reaches and adds it at once to their
+``prod(1 - q)``, ``a q`` and ``a q c`` in thread-local arrays (no memory traffic per pair; only
+the voxels a primitive reaches are touched, so a small primitive costs little).
 At the end it writes the finished outputs of its voxels once: ``log_free``, ``weight``,
 ``occupancy = -expm1(log_free)`` and, where the evidence ``weight`` exceeds ``SEM_EPS``, the
 class distribution ``sem = votes / weight`` into the next free row of a compact buffer, with
@@ -13,19 +14,22 @@ the voxel's flat index beside it (elsewhere it is uniform and nothing is written
 sorts the rows by voxel, so the result does not depend on the order threads finish in, and
 only the rows written take memory). ``log(1 - q)`` is
 accumulated as a product, folded into a logarithm whenever it falls below ``1e-30`` (factors are
-at least ``1 - Q_CAP``, so it never underflows): one logarithm per voxel instead of one per pair.
+at least ``1 - Q_CAP``, so it never underflows): one logarithm per voxel instead of one per pair, none for a voxel no primitive reaches.
 Columns are disjoint and the order of primitives is fixed: results are deterministic.
 On CUDA the same code gives one GPU thread per column chunk.
 
-Backward: ``prep`` turns the upstream gradients of the outputs into per-voxel gradients of the
-sums: ``G`` ``(B, N, 2)`` = ``d/d log_free``, ``d/d weight`` on the whole grid, and ``Gs``
-``(M, C)`` = ``d/d votes`` on the M listed voxels only (``slot`` maps a voxel to its row, -1
-for the others, whose uniform distribution has no gradient); ``bwd`` runs one thread per *work
+Backward: the wrapper turns the upstream gradients of the outputs into per-voxel gradients of
+the sums (:func:`quadtk.ops.taichi_backend.assembly_backward`, vectorised PyTorch): ``G``
+``(B, N, 2)`` = ``d/d log_free``, ``d/d weight`` on the whole grid, and ``Gs`` ``(M, C)`` =
+``d/d votes`` on the M listed voxels only (``slot`` maps a voxel to its row, -1 for the
+others, whose uniform distribution has no gradient); ``bwd`` runs one thread per *work
 item*, a block of x rows and y columns of one primitive's hull (``items``: ``b, p, x0, x1, y0,
 y1``; :func:`quadtk.ops.taichi_backend.work_items` cuts large hulls into items of similar size,
 so one large primitive is not one long serial thread). A thread re-evaluates its pairs column by
 column, accumulates the gradients of the primitive's attributes in registers and stores them once
-into the item's row; the rows of a primitive are summed afterwards (``index_add_``: in a fixed
+into the item's row (voxels without upstream gradient are skipped before any logarithm: a fit's
+loss leaves the faint empty voxels out, and the wrapper unlists the class rows whose gradient is
+zero); the rows of a primitive are summed afterwards (``index_add_``: in a fixed
 order on the CPU, deterministic; with atomics on CUDA). Without an upstream
 gradient on the class distributions the class part is compiled out (no 17 reads per pair).
 
@@ -68,10 +72,10 @@ def launch_shape(arch: str) -> tuple[int, int]:
 
 @lru_cache(maxsize=None)
 def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int = 2):
-    """Build ``(fwd, prep, bwd)`` for ``dtype_name`` ("f32"/"f64") and ``num_classes`` (0 = none),
+    """Build ``(fwd, bwd)`` for ``dtype_name`` ("f32"/"f64") and ``num_classes`` (0 = none),
     with ``block_fwd`` / ``block_bwd`` threads per block (:func:`launch_shape`).
 
-    ``prep`` and ``bwd`` are dicts keyed by ``sem_grad`` (whether ``probs`` has a gradient).
+    ``bwd`` is a dict keyed by ``sem_grad`` (whether ``probs`` has a gradient).
     """
     import taichi as ti
 
@@ -212,37 +216,35 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
                     if ranges[b, p, 0] <= ix and ix <= ranges[b, p, 1] and ranges[b, p, 2] <= iy and iy <= ranges[b, p, 3]:
                         m, R, ls, e, w, e1, e2, a = load(tab, b, p)
                         av, r, lo, hi = column(m, R, e, w, x, y, oz, vz, ti.max(bz, ranges[b, p, 4]), ti.min(zt, ranges[b, p, 5]))
-                        qv = ti.Vector.zero(dt, ZC)  # this primitive's cut occupancy along the chunk
-                        hit = False
-                        for iz in range(lo, hi + 1):
-                            t = av + r * (oz + (iz + 0.5) * vz)
-                            if inside(t, e, w):
-                                _, _, _, _, _, g, h = shape_terms(t, ls, e1, e2, floor, level)
-                                qc = (ti.exp(-0.5 * (g + h)) - tau) * inv
-                                if g + h < level and qc > 0:
-                                    qv[iz - bz] = qc
-                                    hit = True
-                        if hit:
-                            # static indices from here (vectorisable); a zero q changes nothing:
-                            # the factor 1 - 0 and the terms a * 0 are exact
+                        if lo <= hi:
                             cp = ti.Vector.zero(dt, CV)
                             for c in ti.static(range(C)):
                                 cp[c] = sem[b, p, c]
-                            for k in ti.static(range(ZC)):
-                                pk = pr[k] * (1.0 - ti.min(qv[k], cap))
-                                if pk < _FOLD:
-                                    lf[k] += ti.log(pk)
-                                    pk = 1.0
-                                pr[k] = pk
-                                aq = a * qv[k]
-                                wt[k] += aq
-                                for c in ti.static(range(C)):
-                                    vt[k, c] += aq * cp[c]
+                            for iz in range(lo, hi + 1):
+                                t = av + r * (oz + (iz + 0.5) * vz)
+                                if inside(t, e, w):
+                                    _, _, _, _, _, g, h = shape_terms(t, ls, e1, e2, floor, level)
+                                    qc = (ti.exp(-0.5 * (g + h)) - tau) * inv
+                                    if g + h < level and qc > 0:
+                                        k = iz - bz
+                                        pk = pr[k] * (1.0 - ti.min(qc, cap))
+                                        if pk < _FOLD:
+                                            lf[k] += ti.log(pk)
+                                            pk = 1.0
+                                        pr[k] = pk
+                                        aq = a * qc
+                                        wt[k] += aq
+                                        for c in ti.static(range(C)):
+                                            vt[k, c] += aq * cp[c]
                 n_listed = 0
                 for k in range(zt - bz + 1):
                     n = (ix * Y + iy) * Z + bz + k
-                    L = lf[k] + ti.log(pr[k])
-                    o = -expm1_(L)
+                    L = lf[k]
+                    if pr[k] < 1.0:  # a voxel no primitive reached costs no logarithm
+                        L += ti.log(pr[k])
+                    o = ti.cast(0.0, dt)
+                    if L < 0.0:
+                        o = -expm1_(L)
                     log_free[b, n] = L
                     weight[b, n] = wt[k]
                     occ[b, n] = o
@@ -259,32 +261,6 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
                                 for c in ti.static(range(C)):
                                     sem_out[s, c] = vt[k, c] / W
                                 s += 1
-
-    def make_prep(sem_grad: bool):
-        @ti.kernel
-        def prep(
-            log_free: nd(2), weight: nd(2), sem: nd(2), index: nd(1, ti.i32),
-            g_log_free: nd(2), g_weight: nd(2), g_occ: nd(2), g_sem: nd(2), G: nd(3), Gs: nd(2),
-        ):
-            """Backward of the per-voxel assembly: ``G = [dL/dlog_free, dL/dweight]`` on the grid
-            and ``Gs = dL/dvotes`` on the listed voxels (``sem = votes / weight`` there)."""
-            for b, n in ti.ndrange(log_free.shape[0], log_free.shape[1]):
-                G[b, n, 0] = g_log_free[b, n] - g_occ[b, n] * ti.exp(log_free[b, n])  # occ = -expm1(log_free)
-                G[b, n, 1] = g_weight[b, n]
-            if ti.static(sem_grad):
-                N = log_free.shape[1]
-                for m in range(index.shape[0]):
-                    b = index[m] // N
-                    n = index[m] % N
-                    inv_w = 1.0 / weight[b, n]  # listed voxels have weight > SEM_EPS
-                    gw = ti.cast(0.0, dt)
-                    for c in ti.static(range(C)):
-                        gv = g_sem[m, c] * inv_w  # d/dvotes_c of sem_c = votes_c / weight
-                        Gs[m, c] = gv
-                        gw -= gv * sem[m, c]
-                    G[b, n, 1] += gw
-
-        return prep
 
     def make_bwd(sem_grad: bool):
         CG = C if sem_grad else 0
@@ -331,13 +307,17 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
                         for iz in range(lo, hi + 1):
                             zc = oz + (iz + 0.5) * vz
                             t = av + r * zc
-                            if inside(t, e, w):
+                            n = (ix * Y + iy) * Z + iz
+                            # a voxel without upstream gradient (G = 0, no class row) adds nothing
+                            live = (G[b, n, 0] != 0.0) | (G[b, n, 1] != 0.0)
+                            if ti.static(CG > 0):
+                                live = live | (slot[b, n] >= 0)
+                            if live and inside(t, e, w):
                                 u, A, Bv, ex, lse, g, h = shape_terms(t, ls, e1, e2, floor, level)
                                 q = ti.exp(-0.5 * (g + h))
                                 qc = (q - tau) * inv
                                 if g + h < level and qc > 0:
                                     d = ti.Vector([x - m[0], y - m[1], zc - m[2]], dt)
-                                    n = (ix * Y + iy) * Z + iz
                                     gw = G[b, n, 1]
                                     if ti.static(CG > 0):
                                         sl = slot[b, n]
@@ -387,6 +367,5 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
         return bwd
 
     modes = (False, True) if C else (False,)
-    prep = {sg: make_prep(sg) for sg in modes}
     bwd = {sg: make_bwd(sg) for sg in modes}
-    return fwd, prep, bwd
+    return fwd, bwd

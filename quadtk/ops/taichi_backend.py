@@ -99,6 +99,43 @@ def listed_voxels(rows: torch.Tensor, flat: torch.Tensor, count: torch.Tensor, s
     return index, sem_rows, slot_map(index, B * N, torch.int32).reshape(B, N)
 
 
+def assembly_backward(log_free, weight, sem_rows, index, g_log_free, g_weight, g_occ, g_sem_rows):
+    """The backward of the per-voxel assembly (docs/design.md section 6.4), vectorised.
+
+    From the upstream gradients of ``log_free``, ``weight``, ``occupancy = -expm1(log_free)``
+    (``(B, N)`` each, or None) and of the listed voxels' class distributions ``sem = votes /
+    weight`` (``g_sem_rows`` ``(M, C)`` or None; ``index`` ``(M,)`` their flat voxel indices):
+    ``G`` ``(B, N, 2)`` = ``[dL/dlog_free, dL/dweight]`` and ``Gs`` ``(M, C)`` = ``dL/dvotes``
+    (None without ``g_sem_rows``). Whole-grid arithmetic in PyTorch's vector loops: a Taichi
+    loop over the grid's voxels pays a call per voxel on the CPU.
+    """
+    B, N = log_free.shape
+    G = torch.zeros(B, N, 2, dtype=log_free.dtype, device=log_free.device)
+    if g_log_free is not None:
+        G[..., 0] = g_log_free
+    if g_occ is not None:
+        G[..., 0] -= g_occ * torch.exp(log_free)  # d occ / d log_free = -exp(log_free)
+    if g_weight is not None:
+        G[..., 1] = g_weight
+    if g_sem_rows is None:
+        return G, None
+    flat = index.long()
+    Gs = g_sem_rows / weight.reshape(-1).index_select(0, flat)[:, None]  # listed: weight > SEM_EPS
+    G.view(B * N, 2)[:, 1].index_add_(0, flat, -(Gs * sem_rows).sum(1))
+    return G, Gs.contiguous()
+
+
+def _live_slots(slot: torch.Tensor, index: torch.Tensor, Gs: torch.Tensor) -> torch.Tensor:
+    """``slot`` with the listed voxels whose class-row gradient ``Gs`` is zero unlisted (-1), so
+    that the backward skips the pairs of voxels without any upstream gradient."""
+    dead = torch.nonzero(~(Gs != 0).any(1)).reshape(-1)
+    if dead.numel() == 0:
+        return slot
+    out = slot.clone()
+    out.view(-1).index_fill_(0, index.long().index_select(0, dead), -1)
+    return out
+
+
 class _MixtureFunction(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means, rot, log_scales, eps1, eps2, opacity, semantics, plan, tile, arch):
@@ -121,7 +158,7 @@ class _MixtureFunction(torch.autograd.Function):
             dim=-1,
         ).detach().contiguous()
         sem = semantics.detach().contiguous() if C else _dummy(**kw)
-        fwd, _, _ = build(_DTYPES[means.dtype], C, *launch_shape(arch))
+        fwd, _ = build(_DTYPES[means.dtype], C, *launch_shape(arch))
         log_free = torch.empty(B, N, **kw)
         weight = torch.empty(B, N, **kw)
         occ = torch.empty(B, N, **kw)
@@ -166,23 +203,18 @@ class _MixtureFunction(torch.autograd.Function):
         sem_grad = bool(C) and g_sem_rows is not None and M > 0
         g_sem = torch.zeros(B * P, C, **kw) if C else None
         if P and (g_log_free is not None or g_weight is not None or g_occ is not None or sem_grad):
-            zero = lambda g: torch.zeros(B, N, **kw) if g is None else g.contiguous()  # noqa: E731
-            _, prep, bwd = build(_DTYPES[table.dtype], C, *launch_shape(ctx.arch))
-            G = torch.empty(B, N, 2, **kw)
-            Gs = torch.empty(M, C, **kw) if sem_grad else _dummy(**kw)[0]
-            prep[sem_grad](
-                log_free.detach(), weight.detach(), sem_rows.detach() if sem_grad else _dummy(**kw)[0],
-                index if sem_grad else torch.zeros(1, dtype=torch.int32, device=table.device),
-                zero(g_log_free), zero(g_weight), zero(g_occ),
-                g_sem_rows.contiguous() if sem_grad else _dummy(**kw)[0], G, Gs,
-            )
+            _, bwd = build(_DTYPES[table.dtype], C, *launch_shape(ctx.arch))
+            G, Gs = assembly_backward(log_free.detach(), weight.detach(), sem_rows.detach() if sem_grad else None,
+                                      index, g_log_free, g_weight, g_occ, g_sem_rows if sem_grad else None)
+            Gs = Gs if sem_grad else _dummy(**kw)[0]
             X, Y, Z = plan.grid.shape
             items = work_items(plan.ranges, ITEM_VOXELS[ctx.arch])
             if items.shape[0]:
                 W = items.shape[0]
                 part = torch.empty(W, GRAD_WIDTH, **kw)
                 part_sem = torch.empty(W, C, **kw) if sem_grad else _dummy(**kw)[0]
-                slot_k = slot if sem_grad else torch.zeros(1, 1, dtype=torch.int32, device=table.device)
+                slot_k = _live_slots(slot, index, Gs) if sem_grad else torch.zeros(1, 1, dtype=torch.int32,
+                                                                                 device=table.device)
                 bwd[sem_grad](
                     table, sem, plan.ranges, items, G, slot_k, Gs, part, part_sem,
                     *_grid_args(plan), Y, Z, plan.threshold, T_FLOOR, Q_CAP, _level(plan),
