@@ -4,9 +4,10 @@ Forward (``fwd``): one thread per *column chunk* (one (x, y) voxel column, ``ZC`
 tall) walks the primitives binned to its tile (:func:`quadtk.ops.support.bin_tiles`, tiles
 ``tx x ty x ZC``). For each primitive it intersects the column with the oriented support box
 and the ellipsoid bound (:mod:`quadtk.ops.support`) analytically, tests each voxel of that
-range cheaply (box, ellipsoid: no logarithm), evaluates the cut occupancy of the voxels it reaches and adds it at once to their
-``prod(1 - q)``, ``a q`` and ``a q c`` in thread-local arrays (no memory traffic per pair; only
-the voxels a primitive reaches are touched, so a small primitive costs little).
+range cheaply (box, ellipsoid: no logarithm), evaluates the cut occupancy of the voxels it reaches and accumulates ``prod(1 - q)``, ``a q``
+and ``a q c`` in thread-local arrays (no memory traffic per pair): a primitive reaching fewer
+than ``LONG_RANGE`` voxels of the chunk adds its terms to those voxels only, a longer one to all
+``ZC`` with static indices.
 At the end it writes the finished outputs of its voxels once: ``log_free``, ``weight``,
 ``occupancy = -expm1(log_free)`` and, where the evidence ``weight`` exceeds ``SEM_EPS``, the
 class distribution ``sem = votes / weight`` into the next free row of a compact buffer, with
@@ -53,6 +54,11 @@ from .constants import EXP_MAX, SEM_EPS
 TABLE_WIDTH = 24
 GRAD_WIDTH = 21
 ZC = 16  # voxels per column chunk (static: the size of the thread-local accumulators)
+# A primitive whose voxel range in a chunk is shorter than this adds each voxel's terms at once;
+# a longer one computes the chunk's q first and adds all 16 voxels with static indices (faster
+# for the large primitives of a network or a random scene: 643 against 749 ms, and no slower on a
+# fitted scene, one thread, P = 1,600)
+LONG_RANGE = 6
 _FOLD = 1e-30  # the running product of (1 - q) is folded into a logarithm below this
 
 # Threads per block (``ti.loop_config(block_dim=...)``) of the forward and the backward. On the
@@ -171,6 +177,19 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
         return u, A, Bv, ex, lse, g, h
 
     @ti.func
+    def q_cut(av, r, iz, oz, vz, e, w, ls, e1, e2, tau, inv, floor, level):
+        """The cut occupancy ``(q - tau) / (1 - tau)`` of voxel row ``iz`` of a column, 0 where it
+        is outside the box or the ellipsoid or below the threshold."""
+        t = av + r * (oz + (iz + 0.5) * vz)
+        qc = ti.cast(0.0, dt)
+        if inside(t, e, w):
+            _, _, _, _, _, g, h = shape_terms(t, ls, e1, e2, floor, level)
+            qq = (ti.exp(-0.5 * (g + h)) - tau) * inv
+            if g + h < level and qq > 0:
+                qc = qq
+        return qc
+
+    @ti.func
     def expm1_(x):
         r = ti.exp(x) - 1.0
         if ti.abs(x) < 1e-3:
@@ -220,12 +239,11 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
                             cp = ti.Vector.zero(dt, CV)
                             for c in ti.static(range(C)):
                                 cp[c] = sem[b, p, c]
-                            for iz in range(lo, hi + 1):
-                                t = av + r * (oz + (iz + 0.5) * vz)
-                                if inside(t, e, w):
-                                    _, _, _, _, _, g, h = shape_terms(t, ls, e1, e2, floor, level)
-                                    qc = (ti.exp(-0.5 * (g + h)) - tau) * inv
-                                    if g + h < level and qc > 0:
+                            if hi - lo < LONG_RANGE:
+                                # a short range (a small primitive): add each voxel's terms at once
+                                for iz in range(lo, hi + 1):
+                                    qc = q_cut(av, r, iz, oz, vz, e, w, ls, e1, e2, tau, inv, floor, level)
+                                    if qc > 0:
                                         k = iz - bz
                                         pk = pr[k] * (1.0 - ti.min(qc, cap))
                                         if pk < _FOLD:
@@ -236,6 +254,23 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
                                         wt[k] += aq
                                         for c in ti.static(range(C)):
                                             vt[k, c] += aq * cp[c]
+                            else:
+                                # a long range: the q of the chunk first, then the terms of all its
+                                # voxels with static indices (a zero q changes nothing: the factor
+                                # 1 - 0 and the terms a * 0 are exact)
+                                qv = ti.Vector.zero(dt, ZC)
+                                for iz in range(lo, hi + 1):
+                                    qv[iz - bz] = q_cut(av, r, iz, oz, vz, e, w, ls, e1, e2, tau, inv, floor, level)
+                                for k in ti.static(range(ZC)):
+                                    pk = pr[k] * (1.0 - ti.min(qv[k], cap))
+                                    if pk < _FOLD:
+                                        lf[k] += ti.log(pk)
+                                        pk = 1.0
+                                    pr[k] = pk
+                                    aq = a * qv[k]
+                                    wt[k] += aq
+                                    for c in ti.static(range(C)):
+                                        vt[k, c] += aq * cp[c]
                 n_listed = 0
                 for k in range(zt - bz + 1):
                     n = (ix * Y + iy) * Z + bz + k
