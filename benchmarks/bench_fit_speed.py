@@ -12,7 +12,12 @@
    its kernels on a small untimed fit.
 2. **``primitives = "auto"``** on ``--auto-seeds`` (default seed 0): the P it chose, its quality
    and its time.
-3. **Memory and start-up** (current code, a fresh process each): resident memory after
+3. **A fine grid** (``--fine``): ``generate_scene(0)`` on a grid of our own at 0.2 m, 500 x 500 x 40
+   (10 M voxels, the SurroundOcc grid's extent and height), P = ``--fine-p`` (default 1600), every
+   ``FitConfig`` default, in a fresh process (after the same untimed compile fit): fit seconds,
+   IoU, mIoU, iterations and the process's peak RSS — with ``--baseline``, the baseline's first.
+   Minutes per fit: off by default.
+4. **Memory and start-up** (current code, a fresh process each): resident memory after
    ``import quadtk``; which heavy libraries a fit and an export load; peak RSS
    (``ru_maxrss``, runtime included) of a fit at P = ``--rss-p`` (default 12800,
    ``--rss-iters`` iterations).
@@ -77,6 +82,17 @@ if kind == "rss":
     r = fit(labels, grid, FitConfig(primitives=task["p"], optim={"iters": task["iters"]}))
     out.update(peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, iou=r.metrics.iou,
                seconds=r.seconds, after_job=heavy())
+    print(json.dumps(out)); sys.exit(0)
+if kind == "fine":
+    origin, voxel, shape = task["fine_grid"]
+    fine = GridSpec(tuple(origin), voxel, tuple(shape))
+    labels = generate_scene(0, fine)
+    fit(generate_scene(0, grid), grid, FitConfig(primitives=16, optim={"iters": 2}))  # compile, untimed
+    t = time.perf_counter()
+    r = fit(labels, fine, FitConfig(primitives=task["p"], optim=opt) if opt else FitConfig(primitives=task["p"]))
+    out.update(seconds=time.perf_counter() - t, iou=r.metrics.iou, miou=r.metrics.miou, iterations=r.iterations,
+               stopped=getattr(r, "stopped", "iters"), voxels=fine.num_voxels,
+               peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
     print(json.dumps(out)); sys.exit(0)
 # kind == "fits": one untimed warm-up (kernel compilation), then every seed and P
 fit(generate_scene(0, grid), grid, FitConfig(primitives=16, optim={"iters": 2}))
@@ -143,6 +159,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--auto-seeds", default="0", help="seeds fitted with primitives = auto ('' = none)")
     ap.add_argument("--rss-p", type=int, default=12800, help="P of the peak-memory fit")
     ap.add_argument("--rss-iters", type=int, default=20, help="iterations of the peak-memory fit")
+    ap.add_argument("--fine", action="store_true", help="also fit the 0.2 m grid (500x500x40; minutes per fit)")
+    ap.add_argument("--fine-p", type=int, default=1600, help="P of the 0.2 m fit")
     ap.add_argument("--quick", action="store_true", help="smoke test: a 32x32x16 crop, 3 iterations, P 8, small RSS fit")
     ap.add_argument("--no-write", action="store_true", help="do not update BENCHMARKS.md or the results JSON")
     ap.add_argument("--output", type=Path, default=ROOT / "BENCHMARKS.md")
@@ -151,7 +169,7 @@ def main(argv=None) -> dict:
     small = {}
     if args.quick:
         small = {"crop": [[68, 68, 0], [32, 32, 16]], "iters": 3}
-        args.seeds, args.p, args.rss_p, args.rss_iters = "0", "8", 32, 2
+        args.seeds, args.p, args.rss_p, args.rss_iters, args.fine_p = "0", "8", 32, 2, 8
         args.auto_seeds = "" if args.auto_seeds == "0" else args.auto_seeds
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
     ps = [int(p) for p in args.p.split(",") if p.strip()]
@@ -188,6 +206,27 @@ def main(argv=None) -> dict:
     if auto_seeds:
         log("current code: primitives = auto")
         res["auto"] = run_task(ROOT, {"kind": "fits", "seeds": auto_seeds, "ps": ["auto"], **small}, log)
+    if args.fine:
+        # quick: a 16 x 16 x 40 corner of the fine grid (its full height: the ground needs it)
+        fine = [[-50.0, -50.0, -5.0], 0.2, [16, 16, 40] if args.quick else [500, 500, 40]]
+        iters = {"iters": small["iters"]} if small else {}
+        for key, root in ((("fine_before", None),) if args.baseline else ()) + (("fine", ROOT),):
+            if root is None:
+                tree = baseline_tree(args.baseline)
+                try:
+                    log(f"baseline {args.baseline}: the 0.2 m grid")
+                    res[key] = run_task(tree, {"kind": "fine", "fine_grid": fine, "p": args.fine_p, **iters}, log)
+                finally:
+                    subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)],
+                                   capture_output=True)
+                    shutil.rmtree(tree, ignore_errors=True)
+            else:
+                log("current code: the 0.2 m grid")
+                res[key] = run_task(root, {"kind": "fine", "fine_grid": fine, "p": args.fine_p, **iters}, log)
+            r = res[key]
+            if "error" not in r:
+                log(f"  {key}: {r['seconds']:.1f} s, {r['iterations']} iters, IoU {r['iou']:.4f}, "
+                    f"mIoU {r['miou']:.4f}, peak RSS {r['peak_rss_mb']:.0f} MB")
     log("memory and start-up")
     res["import"] = run_task(ROOT, {"kind": "import"}, log)
     res["export"] = run_task(ROOT, {"kind": "export"}, log)
@@ -241,6 +280,17 @@ def write_results(args, res, hdr, rows, every_hdr, every, info, argv) -> None:
                      f"(torch's import is most of it); heavy libraries loaded: {', '.join(imp['after_import']) or 'none'}.")
     if "error" not in exp:
         lines.append(f"- an export (`primitive_meshes`) loads: {', '.join(exp['after_job']) or 'none of ' + ', '.join(HEAVY)}.")
+    for key, label in (("fine_before", f"before ({args.baseline})"), ("fine", "after (this commit)")):
+        r = res.get(key)
+        if r is None:
+            continue
+        if "error" in r:
+            lines.append(f"- the 0.2 m grid, {label}: {r['error']}")
+            continue
+        lines.append(f"- the 0.2 m grid (`generate_scene(0)` on 500x500x40 voxels of 0.2 m, {r['voxels'] / 1e6:.0f} M voxels, "
+                     f"P = {args.fine_p}, `FitConfig` defaults), {label}: fit {r['seconds']:.1f} s, {r['iterations']} "
+                     f"iterations ({r['stopped']}), IoU {r['iou']:.4f}, mIoU {r['miou']:.4f}, peak RSS "
+                     f"{r['peak_rss_mb']:.0f} MB (runtime included).")
     if "error" not in rss:
         lines.append(f"- a fit at P = {args.rss_p} ({args.rss_iters} iterations, seed {(res['seeds'] or [0])[0]}): peak RSS "
                      f"{rss['peak_rss_mb']:.0f} MB (runtime included), {rss['seconds']:.1f} s; it loads "
