@@ -27,7 +27,8 @@ variant's options on top, the same steps and wall budget:
   scored against their first hits, ``ray_head.render``);
 - ``recipe-teacher01`` and ``recipe-lr12-teacher01``: the teacher primitives at weight 0.1
   (design §11.7), at the base rate and three times it; their teacher fits (``quadtk teachers``,
-  into ``<data>/teachers-600``) are made first where missing;
+  into ``<data>/teachers-600``) are made first where missing; ``recipe-lr12``, three times the
+  rate without teachers, is their control;
 - kept for their options: ``rays-placed`` (432 of the 600 anchors placed on a regular grid of
   rays, 6 x 12 per camera) and ``recipe-frozen1`` (the trunk's stem and first stage frozen);
 - combinations: ``a+b`` (any variants joined by ``+``) trains their settings merged in order, a
@@ -134,6 +135,8 @@ VARIANTS = {name: nested_settings({**PAPER, **dotted}) for name, dotted in {
     # and at three times it (the memorisation screen's best pair)
     "recipe-teacher01": {**RECIPE, "teacher.weight": 0.1},
     "recipe-lr12-teacher01": {**RECIPE, "optim.lr": 1.2e-3, "optim.min_lr": 1.2e-4, "teacher.weight": 0.1},
+    # its control: three times the rate without the teachers
+    "recipe-lr12": {**RECIPE, "optim.lr": 1.2e-3, "optim.min_lr": 1.2e-4},
 }.items()}
 QUICK_MODEL = {"image_size": [48, 96], "dim": 16, "ffn_dim": 32, "blocks": 1, "neck": {"channels": 16},
                "anchors": {"num": 40}, "attention": {"groups": 2}, "prune_split": {"k": 6, "extra_blocks": 1},
