@@ -198,8 +198,9 @@ def one_frame(tmp_path_factory):
 def test_one_frame_is_overfitted(one_frame, shape):
     """A fixed 100 steps from a fixed seed: CPU training is bit-reproducible for a thread count
     (conftest: 2 threads, 1 under ``make test``'s two workers), so the scores are the same every
-    run. Measured on the 2-core AMD EPYC (2026-12-25), superquadric / Gaussian: 1 thread loss
-    ratio 0.208 / 0.222, IoU 0.596 / 0.626; 2 threads 0.190 / 0.221, IoU 0.561 / 0.579. The
+    run. Measured on the 2-core AMD EPYC (2026-12-25, the mixture kernels of 3a5bc81),
+    superquadric / Gaussian: 1 thread loss ratio 0.213 / 0.208, IoU 0.550 / 0.634; 2 threads
+    0.184 / 0.231, IoU 0.614 / 0.588. The
     thresholds (0.25, 0.5) leave a margin for other CPUs and builds."""
     from quadtk.metrics import occupancy_metrics
 
