@@ -29,6 +29,7 @@ BENCHMARKS.md; the raw figures to ``benchmarks/results/bench_fit_speed.json``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as _dt
 import json
 import os
@@ -133,12 +134,17 @@ def run_task(root: Path, task: dict, log) -> dict:
     return json.loads(out[-1])
 
 
-def baseline_tree(rev: str) -> Path:
-    """A detached worktree of ``rev`` in a temporary folder (removed by the caller)."""
+@contextlib.contextmanager
+def baseline_tree(rev: str):
+    """A detached worktree of ``rev`` in a temporary folder, removed on leaving."""
     path = Path(tempfile.mkdtemp(prefix=f"quadtk-{rev[:10]}-"))
-    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(path), rev], check=True,
-                   capture_output=True)
-    return path
+    try:
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(path), rev], check=True,
+                       capture_output=True)
+        yield path
+    finally:
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(path)], capture_output=True)
+        shutil.rmtree(path, ignore_errors=True)
 
 
 def summary_rows(rows: list[dict], label: str) -> list[list[str]]:
@@ -182,8 +188,7 @@ def main(argv=None) -> dict:
     if args.baseline:
         # before and after take turns, one scene at a time (each in a fresh process): a machine
         # whose speed drifts during the run slows both columns alike
-        tree = baseline_tree(args.baseline)
-        try:
+        with baseline_tree(args.baseline) as tree:
             log(f"baseline {args.baseline} in {tree}, taking turns with the current code")
             for seed in seeds:
                 for key, root in (("before", tree), ("after", ROOT)):
@@ -194,9 +199,6 @@ def main(argv=None) -> dict:
                     merged["rows"] += part.get("rows", [])
                     merged["quadtk"] = part.get("quadtk", "?")
             log(f"  (baseline imported quadtk from {res['before'].get('quadtk', '?')})")
-        finally:
-            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], capture_output=True)
-            shutil.rmtree(tree, ignore_errors=True)
         for key in ("before", "after"):
             if "error" in res[key]:
                 res[key] = {"error": res[key]["error"]}
@@ -210,19 +212,14 @@ def main(argv=None) -> dict:
         # quick: a 16 x 16 x 40 corner of the fine grid (its full height: the ground needs it)
         fine = [[-50.0, -50.0, -5.0], 0.2, [16, 16, 40] if args.quick else [500, 500, 40]]
         iters = {"iters": small["iters"]} if small else {}
-        for key, root in ((("fine_before", None),) if args.baseline else ()) + (("fine", ROOT),):
-            if root is None:
-                tree = baseline_tree(args.baseline)
-                try:
-                    log(f"baseline {args.baseline}: the 0.2 m grid")
-                    res[key] = run_task(tree, {"kind": "fine", "fine_grid": fine, "p": args.fine_p, **iters}, log)
-                finally:
-                    subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)],
-                                   capture_output=True)
-                    shutil.rmtree(tree, ignore_errors=True)
-            else:
-                log("current code: the 0.2 m grid")
-                res[key] = run_task(root, {"kind": "fine", "fine_grid": fine, "p": args.fine_p, **iters}, log)
+        task = {"kind": "fine", "fine_grid": fine, "p": args.fine_p, **iters}
+        if args.baseline:
+            with baseline_tree(args.baseline) as tree:
+                log(f"baseline {args.baseline}: the 0.2 m grid")
+                res["fine_before"] = run_task(tree, task, log)
+        log("current code: the 0.2 m grid")
+        res["fine"] = run_task(ROOT, task, log)
+        for key in ("fine_before", "fine") if args.baseline else ("fine",):
             r = res[key]
             if "error" not in r:
                 log(f"  {key}: {r['seconds']:.1f} s, {r['iterations']} iters, IoU {r['iou']:.4f}, "
