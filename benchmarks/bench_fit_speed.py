@@ -43,6 +43,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as `quadtk fit` (cli/_common.py: fitter_process)
 import benchmarks._env  # noqa: E402,F401
 from benchmarks._report import command_line, machine, machine_line, markers, rich_table, write_section  # noqa: E402
 

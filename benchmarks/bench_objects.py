@@ -48,6 +48,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as `quadtk fit` (cli/_common.py: fitter_process)
 import benchmarks._env  # noqa: E402, F401  (thread and Taichi defaults, before torch)
 
 import numpy as np  # noqa: E402

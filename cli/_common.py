@@ -4,6 +4,8 @@
 from __future__ import annotations
 
 import json
+import os
+import sys
 from typing import Callable, NoReturn, TypeVar
 
 import typer
@@ -18,6 +20,18 @@ SCENE_FILE_HELP = "Primitives file (.json, or quadtk.io.primitives) or voxel gri
 #: that exists or a folder that does not): the library raises them with a one-line message, and
 #: that message is the whole report (:func:`user_message`: the option that gets past it added).
 USER_ERRORS = (ValueError, OSError)
+
+
+def fitter_process() -> None:
+    """For the commands that fit (``fit``, ``teachers``), before they import torch: OpenMP's idle
+    workers sleep instead of spinning (``OMP_WAIT_POLICY=PASSIVE``, unless the environment sets a
+    policy). The fitter alternates short torch operations with Taichi kernels, and torch's
+    workers, spinning for the next operation, take cores from Taichi's threads: the built-in
+    scene's fit took 18.5-18.7 s with spinning workers and 16.3-16.5 s without (2 threads, in
+    turns, the same bits). Training is the other way round (mostly torch: 7 % slower a step with
+    sleeping workers), so ``train`` keeps OpenMP's default. Too late once torch is imported."""
+    if "torch" not in sys.modules:
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 def fail(message, code: int = 1) -> NoReturn:

@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from ._common import PRINT_CONFIG_HELP, ProgressBar, checked, console, fail, print_config
+from ._common import PRINT_CONFIG_HELP, ProgressBar, checked, console, fail, fitter_process, print_config
 
 HELP = (
     "Fit semantic superquadrics to ground-truth voxel occupancy.\n\n"
@@ -45,6 +45,7 @@ def fit_command(
     print_settings: Annotated[bool, typer.Option("--print-config", help=PRINT_CONFIG_HELP)] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar or table.")] = False,
 ) -> None:
+    fitter_process()  # before torch: OpenMP workers that sleep when idle
     from quadtk.core.device import resolve_device
     from quadtk.fit import FitConfig
     from quadtk.fit.run import FitInput, builtin_scene, fit_one

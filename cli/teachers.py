@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from ._common import ProgressBar, checked, console, fail
+from ._common import ProgressBar, checked, console, fail, fitter_process
 
 HELP = (
     "Fit the teacher primitives of a training set: each frame's ground truth, fitted (quadtk fit) with "
@@ -39,6 +39,7 @@ def teachers_command(
     threads: Annotated[Optional[int], typer.Option(help="CPU threads (default QUADTK_THREADS or all cores; 0 = all cores).")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
+    fitter_process()  # before torch: OpenMP workers that sleep when idle
     from quadtk.ops.runtime import set_threads
     from quadtk.parallel import parse_shard
     from quadtk.train import open_dataset, resolve_splits

@@ -246,3 +246,31 @@ def test_cli_fit_bad_numbers_exit_2_before_reading_the_grid(args, tmp_path):
     assert res.exit_code == 2, res.output
     assert res.output.startswith("error:") and len(res.output.strip().splitlines()) == 1, res.output
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("preset", [None, "ACTIVE"])
+def test_fitter_processes_let_idle_openmp_workers_sleep_unless_told_otherwise(preset):
+    """``quadtk fit`` and ``teachers`` set OMP_WAIT_POLICY=PASSIVE before torch loads (spinning
+    torch workers take cores from Taichi's threads); a policy in the environment wins, and once
+    torch is imported nothing changes (the policy is read when OpenMP starts)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = ("import os, sys; import quadtk_cli._common as c; c.fitter_process(); a = os.environ.get('OMP_WAIT_POLICY');"
+            "os.environ.pop('OMP_WAIT_POLICY', None) if a == 'PASSIVE' else None; import torch; c.fitter_process();"
+            "print(a, os.environ.get('OMP_WAIT_POLICY'))")
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    if preset:
+        env["OMP_WAIT_POLICY"] = preset
+    cli_parent = Path(__file__).resolve().parents[1]
+    loader = (f"import importlib.util, sys; s = importlib.util.spec_from_file_location('quadtk_cli', "
+              f"{str(cli_parent / 'cli' / '__init__.py')!r}, submodule_search_locations=[{str(cli_parent / 'cli')!r}]);"
+              "m = importlib.util.module_from_spec(s); sys.modules['quadtk_cli'] = m; s.loader.exec_module(m);")
+    out = subprocess.run([sys.executable, "-c", loader + code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    before, after = out.stdout.split()
+    if preset:
+        assert (before, after) == (preset, preset)
+    else:  # set while torch was absent; unset and left alone once torch is loaded
+        assert (before, after) == ("PASSIVE", "None")
