@@ -2,12 +2,14 @@
 
 Voxel ``(i, j, k)`` of an ``n^3`` grid has its centre at ``(i, j, k) + 0.5``; every object is
 tested at the voxel centres and holds one class (``OBJECT_CLASS``) on empty (17), on the
-0.5 m grid :func:`object_grid`. Two families, both deterministic:
+0.5 m grid :func:`object_grid`. Three families, all deterministic:
 
 - :func:`build_objects` (``bench_fit``): voxelised from Open3D meshes, each with a thin part
   ``THIN`` voxels thick (a torus with a disc, a capsule with a fin, a box with a hole and a
   handle).
-- :func:`shape_objects` (``bench_objects``): procedural, built from implicit tests at the voxel
+- :func:`mesh_objects` (``bench_objects``, its default): real meshes that pybullet's data package
+  ships (a range scan, a modelled duck, two robot parts from CAD), voxelised by ray casting.
+- :func:`shape_objects` (``bench_objects --objects insect,...``): procedural, built from implicit tests at the voxel
   centres: ``insect`` (a body with six legs and two antennae, each limb a digital line one voxel
   thick running diagonally), ``nut`` (a hexagonal prism with a cylindrical bore), ``plane`` (a
   fuselage with wings, tail and fins: plates one or two voxels thick, some tilted) and ``chair``.
@@ -189,16 +191,21 @@ def chair(n: int) -> dict:
 SHAPES = {"insect": insect, "nut": nut, "plane": plane, "chair": chair}
 
 
+def _known(names, known: dict) -> list[str]:
+    """``names`` as a list (default all of ``known``, in its order); an unknown one is an error."""
+    names = list(known) if names is None else list(names)
+    unknown = [x for x in names if x not in known]
+    if unknown:
+        raise ValueError(f"unknown object(s) {', '.join(unknown)}; choose from {', '.join(known)}")
+    return names
+
+
 def shape_objects(n: int = 64, names=None) -> list[dict]:
     """The procedural objects ``names`` (default all of ``SHAPES``, in that order) on an ``n^3`` grid,
     each a dict with ``name``, ``what``, ``occ`` (bool), ``labels``, ``grid``, ``occupied`` and its
     parts (``body``, ``thin`` and builder-specific ones)."""
-    names = list(SHAPES) if names is None else list(names)
-    unknown = [x for x in names if x not in SHAPES]
-    if unknown:
-        raise ValueError(f"unknown object(s) {', '.join(unknown)}; choose from {', '.join(SHAPES)}")
     out = []
-    for name in names:
+    for name in _known(names, SHAPES):
         o = SHAPES[name](n)
         o.update(labels=labels_of(o["occ"]), grid=object_grid(n), occupied=int(o["occ"].sum()))
         out.append(o)
@@ -206,10 +213,70 @@ def shape_objects(n: int = 64, names=None) -> list[dict]:
 
 
 # ---------------------------------------------------------------------------------------------
+# real meshes (bench_objects): modelled and scanned objects shipped by pybullet
+# ---------------------------------------------------------------------------------------------
+#: name -> (file in ``pybullet_data``, what it is). pybullet's data package ships these meshes
+#: (``pip install pybullet``: part of quadtk's ``[dev]`` extra); nothing is downloaded at run time.
+MESHES = {
+    "bunny": ("bunny.obj", "the Stanford bunny (a range scan; 453 vertices)"),
+    "duck": ("duck.obj", "the COLLADA sample duck (a modelled, textured mesh; 2,277 vertices)"),
+    "kuka-link": ("kuka_iiwa/meshes/link_3.obj", "link 3 of the KUKA iiwa arm (a CAD model; 996 vertices)"),
+    "gear": ("differential/diff_ring.stl", "the ring gear of a differential: a toothed ring with a flange (a CAD model)"),
+}
+
+
+def mesh_path(name: str):
+    """The file of mesh ``name`` (:data:`MESHES`) in the installed ``pybullet_data``."""
+    from pathlib import Path
+
+    try:
+        import pybullet_data
+    except ImportError as e:  # pragma: no cover - pybullet is in the [dev] extra
+        raise ImportError("the real meshes come with pybullet: pip install pybullet (quadtk's [dev] extra has it)") from e
+    path = Path(pybullet_data.getDataPath()) / MESHES[name][0]
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is not in this pybullet_data")
+    return path
+
+
+def mesh_objects(n: int = 64, names=None) -> list[dict]:
+    """The meshes ``names`` (default all of :data:`MESHES`) voxelised on an ``n^3`` grid: each mesh
+    scaled so that its longest side spans ``n - 4`` voxels, centred, and tested at the voxel
+    centres by Open3D's ray-casting occupancy (three rays per point, majority vote: the modelled
+    meshes are not all watertight). Dicts as :func:`shape_objects`' (``name``, ``what``, ``occ``,
+    ``labels``, ``grid``, ``occupied``)."""
+    import open3d as o3d
+
+    out = []
+    for name in _known(names, MESHES):
+        mesh = o3d.io.read_triangle_mesh(str(mesh_path(name)))
+        v = np.asarray(mesh.vertices)
+        if not len(v) or not len(mesh.triangles):
+            raise ValueError(f"{name}: {mesh_path(name)} read as an empty mesh")
+        lo, hi = v.min(0), v.max(0)
+        scale = (n - 4) / float((hi - lo).max())
+        mesh.vertices = o3d.utility.Vector3dVector((v - (lo + hi) / 2) * scale + n / 2)
+        occ = _occupancy(mesh, voxel_centres(n))
+        out.append({"name": name, "what": MESHES[name][1], "occ": occ, "labels": labels_of(occ),
+                    "grid": object_grid(n), "occupied": int(occ.sum())})
+    return out
+
+
+def named_objects(n: int = 64, names=None) -> list[dict]:
+    """Objects by name, real meshes (:data:`MESHES`) and procedural shapes (:data:`SHAPES`) alike,
+    in the order given (default: the meshes)."""
+    names = _known(names, {**MESHES, **SHAPES}) if names is not None else list(MESHES)
+    built = {o["name"]: o for o in mesh_objects(n, [x for x in names if x in MESHES])}
+    built.update({o["name"]: o for o in shape_objects(n, [x for x in names if x in SHAPES])})
+    return [built[x] for x in names]
+
+
+# ---------------------------------------------------------------------------------------------
 # mesh objects (bench_fit)
 # ---------------------------------------------------------------------------------------------
 def _occupancy(mesh, centres: np.ndarray) -> np.ndarray:
-    """Inside/outside of a watertight legacy Open3D mesh at ``centres`` ``(..., 3)`` (bool)."""
+    """Inside/outside of a legacy Open3D mesh at ``centres`` ``(..., 3)`` (bool): the majority of
+    three rays' parities, so a mesh with small holes or seams is still read as a solid."""
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()

@@ -4,9 +4,10 @@
     QUADTK_THREADS=2 .venv/bin/python -m benchmarks.bench_objects --mps DIR --mps-python /work/scratch/mps-venv/bin/python
 
 ``DIR`` holds ``MPS.py`` of the Python port of Marching-Primitives (FisherYuuri/Marching-Primitives-Python,
-with its ``utils.py``); it is not part of quadtk. Side by side, in one run, on each procedural
-object of ``benchmarks/_objects.py`` (``--objects``, default all: insect, nut, plane, chair) on an
-``--size``^3 grid (default 64, 0.5 m voxels, one class):
+with its ``utils.py``); it is not part of quadtk. Side by side, in one run, on each object of
+``benchmarks/_objects.py`` (``--objects``; default the real meshes of :data:`~benchmarks._objects.MESHES`,
+shipped in pybullet's data package: bunny, duck, kuka-link, gear; the procedural insect, nut, plane and
+chair on request) on an ``--size``^3 grid (default 64, 0.5 m voxels, one class):
 
 1. **MPS**: ``benchmarks/_mps_driver.py`` run by ``--mps-python`` in a subprocess (one BLAS
    thread: OMP/OPENBLAS/MKL_NUM_THREADS=1) calls ``mps()`` unmodified on the truncated SDF of the
@@ -57,7 +58,7 @@ from quadtk.export.mesh import inside_outside  # noqa: E402
 from quadtk.fit import FitConfig  # noqa: E402
 from quadtk.io.atomic import atomic_path  # noqa: E402
 
-from benchmarks._objects import SHAPES, labels_of, shape_objects  # noqa: E402
+from benchmarks._objects import MESHES, SHAPES, labels_of, named_objects  # noqa: E402
 from benchmarks._report import (command_line, loadavg, machine, machine_line, markers, rich_table,  # noqa: E402
                                 write_section)
 from benchmarks.bench_fit import _f, _log, _md, run_fit  # noqa: E402
@@ -179,7 +180,7 @@ def _fit_row(o: dict, P: int, args) -> dict:
 
 
 def bench(args, console) -> dict:
-    objects = shape_objects(args.size, args.objects)
+    objects = named_objects(args.size, args.objects)
     skipped = mps_status(args.mps)
     out = {"size": args.size, "iters": args.iters, "scale_max": args.scale_max, "p": args.p, "mps_skipped": skipped,
            "mps_sdf": args.mps_sdf, "objects": [{k: o[k] for k in ("name", "what", "occupied")} for o in objects], "mps": {}, "rows": []}
@@ -242,7 +243,9 @@ def section(res: dict, T, meta: dict) -> str:
          f"Threads: MPS 1 BLAS thread (OMP/OPENBLAS/MKL_NUM_THREADS=1, one process); quadtk "
          f"{meta['machine']['threads']} (`QUADTK_THREADS`, torch and Taichi).", "",
          f"Command: `{meta['command']}`", "",
-         f"Settings: {n}³ binary grids (0.5 m voxels, one class) of the procedural objects of `benchmarks/_objects.py`. "
+         f"Settings: {n}³ binary grids (0.5 m voxels, one class) of the objects below (`benchmarks/_objects.py`: real "
+         "meshes shipped in pybullet's data package, scaled so that their longest side spans n - 4 voxels and voxelised "
+         "at the voxel centres by Open3D's ray-casting occupancy, three rays a point; or procedural shapes). "
          "MPS: the Python port of Marching-Primitives (FisherYuuri/Marching-Primitives-Python), `mps()` with its default "
          "parameters, run unmodified by `benchmarks/_mps_driver.py` on the truncated SDF of the binary grid (signed "
          f"Euclidean distance {SDF_TEXT[res['mps_sdf']]}, negative inside, on MPS's normalised grid [-1, 1]³ as its "
@@ -304,7 +307,8 @@ def picture(res: dict, objects: list[dict], path: Path, console) -> None:
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--size", type=int, default=64, help="grid size n (n^3 voxels)")
-    ap.add_argument("--objects", default=",".join(SHAPES), help=f"comma-separated subset of {', '.join(SHAPES)}")
+    ap.add_argument("--objects", default=",".join(MESHES),
+                    help=f"comma-separated objects: real meshes {', '.join(MESHES)} (the default), procedural {', '.join(SHAPES)}")
     ap.add_argument("--iters", type=int, default=None, help="quadtk iterations at most (default FitConfig's)")
     ap.add_argument("--p", type=int, default=None, help="quadtk's budget (default: MPS's primitive count)")
     ap.add_argument("--insect-p", default="16", help="also fit the thin-limbed object at these budgets (comma-separated)")
@@ -331,9 +335,9 @@ def main(argv=None) -> dict:
     if args.iters < 1 or (args.p is not None and args.p < 1) or args.mps_timeout <= 0:
         ap.error("--iters, --p and --mps-timeout must be positive")
     args.objects = [x.strip() for x in args.objects.split(",") if x.strip()]
-    unknown = [x for x in args.objects if x not in SHAPES]
+    unknown = [x for x in args.objects if x not in SHAPES and x not in MESHES]
     if unknown or not args.objects:
-        ap.error(f"--objects: unknown {', '.join(unknown) or '(none given)'}; choose from {', '.join(SHAPES)}")
+        ap.error(f"--objects: unknown {', '.join(unknown) or '(none given)'}; choose from {', '.join([*MESHES, *SHAPES])}")
     try:
         args.insect_p = [int(p) for p in args.insect_p.split(",") if p.strip()]
     except ValueError:
@@ -364,7 +368,7 @@ def main(argv=None) -> dict:
     console.print(rich_table(f"objects {args.size}³: MPS vs quadtk", *T))
     text = section(res, T, meta)
     if args.picture:
-        picture(res, shape_objects(args.size, args.objects), args.picture, console)
+        picture(res, named_objects(args.size, args.objects), args.picture, console)
     if not args.no_write:
         write_section(args.output, "bench_objects", text)
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from benchmarks import bench_objects
-from benchmarks._objects import dilate, shape_objects
+from benchmarks._objects import MESHES, dilate, mesh_objects, named_objects, shape_objects
 from quadtk.core import superquadric_volume
 
 
@@ -20,18 +20,47 @@ def test_bench_objects_quick_without_mps(tmp_path):
     r = res["results"]
     assert r["mps_skipped"].startswith("MPS skipped") and r["mps"] == {}
     names = [row["object"] for row in r["rows"]]
-    assert names == ["insect", "insect", "nut", "plane", "chair"]  # the thin-limbed one also at P = 16
-    assert [row["P"] for row in r["rows"]] == [bench_objects.FALLBACK_P, 16] + [bench_objects.FALLBACK_P] * 3
+    assert names == list(MESHES)  # the real meshes by default
+    assert [row["P"] for row in r["rows"]] == [bench_objects.FALLBACK_P] * len(MESHES)
     for row in r["rows"]:
         assert 0.0 <= row["iou"] <= 1.0 and row["seconds"] > 0 and 1 <= row["iterations"] <= 4
         assert row["iou"] == pytest.approx(row["fit_iou"], abs=1e-6)  # one class: the fit's IoU is the binary IoU
     hdr, rows = res["table"]
-    assert len(rows) == 5 and rows[0][2] == "skipped" and rows[1][2] == "" and len(hdr) == len(rows[0])
+    assert len(rows) == len(MESHES) and rows[0][2] == "skipped" and len(hdr) == len(rows[0])
     md = res["markdown"]
     assert md.startswith(bench_objects.MARK_START) and md.endswith(bench_objects.MARK_END)
     assert "MPS skipped: no MPS.py in" in md and "1 BLAS thread" in md
     assert not out.exists() and not js.exists()
     json.dumps(bench_objects.raw(r, res["meta"]))  # the raw results are JSON
+
+
+def test_bench_objects_quick_procedural_objects_and_the_thin_one_at_its_own_budget(tmp_path):
+    res = bench_objects.main(["--quick", "--no-write", "--mps", str(tmp_path / "missing"), "--objects", "insect,nut"])
+    rows = res["results"]["rows"]
+    assert [row["object"] for row in rows] == ["insect", "insect", "nut"]  # the thin-limbed one also at P = 16
+    assert [row["P"] for row in rows] == [bench_objects.FALLBACK_P, 16, bench_objects.FALLBACK_P]
+    assert res["table"][1][1][2] == ""  # its second row repeats no MPS cells
+
+
+def test_real_meshes_voxelise_as_solids_inside_their_margin():
+    """Each mesh of pybullet's data is scaled so that its longest side spans n - 4 voxels: a solid
+    with nothing in the two-voxel margin (rays leaking through a hole would fill voxels up to the
+    border), filling its own box partly, the same voxels every time."""
+    n = 32
+    objs = mesh_objects(n)
+    assert [o["name"] for o in objs] == list(MESHES)
+    for o in objs:
+        occ = o["occ"]
+        assert occ.shape == (n, n, n) and o["occupied"] == int(occ.sum()) > 0
+        ijk = np.argwhere(occ)
+        assert ijk.min() >= 1 and ijk.max() <= n - 2, o["name"]  # inside the margin (one voxel of slack)
+        span = ijk.max(0) - ijk.min(0) + 1
+        assert span.max() >= n - 6, o["name"]  # the longest side fills the grid
+        assert 0.05 < occ.sum() / np.prod(span) < 0.95, o["name"]  # a solid, not its box and not a shell
+    again = named_objects(n, ["duck", "insect"])
+    assert np.array_equal(again[0]["occ"], objs[1]["occ"]) and again[1]["name"] == "insect"
+    with pytest.raises(ValueError, match="unknown object"):
+        named_objects(n, ["teapot"])
 
 
 def test_bad_options_are_one_line_errors(tmp_path, capsys):
