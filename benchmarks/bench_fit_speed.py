@@ -271,7 +271,9 @@ def write_results(args, res, hdr, rows, every_hdr, every, info, argv) -> None:
              "Full 200x200x16 grid of `generate_scene(seed)` (seed 0 = the built-in default scene), every `FitConfig` "
              "default; fit s = wall-clock seconds of the `fit()` call (initialisation, iterations, final evaluation), each code version in a "
              "fresh process after an untimed compile fit. 'before' ran the code of the named revision from a temporary "
-             "worktree, with the same interpreter and libraries, in the same run, taking turns with 'after' scene by scene.", ""]
+             "worktree, with the same interpreter and libraries, in the same run, taking turns with 'after' scene by scene; "
+             f"both with OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')} (`quadtk fit`'s choice: "
+             "cli/_common.py, fitter_process), so a before / after is the code's alone.", ""]
     lines += _md(hdr, rows) + ["", "Every fit:", ""] + _md(every_hdr, every) + [""]
     if "error" not in imp:
         lines.append(f"- `import quadtk`: {imp['import_s']:.2f} s, RSS {imp['import_rss_mb']:.0f} MB "
