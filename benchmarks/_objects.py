@@ -249,10 +249,11 @@ def mesh_objects(n: int = 64, names=None) -> list[dict]:
 
     out = []
     for name in _known(names, MESHES):
-        mesh = o3d.io.read_triangle_mesh(str(mesh_path(name)))
+        path = mesh_path(name)
+        mesh = o3d.io.read_triangle_mesh(str(path))
         v = np.asarray(mesh.vertices)
         if not len(v) or not len(mesh.triangles):
-            raise ValueError(f"{name}: {mesh_path(name)} read as an empty mesh")
+            raise ValueError(f"{name}: {path} read as an empty mesh")
         lo, hi = v.min(0), v.max(0)
         scale = (n - 4) / float((hi - lo).max())
         mesh.vertices = o3d.utility.Vector3dVector((v - (lo + hi) / 2) * scale + n / 2)

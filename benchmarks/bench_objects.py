@@ -179,8 +179,7 @@ def _fit_row(o: dict, P: int, args) -> dict:
             "hull_pairs": r["hull_pairs"], "prediction": occ}
 
 
-def bench(args, console) -> dict:
-    objects = named_objects(args.size, args.objects)
+def bench(args, console, objects: list[dict]) -> dict:
     skipped = mps_status(args.mps)
     out = {"size": args.size, "iters": args.iters, "scale_max": args.scale_max, "p": args.p, "mps_skipped": skipped,
            "mps_sdf": args.mps_sdf, "objects": [{k: o[k] for k in ("name", "what", "occupied")} for o in objects], "mps": {}, "rows": []}
@@ -362,13 +361,14 @@ def main(argv=None) -> dict:
     console.print(f"[bold]bench_objects[/bold] on {info['model']} ({info['cores']} cores), quadtk {threads} threads, "
                   f"MPS 1 BLAS thread, load {info['load']}, {meta['date']}")
     t0 = time.perf_counter()
-    res = bench(args, console)
+    objects = named_objects(args.size, args.objects)  # once: the fits and the picture share them
+    res = bench(args, console, objects)
     meta.update(total_s=time.perf_counter() - t0, load_after=loadavg())
     T = table(res)
     console.print(rich_table(f"objects {args.size}³: MPS vs quadtk", *T))
     text = section(res, T, meta)
     if args.picture:
-        picture(res, named_objects(args.size, args.objects), args.picture, console)
+        picture(res, objects, args.picture, console)
     if not args.no_write:
         write_section(args.output, "bench_objects", text)
         args.json.parent.mkdir(parents=True, exist_ok=True)
