@@ -126,7 +126,8 @@ class LossTarget:
     Attributes:
         labels: ``(N,)`` int64 flat labels; valid: ``(N,)`` bool, the voxels that count (not
         noise, inside the mask); occupied: ``(N,)`` bool, valid and not empty; empty: ``(N,)``
-        bool, valid and empty; n_valid: how many voxels count.
+        bool, valid and empty; n_valid: how many voxels count; occupied_index: the flat
+        indices of the occupied voxels (increasing).
     """
 
     labels: torch.Tensor
@@ -134,6 +135,7 @@ class LossTarget:
     occupied: torch.Tensor
     empty: torch.Tensor
     n_valid: int
+    occupied_index: torch.Tensor
 
     @classmethod
     def of(cls, target, mask: torch.Tensor | None = None) -> "LossTarget":
@@ -148,7 +150,8 @@ class LossTarget:
         if mask is not None:
             valid = valid & mask.reshape(-1).bool()
         not_empty = t != EMPTY
-        return cls(t, valid, valid & not_empty, valid & ~not_empty, int(valid.sum()))
+        occupied = valid & not_empty
+        return cls(t, valid, occupied, valid & ~not_empty, int(valid.sum()), torch.nonzero(occupied).reshape(-1))
 
 
 def _per_voxel(out, target, mask: torch.Tensor | None):
@@ -298,25 +301,39 @@ def fit_loss(out, target, mask=None, weights=None, active_above: float = 1e-3, s
     NLL and one per Lovász item (gathered with ``out.prob_of``); the items are picked without
     gradient from the active voxels' class rows (``out.class_rows``).
     """
-    tg, log_free, occ = _per_voxel(out, target, mask)
+    tg = LossTarget.of(target, mask)
     t = tg.labels
-    w = torch.ones(NUM_CLASSES, dtype=occ.dtype, device=occ.device) if weights is None else weights
-    faint = tg.empty & (occ < _active_occupancy(active_above, sharpness))  # the inactive voxels
-    idx = torch.nonzero(tg.valid & ~faint).reshape(-1)
+    # the voxels some primitive reaches; every other one has occupancy 0 and log_free 0
+    touched, lf_t, occ_t, slot = out.touched()
+    dtype, device = occ_t.dtype, occ_t.device
+    w = torch.ones(NUM_CLASSES, dtype=dtype, device=device) if weights is None else weights
+    with torch.no_grad():
+        faint_t = tg.empty.index_select(0, touched) & (occ_t < _active_occupancy(active_above, sharpness))
+        act = torch.nonzero(tg.valid.index_select(0, touched) & ~faint_t).reshape(-1)  # rows of touched
+        occ_i = tg.occupied_index
+        untouched = occ_i.index_select(0, torch.nonzero(slot.index_select(0, occ_i) < 0).reshape(-1))
+    # the active voxels: the touched ones that are occupied in the ground truth or have some
+    # occupancy, then the occupied ones no primitive reaches (occupancy 0: constant terms)
+    idx = torch.cat([touched.index_select(0, act), untouched])
+    zeros = torch.zeros(untouched.numel(), dtype=dtype, device=device)
     # inactive (empty, little occupancy) voxels: -log(1 - p') with p' = sigmoid(k logit p).
-    # Unsharpened that is -log_free, summed exactly; from k >= 2 on p' is below (active_above /
-    # (1 - active_above))^2 ~ 1e-6 per voxel, and they are left out.
+    # Unsharpened that is -log_free, summed exactly (0 where no primitive reaches); from k >= 2 on
+    # p' is below (active_above / (1 - active_above))^2 ~ 1e-6 per voxel, and they are left out.
+    # In between, the voxels no primitive reaches add softplus(k log 1e-12) < 1e-14 each: left out.
     if sharpness < 2.0:
+        fi = torch.nonzero(faint_t).reshape(-1)
+        lf_f = lf_t.index_select(0, fi)
         if sharpness == 1.0:
-            rest = -log_free
+            rest = -lf_f
         else:
-            rest = torch.nn.functional.softplus(sharpness * (torch.log(occ.clamp_min(1e-12)) - log_free))
-        rest_nll = torch.where(faint, rest, 0.0).sum()
+            rest = torch.nn.functional.softplus(sharpness * (torch.log(occ_t.index_select(0, fi).clamp_min(1e-12)) - lf_f))
+        rest_nll = rest.sum()
     else:
         rest_nll = 0.0
+    occ = occ_t  # for the zero-gradient terms below
     ta = t.index_select(0, idx)
-    occ_a = occ.index_select(0, idx)
-    ratio, free = _sharpening(occ_a, log_free.index_select(0, idx), sharpness)
+    occ_a = torch.cat([occ_t.index_select(0, act), zeros])
+    ratio, free = _sharpening(occ_a, torch.cat([lf_t.index_select(0, act), zeros]), sharpness)
 
     def sharpened(m: torch.Tensor | None, c: torch.Tensor) -> torch.Tensor:  # P'_c at active voxels m (None: all)
         pick = (lambda v: v) if m is None else (lambda v: v.index_select(0, m))

@@ -80,6 +80,7 @@ def dense_fit_loss(out, target, mask=None, weights=None, active_above=1e-3, skip
 
 
 def test_fit_loss_equals_its_plain_definition():
+    """On the listed-voxel, the dense and the compact (touched voxels only) forms of the output."""
     from quadtk.ops import MixtureOutput
 
     sq, labels = known_scene()
@@ -95,15 +96,24 @@ def test_fit_loss_equals_its_plain_definition():
         a = fit_loss(out, target, m, weights=w, sharpness=k_sharp)
         b = dense_fit_loss(out, target, m, weights=w, sharpness=k_sharp)
         c = fit_loss(dense, target, m, weights=w, sharpness=k_sharp)  # the dense form of the output
+        comp = superquadric_mixture(sq.replace(**leaves), GRID, compact=True)  # the touched voxels only
+        d = fit_loss(comp, target, m, weights=w, sharpness=k_sharp)
         torch.testing.assert_close(a, b)
         torch.testing.assert_close(c, b)
+        torch.testing.assert_close(d, b)
+        gd = torch.autograd.grad(d, list(leaves.values()), retain_graph=True)
         prepared = LossTarget.of(target, m)  # what a fit passes, made once
         torch.testing.assert_close(fit_loss(out, prepared, weights=w, sharpness=k_sharp), a, rtol=0, atol=0)
         ga = torch.autograd.grad(a, list(leaves.values()), retain_graph=True)
         gb = torch.autograd.grad(b, list(leaves.values()), retain_graph=True)
-        for x, y in zip(ga, gb):
+        for x, y, z in zip(ga, gb, gd):
             assert x.abs().max() > 0
             torch.testing.assert_close(x, y)
+            torch.testing.assert_close(z, y)
+    # both kinds of active voxel were there: touched ones and occupied ones no primitive reaches
+    touched = comp.touched()[0]
+    occupied = torch.nonzero((target.reshape(-1) != EMPTY) & (target.reshape(-1) != 0)).reshape(-1)
+    assert 0 < int(torch.isin(occupied, touched).sum()) < occupied.numel()
 
 
 def test_float32_items_sort_like_the_float64_ones():

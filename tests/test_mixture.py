@@ -105,7 +105,7 @@ def test_backend_functions_share_signature_and_return(backend):
     assert fn(*args, None, plan)[3] is None and fn(*args, None, plan)[4] is None
 
 
-def test_compact_and_dense_outputs_agree(backend):
+def test_listed_and_dense_outputs_agree(backend):
     """probs_at / prob_of / labels / select of the listed-voxel form equal the dense layout."""
     from quadtk.ops import MixtureOutput
 
@@ -133,6 +133,75 @@ def test_compact_and_dense_outputs_agree(backend):
 
     labels = torch.tensor([[4, 17]])
     assert torch.isfinite(head_loss(lone, labels)) and torch.isfinite(fit_loss(lone, labels))
+
+
+def _faint_scene(dtype):
+    """A batch of two with three primitives of opacity 1e-12 (voxels reached with weight <=
+    SEM_EPS: touched, with the uniform distribution) and one outside the grid."""
+    sq = scene(dtype, P=10)
+    opacity = sq.opacity.clone()
+    opacity[:, :3] = 1e-12
+    means = sq.means.clone()
+    means[1, 9] = torch.tensor([40.0, 0.0, 0.0], dtype=dtype)
+    return sq.replace(opacity=opacity, means=means)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_compact_output_equals_dense(backend, dtype):
+    """``compact=True``: the touched voxels' values only, every method and gradient as dense."""
+    sq = _faint_scene(dtype)
+    outs, grads = {}, {}
+    for compact in (False, True):
+        s = requires_grad(sq)
+        out = superquadric_mixture(s, SMALL, backend=backend, compact=compact)
+        gen = torch.Generator().manual_seed(2)
+        w_occ = torch.randn(out.occupancy.shape, generator=gen, dtype=dtype)
+        w_cls = torch.randn(out.probs.shape, generator=gen, dtype=dtype)
+        ((out.log_free * w_occ).sum() + (out.weight * w_occ).sum() + (out.probs * w_cls).sum()).backward()
+        outs[compact], grads[compact] = out, {k: v.grad for k, v in s.tensors().items()}
+    dense, comp = outs[False], outs[True]
+    assert comp.is_compact and not dense.is_compact and comp.shape == dense.shape == (2, *SMALL.shape)
+    index, lf, occ, slot = comp.touched()
+    assert torch.equal(index, comp.sem_index)
+    d_index, d_lf, d_occ, d_slot = dense.touched()
+    assert torch.equal(index, d_index) and torch.equal(slot.long(), d_slot.long())
+    assert torch.equal(lf, d_lf) and torch.equal(occ, d_occ)
+    # some touched voxels have no class distribution of their own (weight <= SEM_EPS)
+    faint = comp._rows[1] <= SEM_EPS
+    assert faint.any() and (comp._rows[0][faint] < 0).any()
+    assert index.numel() > dense.sem_index.numel() == int((~faint).sum())
+    torch.testing.assert_close(comp.sem[faint], torch.full((int(faint.sum()), 17), 1 / 17, dtype=dtype))
+    for name in ("occupancy", "log_free", "weight", "probs"):
+        assert torch.equal(getattr(comp, name), getattr(dense, name)), name
+    assert torch.equal(comp.labels(), dense.labels())
+    N = SMALL.num_voxels
+    flat = torch.randperm(2 * N, generator=torch.Generator().manual_seed(0))[:500]
+    flat = torch.cat([flat, index[:50], index[faint][:20]])
+    cls = torch.randint(0, 18, flat.shape, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(comp.probs_at(flat), dense.probs_at(flat), atol=0, rtol=0)
+    torch.testing.assert_close(comp.prob_of(flat, cls), dense.prob_of(flat, cls), atol=0, rtol=0)
+    torch.testing.assert_close(comp.class_rows(flat), dense.class_rows(flat), atol=0, rtol=0)
+    torch.testing.assert_close(comp.occupancy_at(flat), dense.occupancy_at(flat), atol=0, rtol=0)
+    for b in range(2):
+        one = comp.select(b)
+        assert one.is_compact
+        assert torch.equal(one.probs, dense.select(b).probs) and torch.equal(one.labels(), dense.select(b).labels())
+    for name, ref in grads[False].items():
+        torch.testing.assert_close(grads[True][name], ref, **TOL[dtype], msg=name)
+
+
+def test_compact_output_without_primitives_or_semantics(backend):
+    empty = superquadric_mixture(Superquadrics.empty(batch_size=2, dtype=torch.float64), SMALL, backend=backend,
+                                 compact=True)
+    assert empty.sem_index.numel() == 0 and empty.occupancy.abs().max() == 0
+    assert int(empty.labels().min()) == 17
+    torch.testing.assert_close(empty.probs[:, 17], torch.ones(2, *SMALL.shape, dtype=torch.float64))
+    sq = scene(P=6)
+    occ_only = superquadric_mixture(sq, SMALL, backend=backend, semantics=False, compact=True)
+    full = superquadric_mixture(sq, SMALL, backend=backend)
+    assert occ_only.sem is None and occ_only.probs is None
+    torch.testing.assert_close(occ_only.occupancy, full.occupancy)
+    torch.testing.assert_close(occ_only.weight, full.weight)
 
 
 def test_semantics_off_matches(backend):

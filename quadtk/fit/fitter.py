@@ -292,7 +292,8 @@ def fit(
     last_pred, stable = None, 0
     it = 0
     for it in range(1, optim.iters + 1):
-        out = superquadric_mixture(model.superquadrics(), grid, threshold=cfg.threshold, check=False)
+        # compact: the loss's work and memory grow with the voxels the primitives reach, not the grid
+        out = superquadric_mixture(model.superquadrics(), grid, threshold=cfg.threshold, check=False, compact=True)
         if loss_cfg.kind == "fit":
             ramp = min(1.0, it / max(1.0, loss_cfg.sharpen_until * optim.iters))
             loss = loss_fn(out, prepared, weights=weights, sharpness=1.0 + (loss_cfg.sharpness - 1.0) * ramp)

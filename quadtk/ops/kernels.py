@@ -13,7 +13,10 @@ At the end it writes the finished outputs of its voxels once: ``log_free``, ``we
 class distribution ``sem = votes / weight`` into the next free row of a compact buffer, with
 the voxel's flat index beside it (elsewhere it is uniform and nothing is written; the wrapper
 sorts the rows by voxel, so the result does not depend on the order threads finish in, and
-only the rows written take memory). ``log(1 - q)`` is
+only the rows written take memory). The *compact* forward (``fwd[True]``) writes no dense array:
+every voxel some pair reached (``q_cut > 0``) gets a row — flat index, ``log_free``, ``weight``,
+``occupancy`` in ``vals`` and the class distribution, uniform where ``weight <= SEM_EPS``.
+``log(1 - q)`` is
 accumulated as a product, folded into a logarithm whenever it falls below ``1e-30`` (factors are
 at least ``1 - Q_CAP``, so it never underflows): one logarithm per voxel instead of one per pair, none for a voxel no primitive reaches.
 Columns are disjoint and the order of primitives is fixed: results are deterministic.
@@ -81,7 +84,8 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
     """Build ``(fwd, bwd)`` for ``dtype_name`` ("f32"/"f64") and ``num_classes`` (0 = none),
     with ``block_fwd`` / ``block_bwd`` threads per block (:func:`launch_shape`).
 
-    ``bwd`` is a dict keyed by ``sem_grad`` (whether ``probs`` has a gradient).
+    ``fwd`` is a dict keyed by ``compact`` (whether the outputs are the touched voxels' rows
+    instead of dense arrays), ``bwd`` one keyed by ``sem_grad`` (whether ``probs`` has a gradient).
     """
     import taichi as ti
 
@@ -196,106 +200,146 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
             r = x * (1.0 + x * (0.5 + x * (1.0 / 6.0 + x * (1.0 / 24.0 + x * (1.0 / 120.0)))))
         return r
 
-    @ti.kernel
-    def fwd(
-        tab: nd(3),
-        sem: nd(3),
-        ranges: nd(3, ti.i32),
-        start: nd(1, ti.i32),
-        prims: nd(1, ti.i32),
-        log_free: nd(2),
-        weight: nd(2),
-        occ: nd(2),
-        sem_out: nd(2),
-        sem_idx: nd(1, ti.i64),
-        count: nd(1, ti.i32),
-        ox: dt, oy: dt, oz: dt, vx: dt, vy: dt, vz: dt,
-        X: ti.i32, Y: ti.i32, Z: ti.i32,
-        tx: ti.i32, ty: ti.i32, TX: ti.i32, TY: ti.i32, TZ: ti.i32,
-        tau: dt, floor: dt, cap: dt, level: dt,
-    ):
-        B = log_free.shape[0]
-        inv = 1.0 / (1.0 - tau)
-        T = TX * TY * TZ
-        ti.loop_config(block_dim=block_fwd)
-        for b, tile, col in ti.ndrange(B, T, tx * ty):
-            ix = tile // (TY * TZ) * tx + col // ty
-            iy = tile // TZ % TY * ty + col % ty
-            bz = tile % TZ * ZC
-            if ix < X and iy < Y:
-                x = ox + (ix + 0.5) * vx
-                y = oy + (iy + 0.5) * vy
-                zt = ti.min(bz + ZC, Z) - 1
-                lf = ti.Vector.zero(dt, ZC)
-                pr = ti.Vector.one(dt, ZC)
-                wt = ti.Vector.zero(dt, ZC)
-                vt = ti.Matrix.zero(dt, ZC, CV)
-                for j in range(start[b * T + tile], start[b * T + tile + 1]):
-                    p = prims[j]
-                    if ranges[b, p, 0] <= ix and ix <= ranges[b, p, 1] and ranges[b, p, 2] <= iy and iy <= ranges[b, p, 3]:
-                        m, R, ls, e, w, e1, e2, a = load(tab, b, p)
-                        av, r, lo, hi = column(m, R, e, w, x, y, oz, vz, ti.max(bz, ranges[b, p, 4]), ti.min(zt, ranges[b, p, 5]))
-                        if lo <= hi:
-                            cp = ti.Vector.zero(dt, CV)
-                            for c in ti.static(range(C)):
-                                cp[c] = sem[b, p, c]
-                            if hi - lo < LONG_RANGE:
-                                # a short range (a small primitive): add each voxel's terms at once
-                                for iz in range(lo, hi + 1):
-                                    qc = q_cut(av, r, iz, oz, vz, e, w, ls, e1, e2, tau, inv, floor, level)
-                                    if qc > 0:
-                                        k = iz - bz
-                                        pk = pr[k] * (1.0 - ti.min(qc, cap))
+    def make_fwd(compact: bool):
+        @ti.kernel
+        def fwd(
+            tab: nd(3),
+            sem: nd(3),
+            ranges: nd(3, ti.i32),
+            start: nd(1, ti.i32),
+            prims: nd(1, ti.i32),
+            log_free: nd(2),
+            weight: nd(2),
+            occ: nd(2),
+            sem_out: nd(2),
+            sem_idx: nd(1, ti.i64),
+            count: nd(1, ti.i32),
+            vals: nd(2),
+            ox: dt, oy: dt, oz: dt, vx: dt, vy: dt, vz: dt,
+            X: ti.i32, Y: ti.i32, Z: ti.i32,
+            tx: ti.i32, ty: ti.i32, TX: ti.i32, TY: ti.i32, TZ: ti.i32,
+            tau: dt, floor: dt, cap: dt, level: dt,
+        ):
+            B = tab.shape[0]
+            inv = 1.0 / (1.0 - tau)
+            T = TX * TY * TZ
+            ti.loop_config(block_dim=block_fwd)
+            for b, tile, col in ti.ndrange(B, T, tx * ty):
+                ix = tile // (TY * TZ) * tx + col // ty
+                iy = tile // TZ % TY * ty + col % ty
+                bz = tile % TZ * ZC
+                if ix < X and iy < Y:
+                    x = ox + (ix + 0.5) * vx
+                    y = oy + (iy + 0.5) * vy
+                    zt = ti.min(bz + ZC, Z) - 1
+                    lf = ti.Vector.zero(dt, ZC)
+                    pr = ti.Vector.one(dt, ZC)
+                    wt = ti.Vector.zero(dt, ZC)
+                    vt = ti.Matrix.zero(dt, ZC, CV)
+                    hit = ti.Vector.zero(ti.i32, ZC)  # compact: some primitive has q_cut > 0 here
+                    for j in range(start[b * T + tile], start[b * T + tile + 1]):
+                        p = prims[j]
+                        if ranges[b, p, 0] <= ix and ix <= ranges[b, p, 1] and ranges[b, p, 2] <= iy and iy <= ranges[b, p, 3]:
+                            m, R, ls, e, w, e1, e2, a = load(tab, b, p)
+                            av, r, lo, hi = column(m, R, e, w, x, y, oz, vz, ti.max(bz, ranges[b, p, 4]), ti.min(zt, ranges[b, p, 5]))
+                            if lo <= hi:
+                                cp = ti.Vector.zero(dt, CV)
+                                for c in ti.static(range(C)):
+                                    cp[c] = sem[b, p, c]
+                                if hi - lo < LONG_RANGE:
+                                    # a short range (a small primitive): add each voxel's terms at once
+                                    for iz in range(lo, hi + 1):
+                                        qc = q_cut(av, r, iz, oz, vz, e, w, ls, e1, e2, tau, inv, floor, level)
+                                        if qc > 0:
+                                            k = iz - bz
+                                            if ti.static(compact):
+                                                hit[k] = 1
+                                            pk = pr[k] * (1.0 - ti.min(qc, cap))
+                                            if pk < _FOLD:
+                                                lf[k] += ti.log(pk)
+                                                pk = 1.0
+                                            pr[k] = pk
+                                            aq = a * qc
+                                            wt[k] += aq
+                                            for c in ti.static(range(C)):
+                                                vt[k, c] += aq * cp[c]
+                                else:
+                                    # a long range: the q of the chunk first, then the terms of all its
+                                    # voxels with static indices (a zero q changes nothing: the factor
+                                    # 1 - 0 and the terms a * 0 are exact)
+                                    qv = ti.Vector.zero(dt, ZC)
+                                    for iz in range(lo, hi + 1):
+                                        qv[iz - bz] = q_cut(av, r, iz, oz, vz, e, w, ls, e1, e2, tau, inv, floor, level)
+                                        if ti.static(compact):
+                                            if qv[iz - bz] > 0:
+                                                hit[iz - bz] = 1
+                                    for k in ti.static(range(ZC)):
+                                        pk = pr[k] * (1.0 - ti.min(qv[k], cap))
                                         if pk < _FOLD:
                                             lf[k] += ti.log(pk)
                                             pk = 1.0
                                         pr[k] = pk
-                                        aq = a * qc
+                                        aq = a * qv[k]
                                         wt[k] += aq
                                         for c in ti.static(range(C)):
                                             vt[k, c] += aq * cp[c]
-                            else:
-                                # a long range: the q of the chunk first, then the terms of all its
-                                # voxels with static indices (a zero q changes nothing: the factor
-                                # 1 - 0 and the terms a * 0 are exact)
-                                qv = ti.Vector.zero(dt, ZC)
-                                for iz in range(lo, hi + 1):
-                                    qv[iz - bz] = q_cut(av, r, iz, oz, vz, e, w, ls, e1, e2, tau, inv, floor, level)
-                                for k in ti.static(range(ZC)):
-                                    pk = pr[k] * (1.0 - ti.min(qv[k], cap))
-                                    if pk < _FOLD:
-                                        lf[k] += ti.log(pk)
-                                        pk = 1.0
-                                    pr[k] = pk
-                                    aq = a * qv[k]
-                                    wt[k] += aq
-                                    for c in ti.static(range(C)):
-                                        vt[k, c] += aq * cp[c]
-                n_listed = 0
-                for k in range(zt - bz + 1):
-                    n = (ix * Y + iy) * Z + bz + k
-                    L = lf[k]
-                    if pr[k] < 1.0:  # a voxel no primitive reached costs no logarithm
-                        L += ti.log(pr[k])
-                    o = ti.cast(0.0, dt)
-                    if L < 0.0:
-                        o = -expm1_(L)
-                    log_free[b, n] = L
-                    weight[b, n] = wt[k]
-                    occ[b, n] = o
-                    if ti.static(C > 0):
-                        if wt[k] > SEM_EPS:
-                            n_listed += 1
-                if ti.static(C > 0):
-                    if n_listed > 0:  # elsewhere the distribution is uniform: nothing to store
-                        s = ti.atomic_add(count[0], n_listed)  # this chunk's rows (chunks in any order)
+                    if ti.static(not compact):
+                        n_listed = 0
                         for k in range(zt - bz + 1):
-                            W = wt[k]
-                            if W > SEM_EPS:
-                                sem_idx[s] = ti.cast(b, ti.i64) * (X * Y * Z) + (ix * Y + iy) * Z + bz + k
-                                for c in ti.static(range(C)):
-                                    sem_out[s, c] = vt[k, c] / W
-                                s += 1
+                            n = (ix * Y + iy) * Z + bz + k
+                            L = lf[k]
+                            if pr[k] < 1.0:  # a voxel no primitive reached costs no logarithm
+                                L += ti.log(pr[k])
+                            o = ti.cast(0.0, dt)
+                            if L < 0.0:
+                                o = -expm1_(L)
+                            log_free[b, n] = L
+                            weight[b, n] = wt[k]
+                            occ[b, n] = o
+                            if ti.static(C > 0):
+                                if wt[k] > SEM_EPS:
+                                    n_listed += 1
+                        if ti.static(C > 0):
+                            if n_listed > 0:  # elsewhere the distribution is uniform: nothing to store
+                                s = ti.atomic_add(count[0], n_listed)  # this chunk's rows (chunks in any order)
+                                for k in range(zt - bz + 1):
+                                    W = wt[k]
+                                    if W > SEM_EPS:
+                                        sem_idx[s] = ti.cast(b, ti.i64) * (X * Y * Z) + (ix * Y + iy) * Z + bz + k
+                                        for c in ti.static(range(C)):
+                                            sem_out[s, c] = vt[k, c] / W
+                                        s += 1
+                    else:
+                        # compact: a row for every touched voxel (log_free, weight, occupancy and the
+                        # class distribution, uniform where weight <= SEM_EPS); nothing dense
+                        n_hit = 0
+                        for k in range(zt - bz + 1):
+                            n_hit += hit[k]
+                        if n_hit > 0:
+                            s = ti.atomic_add(count[0], n_hit)
+                            for k in range(zt - bz + 1):
+                                if hit[k] > 0:
+                                    L = lf[k]
+                                    if pr[k] < 1.0:
+                                        L += ti.log(pr[k])
+                                    o = ti.cast(0.0, dt)
+                                    if L < 0.0:
+                                        o = -expm1_(L)
+                                    W = wt[k]
+                                    sem_idx[s] = ti.cast(b, ti.i64) * (X * Y * Z) + (ix * Y + iy) * Z + bz + k
+                                    vals[s, 0] = L
+                                    vals[s, 1] = W
+                                    vals[s, 2] = o
+                                    if ti.static(C > 0):
+                                        if W > SEM_EPS:
+                                            for c in ti.static(range(C)):
+                                                sem_out[s, c] = vt[k, c] / W
+                                        else:
+                                            for c in ti.static(range(C)):
+                                                sem_out[s, c] = ti.cast(1.0, dt) / C
+                                    s += 1
+
+        return fwd
 
     def make_bwd(sem_grad: bool):
         CG = C if sem_grad else 0
@@ -402,5 +446,6 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
         return bwd
 
     modes = (False, True) if C else (False,)
+    fwd = {compact: make_fwd(compact) for compact in (False, True)}
     bwd = {sg: make_bwd(sg) for sg in modes}
     return fwd, bwd

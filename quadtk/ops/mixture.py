@@ -16,6 +16,8 @@ installed. Both are differentiable with respect to every attribute.
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from ..core.grid import GridSpec
@@ -42,20 +44,103 @@ class MixtureOutput:
             without semantics. Losses use :meth:`probs_at` / :meth:`prob_of` instead, which
             touch only the voxels they need.
 
+    ``superquadric_mixture(..., compact=True)`` returns the *compact form* instead
+    (:meth:`compact`): the values of the touched voxels only, the dense attributes laid out when
+    read; every method works on either form.
+
     It can also be made from dense ``probs`` (``MixtureOutput(occupancy=..., probs=...,
     log_free=..., weight=...)``); the methods work the same on either form.
     """
 
     def __init__(self, occupancy, probs=None, log_free=None, weight=None, *, sem_index=None, sem=None):
-        self.occupancy = occupancy
-        self.log_free = log_free
-        self.weight = weight
+        self._occupancy = occupancy
+        self._log_free = log_free
+        self._weight = weight
         self.sem_index = sem_index
         self.sem = sem
         self._probs = probs
         self._slot = None
+        self._shape = None if occupancy is None else tuple(occupancy.shape)
+        self._rows = None  # compact form: (log_free, weight, occupancy) of the touched voxels
         if probs is not None and sem is not None:
             raise ValueError("give either dense probs or the listed voxels' sem, not both")
+
+    @classmethod
+    def compact(cls, shape, index, log_free, weight, occupancy, sem=None) -> "MixtureOutput":
+        """The compact form: values of the *touched* voxels only (some primitive reaches them).
+
+        ``shape`` is ``(B, X, Y, Z)``; ``index`` ``(T,)`` int64 the touched voxels' flat indices
+        ``b * N + n`` (increasing); ``log_free``, ``weight``, ``occupancy`` ``(T,)`` their values
+        (every other voxel has 0, 0, 0); ``sem`` ``(T, C)`` their class distributions (uniform
+        where ``weight <= SEM_EPS``) or None. Every touched voxel is listed
+        (``sem_index`` is ``index``). Memory and the cost of the methods grow with T, not with
+        the grid; the dense attributes (``occupancy``, ``log_free``, ``weight``, ``probs``) are
+        laid out, differentiably, only when read.
+        """
+        out = cls(None, sem_index=index, sem=sem)
+        out._shape = tuple(shape)
+        out._rows = (log_free, weight, occupancy)
+        return out
+
+    @property
+    def is_compact(self) -> bool:
+        """Whether this output holds the touched voxels' values only (:meth:`compact`)."""
+        return self._rows is not None
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        """``(B, X, Y, Z)``."""
+        return self._shape
+
+    def _dense(self, j: int) -> torch.Tensor:
+        rows = self._rows[j]
+        flat = torch.zeros(math.prod(self._shape), dtype=rows.dtype, device=rows.device)
+        return flat.index_copy(0, self.sem_index, rows).reshape(self._shape)
+
+    @property
+    def occupancy(self) -> torch.Tensor:
+        """``(B, X, Y, Z)`` p_occ (laid out on first access in the compact form)."""
+        if self._occupancy is None and self._rows is not None:
+            self._occupancy = self._dense(2)
+        return self._occupancy
+
+    @property
+    def log_free(self) -> torch.Tensor:
+        """``(B, X, Y, Z)`` log(1 - p_occ) (laid out on first access in the compact form)."""
+        if self._log_free is None and self._rows is not None:
+            self._log_free = self._dense(0)
+        return self._log_free
+
+    @property
+    def weight(self) -> torch.Tensor:
+        """``(B, X, Y, Z)`` sum_i a_i q_i (laid out on first access in the compact form)."""
+        if self._weight is None and self._rows is not None:
+            self._weight = self._dense(1)
+        return self._weight
+
+    def touched(self):
+        """``(index, log_free, occupancy, slot)``: the voxels some primitive reaches, ``(T,)`` int64
+        flat indices (increasing), their ``(T,)`` log_free and occupancy (differentiable) and the
+        ``(B * N,)`` map from a voxel to its position in ``index`` (-1: untouched). Every other
+        voxel has log_free = occupancy = 0. The compact form has them at hand; the dense form
+        finds them (voxels with ``log_free < 0`` or ``weight > 0``: one pass over the grid)."""
+        if self._rows is not None:
+            return self.sem_index, self._rows[0], self._rows[2], self._slots()
+        lf = self.log_free.reshape(-1)
+        with torch.no_grad():
+            index = torch.nonzero((lf < 0) | (self.weight.reshape(-1) > 0)).reshape(-1)
+        slot = reference.slot_map(index, lf.numel(), torch.int32)
+        return index, lf.index_select(0, index), self.occupancy.reshape(-1).index_select(0, index), slot
+
+    def occupancy_at(self, flat: torch.Tensor) -> torch.Tensor:
+        """``(K,)`` p_occ at the flat voxel indices ``flat`` (``b * N + n``), differentiable."""
+        if self._rows is None:
+            return self.occupancy.reshape(-1).index_select(0, flat)
+        occ = self._rows[2]
+        if not occ.shape[0]:
+            return torch.zeros(flat.shape, dtype=occ.dtype, device=occ.device)
+        slot = self._slots().index_select(0, flat)
+        return torch.where(slot >= 0, occ.index_select(0, slot.clamp_min(0)), 0.0)
 
     @property
     def num_classes(self) -> int | None:
@@ -67,7 +152,7 @@ class MixtureOutput:
     @property
     def probs(self) -> torch.Tensor | None:
         if self._probs is None and self.sem is not None:
-            B, shape = self.occupancy.shape[0], tuple(self.occupancy.shape[1:])
+            B, shape = self._shape[0], self._shape[1:]
             occ = self.occupancy.reshape(-1, 1)
             full = torch.full((occ.shape[0], self.num_classes), 1.0 / self.num_classes, dtype=occ.dtype, device=occ.device)
             full = full.index_copy(0, self.sem_index, self.sem)
@@ -78,7 +163,7 @@ class MixtureOutput:
     def _slots(self) -> torch.Tensor:
         """``(B * N,)`` row of each voxel in ``sem`` (-1: not listed)."""
         if self._slot is None:
-            self._slot = reference.slot_map(self.sem_index, self.occupancy.numel())
+            self._slot = reference.slot_map(self.sem_index, math.prod(self._shape), torch.int32)
         return self._slot
 
     def _check_semantics(self) -> None:
@@ -92,7 +177,7 @@ class MixtureOutput:
         if self.sem is None:
             C1 = self._probs.shape[1]
             return self._probs.transpose(0, 1).reshape(C1, -1).index_select(1, flat)
-        occ = self.occupancy.reshape(-1).index_select(0, flat)[:, None]
+        occ = self.occupancy_at(flat)[:, None]
         uniform = torch.full((flat.numel(), self.num_classes), 1.0 / self.num_classes, dtype=occ.dtype, device=occ.device)
         if self.sem.shape[0]:
             slot = self._slots().index_select(0, flat)
@@ -108,10 +193,10 @@ class MixtureOutput:
         if self.sem is None:
             C1 = self._probs.shape[1]
             return self._probs.transpose(0, 1).reshape(C1, -1)[classes, flat]
-        occ = self.occupancy.reshape(-1).index_select(0, flat)
+        occ = self.occupancy_at(flat)
         s = torch.full_like(occ, 1.0 / C)
         if self.sem.shape[0]:
-            slot = self._slots().index_select(0, flat)
+            slot = self._slots().index_select(0, flat).long()
             lin = slot.clamp_min(0) * C + classes.clamp_max(C - 1)  # one 1-D gather (cheap backward)
             s = torch.where(slot >= 0, self.sem.reshape(-1).index_select(0, lin), s)
         return torch.where(classes >= C, 1.0 - occ, occ * s)
@@ -138,6 +223,12 @@ class MixtureOutput:
     def select(self, b: int) -> "MixtureOutput":
         """Scene ``b`` of the batch as a batch of one."""
         one = slice(b, b + 1)
+        if self._rows is not None:
+            N = math.prod(self._shape[1:])
+            keep = torch.nonzero(self.sem_index // N == b).reshape(-1)
+            rows = [t.index_select(0, keep) for t in self._rows]
+            sem = None if self.sem is None else self.sem.index_select(0, keep)
+            return MixtureOutput.compact((1, *self._shape[1:]), self.sem_index.index_select(0, keep) - b * N, *rows, sem)
         if self.sem is None:
             probs = None if self._probs is None else self._probs[one]
             return MixtureOutput(self.occupancy[one], probs, self.log_free[one], self.weight[one])
@@ -154,13 +245,17 @@ class MixtureOutput:
                 return self._probs.argmax(dim=1)
             return (self.occupancy > occupied_threshold).long()
         C = self.num_classes
-        occ = self.occupancy.detach().reshape(-1)
-        # a voxel with the uniform distribution: class 0 if p_occ / C >= 1 - p_occ, else empty
-        out = torch.where(occ * (1.0 / C) >= 1.0 - occ, 0, C)
-        o = occ.index_select(0, self.sem_index)[:, None]
+        if self._rows is not None:  # untouched voxels: p_occ = 0, empty
+            out = torch.full((math.prod(self._shape),), C, dtype=torch.long, device=self.sem.device)
+            o = self._rows[2].detach()[:, None]
+        else:
+            occ = self.occupancy.detach().reshape(-1)
+            # a voxel with the uniform distribution: class 0 if p_occ / C >= 1 - p_occ, else empty
+            out = torch.where(occ * (1.0 / C) >= 1.0 - occ, 0, C)
+            o = occ.index_select(0, self.sem_index)[:, None]
         listed = torch.cat([o * self.sem.detach(), 1.0 - o], dim=1).argmax(dim=1)
         out = out.index_copy(0, self.sem_index, listed)
-        return out.reshape(self.occupancy.shape)
+        return out.reshape(self._shape)
 
 
 def _check(sq: Superquadrics, grid: GridSpec, backend: str, check_values: bool) -> None:
@@ -208,6 +303,7 @@ def superquadric_mixture(
     backend: str = "auto",
     check: bool = True,
     dense: bool = False,
+    compact: bool = False,
 ) -> MixtureOutput:
     """Evaluate a batch of semantic superquadric mixtures on a voxel grid.
 
@@ -220,6 +316,9 @@ def superquadric_mixture(
         backend: ``"auto"``, ``"taichi"`` or ``"torch"``.
         check: validate shapes, dtypes, devices and finiteness (one device sync).
         dense: torch backend only — evaluate every pair, ignoring the support (for tests).
+        compact: return the compact form (:meth:`MixtureOutput.compact`): the values of the
+            voxels some primitive reaches only, so that memory and the losses' work grow with
+            those, not with the grid (the fitter's form; the same values to rounding).
 
     Returns:
         A :class:`MixtureOutput`; differentiable with respect to every attribute of ``sq``.
@@ -242,8 +341,12 @@ def superquadric_mixture(
     plan = plan_support(sq.means, rot, sq.scales, sq.eps1, grid, threshold, eps2=sq.eps2)
     sem_in = sq.semantics if semantics else None
     options = {"dense": True} if dense else {}
+    if compact:
+        options["compact"] = True
     log_free, weight, occ, index, sem = backend_function(backend)(
         sq.means, rot, log_scales, sq.eps1, sq.eps2, sq.opacity, sem_in, plan, **options)
-    shape = (log_free.shape[0], *grid.shape)
+    shape = (sq.means.shape[0], *grid.shape)
+    if compact:
+        return MixtureOutput.compact(shape, index, log_free, weight, occ, sem)
     return MixtureOutput(occ.reshape(shape), None, log_free.reshape(shape), weight.reshape(shape),
                          sem_index=index, sem=sem)

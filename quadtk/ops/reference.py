@@ -85,7 +85,8 @@ def contributing_pairs(means, rot, log_scales, eps1, eps2, plan: SupportPlan, de
         yield pi[mask], vi[mask], q[mask]
 
 
-def accumulate(means, rot, log_scales, eps1, eps2, opacity, semantics, plan: SupportPlan, dense: bool = False):
+def accumulate(means, rot, log_scales, eps1, eps2, opacity, semantics, plan: SupportPlan, dense: bool = False,
+               touched: bool = False):
     """Per-voxel sums of the mixture, differentiable with torch autograd.
 
     Args:
@@ -95,7 +96,8 @@ def accumulate(means, rot, log_scales, eps1, eps2, opacity, semantics, plan: Sup
     Returns:
         ``log_free`` ``(B, N)`` = sum_i log(1 - min(q_i, Q_CAP)), ``weight`` ``(B, N)`` =
         sum_i a_i q_i and ``votes`` ``(B, N, C)`` = sum_i a_i q_i c_i (``None`` without
-        semantics), N = X*Y*Z in ``[x, y, z]`` order.
+        semantics), N = X*Y*Z in ``[x, y, z]`` order; with ``touched``, a fourth: the ``(T,)``
+        int64 flat indices (increasing) of the voxels some pair has ``q_cut > 0`` at.
     """
     grid = plan.grid
     B, P = means.shape[:2]
@@ -121,6 +123,8 @@ def accumulate(means, rot, log_scales, eps1, eps2, opacity, semantics, plan: Sup
         C = semantics.shape[-1]
         votes = torch.zeros(B * N, C, **kw).index_add(0, vi, aq[:, None] * flat(semantics)[pi])
         votes = votes.reshape(B, N, C)
+    if touched:
+        return log_free.reshape(B, N), weight.reshape(B, N), votes, torch.unique(vi)
     return log_free.reshape(B, N), weight.reshape(B, N), votes
 
 
@@ -159,18 +163,35 @@ def assemble(log_free, weight, votes):
     return occ, index, sem
 
 
-def mixture(means, rot, log_scales, eps1, eps2, opacity, semantics, plan: SupportPlan, *, dense: bool = False):
+def mixture(means, rot, log_scales, eps1, eps2, opacity, semantics, plan: SupportPlan, *, dense: bool = False,
+            compact: bool = False):
     """The mixture on the voxels of ``plan.grid``, differentiable with torch autograd.
 
     Args:
         means ``(B, P, 3)``, rot ``(B, P, 3, 3)`` (world to local), log_scales ``(B, P, 3)``,
         eps1, eps2, opacity ``(B, P)``, semantics ``(B, P, C)`` or ``None``; plan: the support.
         dense: evaluate every primitive-voxel pair instead of the support (for tests).
+        compact: return the rows of the *touched* voxels only (below).
     Returns:
         ``(log_free, weight, occupancy, index, sem)``: ``(B, N)`` each, N = X*Y*Z in
         ``[x, y, z]`` order, and the listed voxels with their class distributions
-        (:func:`assemble`; ``None`` without semantics).
+        (:func:`assemble`; ``None`` without semantics). With ``compact``: ``index`` ``(T,)``
+        the touched voxels (some primitive has ``q_cut > 0`` there; int64 flat ``b * N + n``,
+        increasing), the first three ``(T,)`` their values and ``sem`` ``(T, C)`` their class
+        distributions, uniform where ``weight <= SEM_EPS`` (every other voxel has
+        ``log_free = weight = occupancy = 0`` and the uniform distribution).
     """
-    log_free, weight, votes = accumulate(means, rot, log_scales, eps1, eps2, opacity, semantics, plan, dense=dense)
-    occ, index, sem = assemble(log_free, weight, votes)
-    return log_free, weight, occ, index, sem
+    sums = accumulate(means, rot, log_scales, eps1, eps2, opacity, semantics, plan, dense=dense, touched=compact)
+    if not compact:
+        log_free, weight, votes = sums
+        occ, index, sem = assemble(log_free, weight, votes)
+        return log_free, weight, occ, index, sem
+    log_free, weight, votes, index = sums
+    lf, w = log_free.reshape(-1).index_select(0, index), weight.reshape(-1).index_select(0, index)
+    sem = None
+    if votes is not None:
+        C = votes.shape[-1]
+        own = (w.detach() > SEM_EPS)[:, None]
+        v = votes.reshape(-1, C).index_select(0, index)
+        sem = torch.where(own, v / torch.where(own, w[:, None], 1.0), torch.full_like(v, 1.0 / C))
+    return lf, w, -torch.expm1(lf), index, sem

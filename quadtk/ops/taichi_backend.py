@@ -19,7 +19,7 @@ import torch
 from torch.autograd.function import once_differentiable
 
 from . import runtime
-from .constants import Q_CAP, T_FLOOR
+from .constants import Q_CAP, SEM_EPS, T_FLOOR
 from .kernels import GRAD_WIDTH, ZC, build, launch_shape
 from .reference import slot_map
 from .support import SupportPlan, bin_tiles, covered_voxels, cutoff_level, segments
@@ -85,18 +85,18 @@ def _dummy(**kw):
     return torch.zeros(1, 1, 1, **kw)
 
 
-def listed_voxels(rows: torch.Tensor, flat: torch.Tensor, count: torch.Tensor, shape: tuple[int, int]):
-    """The voxels with a class distribution of their own (``weight > SEM_EPS``; elsewhere it is
-    uniform), from the forward's compact buffers (``count`` rows of ``rows`` and ``flat``, in the
-    order the threads wrote them): ``(M,)`` int64 flat indices ``b * N + n`` in increasing
-    order, their ``(M, C)`` rows, and the ``(B, N)`` int32 map from each voxel to its row (-1:
-    not listed)."""
+def listed_voxels(flat: torch.Tensor, count: torch.Tensor, shape: tuple[int, int]):
+    """The rows the forward wrote (``count`` of them into ``flat``, in the order the threads
+    wrote them), put in voxel order: ``(M,)`` int64 flat indices ``b * N + n`` in increasing
+    order, the ``(M,)`` permutation that sorts the rows so (gather the rows' values with it), and
+    the ``(B, N)`` int32 map from each voxel to its row (-1: none). Dense outputs list the voxels
+    with a class distribution of their own (``weight > SEM_EPS``; elsewhere it is uniform),
+    compact ones every touched voxel."""
     M = int(count[0])
     order = torch.argsort(flat[:M])
     index = flat[:M].index_select(0, order)
-    sem_rows = rows[:M].index_select(0, order)
     B, N = shape
-    return index, sem_rows, slot_map(index, B * N, torch.int32).reshape(B, N)
+    return index, order, slot_map(index, B * N, torch.int32).reshape(B, N)
 
 
 def assembly_backward(log_free, weight, sem_rows, index, g_log_free, g_weight, g_occ, g_sem_rows):
@@ -125,6 +125,27 @@ def assembly_backward(log_free, weight, sem_rows, index, g_log_free, g_weight, g
     return G, Gs.contiguous()
 
 
+def compact_assembly_backward(log_free, weight, sem_rows, index, g_log_free, g_weight, g_occ, g_sem_rows):
+    """:func:`assembly_backward` for compact outputs: every argument holds the rows of the
+    touched voxels (``(M,)`` each, ``sem_rows`` / ``g_sem_rows`` ``(M, C)``; a row's class
+    distribution is uniform, without gradient, where its weight is at most ``SEM_EPS``).
+    Returns ``G`` ``(M, 2)`` and ``Gs`` ``(M, C)`` (None without ``g_sem_rows``), row for row."""
+    M = index.shape[0]
+    G = torch.zeros(M, 2, dtype=log_free.dtype, device=log_free.device)
+    if g_log_free is not None:
+        G[:, 0] = g_log_free
+    if g_occ is not None:
+        G[:, 0] -= g_occ * torch.exp(log_free)
+    if g_weight is not None:
+        G[:, 1] = g_weight
+    if g_sem_rows is None:
+        return G, None
+    own = weight > SEM_EPS
+    Gs = torch.where(own[:, None], g_sem_rows / torch.where(own, weight, 1.0)[:, None], 0.0)
+    G[:, 1] -= (Gs * sem_rows).sum(1)
+    return G, Gs.contiguous()
+
+
 def _live_slots(slot: torch.Tensor, index: torch.Tensor, Gs: torch.Tensor) -> torch.Tensor:
     """``slot`` with the listed voxels whose class-row gradient ``Gs`` is zero unlisted (-1), so
     that the backward skips the pairs of voxels without any upstream gradient."""
@@ -138,7 +159,7 @@ def _live_slots(slot: torch.Tensor, index: torch.Tensor, Gs: torch.Tensor) -> to
 
 class _MixtureFunction(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, means, rot, log_scales, eps1, eps2, opacity, semantics, plan, tile, arch):
+    def forward(ctx, means, rot, log_scales, eps1, eps2, opacity, semantics, plan, tile, arch, compact):
         B, P = means.shape[:2]
         C = 0 if semantics is None else semantics.shape[-1]
         N = plan.grid.num_voxels
@@ -159,11 +180,15 @@ class _MixtureFunction(torch.autograd.Function):
         ).detach().contiguous()
         sem = semantics.detach().contiguous() if C else _dummy(**kw)
         fwd, _ = build(_DTYPES[means.dtype], C, *launch_shape(arch))
-        log_free = torch.empty(B, N, **kw)
-        weight = torch.empty(B, N, **kw)
-        occ = torch.empty(B, N, **kw)
-        # a row per voxel with weight > SEM_EPS, packed from the start (class_rows: room enough)
-        rows = max(class_rows(plan, means.device.type, arch), 1) if C else 1
+        # rows, packed from the start (class_rows: room enough): dense, one per voxel with
+        # weight > SEM_EPS (its class distribution); compact, one per touched voxel
+        rows = max(class_rows(plan, means.device.type, arch), 1) if (C or compact) else 1
+        if compact:
+            log_free = weight = occ = _dummy(**kw)[0]
+            vals = torch.empty(rows, 3, **kw)
+        else:
+            log_free, weight, occ = (torch.empty(B, N, **kw) for _ in range(3))
+            vals = _dummy(**kw)[0]
         sem_buf = torch.empty(rows, C, **kw) if C else _dummy(**kw)[0]
         sem_flat = torch.empty(rows, dtype=torch.int64, device=means.device)
         count = torch.zeros(1, dtype=torch.int32, device=means.device)
@@ -174,19 +199,25 @@ class _MixtureFunction(torch.autograd.Function):
             sem, ranges = (_dummy(**kw) if C else sem), torch.zeros(B, 1, 6, dtype=torch.int32, device=means.device)
         else:
             table_k = table
-        fwd(
-            table_k, sem, ranges, start, prims, log_free, weight, occ, sem_buf, sem_flat, count,
+        fwd[compact](
+            table_k, sem, ranges, start, prims, log_free, weight, occ, sem_buf, sem_flat, count, vals,
             *_grid_args(plan), X, Y, Z, tile[0], tile[1], *tiles,
             plan.threshold, T_FLOOR, Q_CAP, _level(plan),
         )
-        if C:
-            index, sem_rows, slot = listed_voxels(sem_buf, sem_flat, count, (B, N))
+        if compact:
+            index, order, slot = listed_voxels(sem_flat, count, (B, N))
+            v = vals.index_select(0, order)
+            log_free, weight, occ = (v[:, j].contiguous() for j in range(3))
+            sem_rows = sem_buf.index_select(0, order) if C else None
+        elif C:
+            index, order, slot = listed_voxels(sem_flat, count, (B, N))
+            sem_rows = sem_buf.index_select(0, order)
         else:
             index = torch.zeros(0, dtype=torch.long, device=means.device)
             slot, sem_rows = None, None
-        ctx.save_for_backward(table, sem, log_free, weight, sem_rows, index.to(torch.int32), slot)
+        ctx.save_for_backward(table, sem, log_free, weight, sem_rows, index, slot)
         ctx.plan, ctx.arch = plan, arch
-        ctx.num_classes = C
+        ctx.num_classes, ctx.compact = C, compact
         ctx.mark_non_differentiable(index)
         return log_free, weight, occ, sem_rows, index
 
@@ -204,8 +235,14 @@ class _MixtureFunction(torch.autograd.Function):
         g_sem = torch.zeros(B * P, C, **kw) if C else None
         if P and (g_log_free is not None or g_weight is not None or g_occ is not None or sem_grad):
             _, bwd = build(_DTYPES[table.dtype], C, *launch_shape(ctx.arch))
-            G, Gs = assembly_backward(log_free.detach(), weight.detach(), sem_rows.detach() if sem_grad else None,
-                                      index, g_log_free, g_weight, g_occ, g_sem_rows if sem_grad else None)
+            args = (log_free.detach(), weight.detach(), sem_rows.detach() if sem_grad else None, index,
+                    g_log_free, g_weight, g_occ, g_sem_rows if sem_grad else None)
+            if ctx.compact:
+                G_rows, Gs = compact_assembly_backward(*args)
+                G = torch.zeros(B, N, 2, **kw)
+                G.view(B * N, 2).index_copy_(0, index, G_rows)
+            else:
+                G, Gs = assembly_backward(*args)
             Gs = Gs if sem_grad else _dummy(**kw)[0]
             X, Y, Z = plan.grid.shape
             items = work_items(plan.ranges, ITEM_VOXELS[ctx.arch])
@@ -236,13 +273,16 @@ class _MixtureFunction(torch.autograd.Function):
             None,
             None,
             None,
+            None,
         )
 
 
-def mixture(means, rot, log_scales, eps1, eps2, opacity, semantics, plan: SupportPlan, *, tile=None):
+def mixture(means, rot, log_scales, eps1, eps2, opacity, semantics, plan: SupportPlan, *, tile=None,
+            compact: bool = False):
     """The mixture on the voxels of ``plan.grid``, by the Taichi kernels (CPU or CUDA).
 
-    Arguments and return value as :func:`quadtk.ops.reference.mixture` (float32 or float64);
+    Arguments and return value as :func:`quadtk.ops.reference.mixture` (float32 or float64;
+    ``compact`` too: the touched voxels' rows only, no dense array is made);
     differentiable with respect to every attribute. ``tile``: ``(tx, ty, 16)`` voxels per tile
     of the forward's binning (default :func:`tile_for` the architecture Taichi runs on).
     """
@@ -259,5 +299,5 @@ def mixture(means, rot, log_scales, eps1, eps2, opacity, semantics, plan: Suppor
         raise ValueError(f"the Taichi forward needs tiles {ZC} voxels tall, got {tile}")
     args = [t.contiguous() for t in (means, rot, log_scales, eps1, eps2, opacity)]
     sem = None if semantics is None else semantics.contiguous()
-    log_free, weight, occ, sem_rows, index = _MixtureFunction.apply(*args, sem, plan, tuple(tile), arch)
-    return log_free, weight, occ, (None if sem is None else index), sem_rows
+    log_free, weight, occ, sem_rows, index = _MixtureFunction.apply(*args, sem, plan, tuple(tile), arch, compact)
+    return log_free, weight, occ, (None if sem is None and not compact else index), sem_rows
