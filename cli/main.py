@@ -66,6 +66,9 @@ def _options(
                                                         "(also QUADTK_DEBUG=1).")] = False,
 ) -> None:
     ctx.meta[_DEBUG] = debug
+    from quadtk.memory import reuse_freed_memory
+
+    reuse_freed_memory()  # large tensors allocated every iteration reuse freed memory (quadtk/memory.py)
 
 
 def _register() -> None:

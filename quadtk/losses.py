@@ -335,24 +335,28 @@ def fit_loss(out, target, mask=None, weights=None, active_above: float = 1e-3, s
     occ_a = torch.cat([occ_t.index_select(0, act), zeros])
     ratio, free = _sharpening(occ_a, torch.cat([lf_t.index_select(0, act), zeros]), sharpness)
 
-    def sharpened(m: torch.Tensor | None, c: torch.Tensor) -> torch.Tensor:  # P'_c at active voxels m (None: all)
-        pick = (lambda v: v) if m is None else (lambda v: v.index_select(0, m))
-        return torch.where(c == EMPTY, pick(free), out.prob_of(pick(idx), c) * pick(ratio))
+    def sharpened(m: torch.Tensor, c: torch.Tensor) -> torch.Tensor:  # P'_c at active voxels m
+        return torch.where(c == EMPTY, free.index_select(0, m), out.prob_of(idx.index_select(0, m), c) * ratio.index_select(0, m))
 
-    nll, n_rest = _nll(sharpened(None, ta), ta, rest_nll, tg.n_valid, w)
-    if idx.numel() == 0:
-        return nll
+    n_active = idx.numel()
+    n_rest = tg.n_valid - n_active
+    if n_active == 0:
+        return _nll(occ_a, ta, rest_nll, tg.n_valid, w)[0]
     classes = torch.nonzero(torch.bincount(ta, minlength=NUM_CLASSES)).reshape(-1).tolist()
     if EMPTY not in classes and n_rest:
         classes.append(EMPTY)
     cls = torch.tensor(classes, device=idx.device)
     with torch.no_grad():  # the Lovász items: (voxel, class) pairs with an error >= skip_below
         mm, kk = _lovasz_candidates(out.class_rows(idx), occ_a * ratio, free, ta, cls, skip_below)
+    c = cls.index_select(0, kk)
+    # one gather for the NLL's probabilities (every active voxel's own class) and the Lovász items'
+    everyone = torch.arange(n_active, device=idx.device)
+    picked = sharpened(torch.cat([everyone, mm]), torch.cat([ta, c]))
+    nll, _ = _nll(picked[:n_active], ta, rest_nll, tg.n_valid, w)
     if mm.numel() == 0:
         return nll + occ.sum() * 0
-    c = cls.index_select(0, kk)
     f = (ta.index_select(0, mm) == c).to(occ.dtype)
-    e = (f - sharpened(mm, c)).abs()
+    e = (f - picked[n_active:]).abs()
     total = torch.bincount(ta, minlength=NUM_CLASSES).index_select(0, cls).to(occ.dtype)
     total = total + (cls == EMPTY).to(occ.dtype) * float(n_rest)
     return nll + _lovasz_items(e, f, kk, total)

@@ -1,4 +1,5 @@
-"""Shared test settings: two threads (shared between pytest-xdist workers), Taichi on the CPU with IEEE math, helpers for both backends,
+"""Shared test settings: two threads (shared between pytest-xdist workers), Taichi on the CPU with IEEE math, freed
+memory reused as in the ``quadtk`` command, helpers for both backends,
 the offscreen renderer's availability, one small synthetic dataset for the readers' tests, and the
 ``quadtk`` command of this checkout as ``quadtk_cli``."""
 
@@ -18,8 +19,10 @@ import pytest  # noqa: E402
 import torch  # noqa: E402
 
 from quadtk.data.synth import SynthConfig, generate_dataset  # noqa: E402
+from quadtk.memory import reuse_freed_memory  # noqa: E402
 
 torch.set_num_threads(int(os.environ["QUADTK_THREADS"]))
+reuse_freed_memory()  # as every quadtk command does
 
 
 def _import_cli_of_this_checkout() -> None:

@@ -141,9 +141,10 @@ def compact_assembly_backward(log_free, weight, sem_rows, index, g_log_free, g_w
     if g_sem_rows is None:
         return G, None
     own = weight > SEM_EPS
-    Gs = torch.where(own[:, None], g_sem_rows / torch.where(own, weight, 1.0)[:, None], 0.0)
-    G[:, 1] -= (Gs * sem_rows).sum(1)
-    return G, Gs.contiguous()
+    inv = torch.where(own, 1.0 / torch.where(own, weight, 1.0), 0.0)  # (M,): one pass over (M, C) each below
+    Gs = g_sem_rows * inv[:, None]
+    G[:, 1] -= torch.linalg.vecdot(Gs, sem_rows)
+    return G, Gs
 
 
 def _live_slots(slot: torch.Tensor, index: torch.Tensor, Gs: torch.Tensor) -> torch.Tensor:
