@@ -64,6 +64,11 @@ heavy = lambda: sorted(m for m in task["heavy"] if m in sys.modules)
 out["after_import"] = heavy()
 if kind == "import":
     print(json.dumps(out)); sys.exit(0)
+try:  # what every quadtk command does first, in the versions that have it
+    from quadtk.memory import reuse_freed_memory
+    out["reuse_memory"] = reuse_freed_memory()
+except ImportError:
+    out["reuse_memory"] = False
 from quadtk.ops.runtime import set_threads
 set_threads(int(os.environ["QUADTK_THREADS"]))
 from quadtk.core.grid import GridSpec
@@ -273,7 +278,9 @@ def write_results(args, res, hdr, rows, every_hdr, every, info, argv) -> None:
              "fresh process after an untimed compile fit. 'before' ran the code of the named revision from a temporary "
              "worktree, with the same interpreter and libraries, in the same run, taking turns with 'after' scene by scene; "
              f"both with OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')} (`quadtk fit`'s choice: "
-             "cli/_common.py, fitter_process), so a before / after is the code's alone.", ""]
+             "cli/_common.py, fitter_process); each version runs as its `quadtk fit` does: where the code has "
+             "`quadtk.memory.reuse_freed_memory` (every `quadtk` command calls it first) the worker calls it too, "
+             "the revisions before it run on glibc's malloc defaults.", ""]
     lines += _md(hdr, rows) + ["", "Every fit:", ""] + _md(every_hdr, every) + [""]
     if "error" not in imp:
         lines.append(f"- `import quadtk`: {imp['import_s']:.2f} s, RSS {imp['import_rss_mb']:.0f} MB "
