@@ -18,7 +18,8 @@ rotations, 17 classes), float32, for each P:
   RSS passes ``--mem-limit`` or whose time passes ``--timeout`` and says so in the table;
 - the first call (JIT compilation) in a fresh process with an empty and with a warm offline cache.
 
-Threads: Taichi and torch both use ``QUADTK_THREADS`` (default 2). Results are printed as a
+Threads: Taichi and torch both use ``QUADTK_THREADS`` (default 2). Freed memory is reused as in
+every ``quadtk`` command (:mod:`quadtk.memory`; ``QUADTK_REUSE_MEMORY=0`` for glibc's defaults). Results are printed as a
 table and written between ``<!-- bench_mixture:start -->`` and ``<!-- bench_mixture:end -->``
 in ``BENCHMARKS.md`` (unless ``--no-write``).
 """
@@ -64,7 +65,10 @@ def _grid(spec):
 def _setup(threads: int):
     import torch
 
+    from quadtk.memory import reuse_freed_memory
     from quadtk.ops import runtime
+
+    reuse_freed_memory()  # as every quadtk command (QUADTK_REUSE_MEMORY=0: glibc's defaults)
 
     if runtime.initialized_arch() is None:
         runtime.configure(threads=threads)
@@ -259,7 +263,9 @@ def render_markdown(rows, first, info, args_line, grid_desc, repeats):
         f"Medians of {repeats} runs after one warm-up, wall-clock seconds of the whole op "
         "(support plan, binning, kernels, semantics); f+b = forward + backward of "
         "`sum(probs * w) + sum(occupancy)`. × = twin time / Taichi time. "
-        "RSS = `ru_maxrss` of a fresh subprocess per backend and P (includes the runtime).",
+        "RSS = `ru_maxrss` of a fresh subprocess per backend and P (includes the runtime). "
+        f"Freed memory {'reused' if os.environ.get('QUADTK_REUSE_MEMORY', '1').strip() != '0' else 'returned (glibc defaults)'}"
+        " (`quadtk.memory`, as in every `quadtk` command).",
         "",
         f"Command: `{args_line}`",
         "",

@@ -304,7 +304,7 @@ def fit_loss(out, target, mask=None, weights=None, active_above: float = 1e-3, s
     tg = LossTarget.of(target, mask)
     t = tg.labels
     # the voxels some primitive reaches; every other one has occupancy 0 and log_free 0
-    touched, lf_t, occ_t, slot = out.touched()
+    touched, lf_t, _, occ_t, slot = out.touched()
     dtype, device = occ_t.dtype, occ_t.device
     w = torch.ones(NUM_CLASSES, dtype=dtype, device=device) if weights is None else weights
     with torch.no_grad():

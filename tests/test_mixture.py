@@ -161,11 +161,11 @@ def test_compact_output_equals_dense(backend, dtype):
         outs[compact], grads[compact] = out, {k: v.grad for k, v in s.tensors().items()}
     dense, comp = outs[False], outs[True]
     assert comp.is_compact and not dense.is_compact and comp.shape == dense.shape == (2, *SMALL.shape)
-    index, lf, occ, slot = comp.touched()
+    index, lf, wt, occ, slot = comp.touched()
     assert torch.equal(index, comp.sem_index)
-    d_index, d_lf, d_occ, d_slot = dense.touched()
-    assert torch.equal(index, d_index) and torch.equal(slot.long(), d_slot.long())
-    assert torch.equal(lf, d_lf) and torch.equal(occ, d_occ)
+    d_index, d_lf, d_wt, d_occ, d_slot = dense.touched()
+    assert torch.equal(index, d_index) and torch.equal(slot, d_slot)
+    assert torch.equal(lf, d_lf) and torch.equal(wt, d_wt) and torch.equal(occ, d_occ)
     # some touched voxels have no class distribution of their own (weight <= SEM_EPS)
     faint = comp._rows[1] <= SEM_EPS
     assert faint.any() and (comp._rows[0][faint] < 0).any()

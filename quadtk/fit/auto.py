@@ -102,7 +102,7 @@ def grow(sq: Superquadrics, num: int, target: torch.Tensor, grid: GridSpec, cfg:
     add = num - P
     if add <= 0:
         return sq
-    out = superquadric_mixture(sq, grid, threshold=cfg.threshold, check=False)
+    out = superquadric_mixture(sq, grid, threshold=cfg.threshold, check=False, compact=True)
     pred = out.labels()[0].cpu()
     wrong, missed = mispredicted(pred, target, valid)
     n_seed = min(add - add // 2, int(missed.sum()))  # at most one new primitive per missed voxel

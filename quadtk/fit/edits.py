@@ -31,10 +31,13 @@ def coverage(sq: Superquadrics, grid: GridSpec, threshold: float, wrong: torch.T
     and the backward skips the zero rows, so the sums are those of the class-free kernels.
     """
     opacity = sq.opacity.clone().requires_grad_(True)
-    out = superquadric_mixture(sq.replace(opacity=opacity), grid, threshold=threshold, check=False)
+    out = superquadric_mixture(sq.replace(opacity=opacity), grid, threshold=threshold, check=False, compact=True)
     rows = out.sem.sum() * 0.0 if out.sem is not None and out.sem.requires_grad else 0.0
-    (mass,) = torch.autograd.grad(out.weight.sum() + rows, opacity, retain_graph=True)
-    (err,) = torch.autograd.grad((out.weight[0] * wrong.to(out.weight)).sum() + rows, opacity)
+    touched = out.touched()  # scene 0's voxels: the flat index is the voxel's
+    weight = touched.weight
+    (mass,) = torch.autograd.grad(weight.sum() + rows, opacity, retain_graph=True)
+    on_wrong = wrong.reshape(-1).to(weight.device).index_select(0, touched.index).to(weight.dtype)
+    (err,) = torch.autograd.grad((weight * on_wrong).sum() + rows, opacity)
     return mass[0].detach().cpu(), err[0].detach().cpu()
 
 
@@ -58,7 +61,7 @@ def leave_one_out_worth(sq: Superquadrics, grid: GridSpec, threshold: float, tar
     from ..ops.support import plan_support
 
     sq = sq.map(lambda t: t[:1])
-    out = superquadric_mixture(sq, grid, threshold=threshold, check=False)
+    out = superquadric_mixture(sq, grid, threshold=threshold, check=False, compact=True)
     occ = out.occupancy[0].reshape(-1)
     smax = torch.full_like(occ, 1.0 / out.num_classes)  # largest class share: uniform, or listed
     smax[out.sem_index] = out.sem.amax(1)

@@ -335,7 +335,7 @@ def fit(
 
     with torch.no_grad():
         sq = model.superquadrics().detach()
-        out = superquadric_mixture(sq, grid, threshold=cfg.threshold, check=False)
+        out = superquadric_mixture(sq, grid, threshold=cfg.threshold, check=False, compact=True)
         pred = out.labels()[0].cpu()
         hull_pairs = _count_hull_pairs(sq, grid, cfg.threshold)
     seconds = time.perf_counter() - t0

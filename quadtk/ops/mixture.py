@@ -17,6 +17,7 @@ installed. Both are differentiable with respect to every attribute.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 
@@ -26,6 +27,23 @@ from . import reference
 from .support import DEFAULT_THRESHOLD, check_threshold, plan_support
 
 BACKENDS = ("auto", "taichi", "torch")
+
+
+class Touched(NamedTuple):
+    """The touched voxels of a :class:`MixtureOutput` (:meth:`MixtureOutput.touched`).
+
+    Attributes:
+        index: ``(T,)`` int64 flat indices ``b * N + n`` (increasing) of the voxels some
+            primitive has ``q_cut > 0`` at; log_free, weight, occupancy: ``(T,)`` their values
+            (differentiable); slot: ``(B * N,)`` int32 map from a voxel to its position in
+            ``index`` (-1: untouched).
+    """
+
+    index: torch.Tensor
+    log_free: torch.Tensor
+    weight: torch.Tensor
+    occupancy: torch.Tensor
+    slot: torch.Tensor
 
 
 class MixtureOutput:
@@ -118,19 +136,19 @@ class MixtureOutput:
             self._weight = self._dense(1)
         return self._weight
 
-    def touched(self):
-        """``(index, log_free, occupancy, slot)``: the voxels some primitive reaches, ``(T,)`` int64
-        flat indices (increasing), their ``(T,)`` log_free and occupancy (differentiable) and the
-        ``(B * N,)`` map from a voxel to its position in ``index`` (-1: untouched). Every other
-        voxel has log_free = occupancy = 0. The compact form has them at hand; the dense form
+    def touched(self) -> "Touched":
+        """The voxels some primitive reaches (:class:`Touched`: their flat indices, log_free,
+        weight and occupancy, and the map from a voxel to its row); every other voxel has
+        log_free = weight = occupancy = 0. The compact form has them at hand; the dense form
         finds them (voxels with ``log_free < 0`` or ``weight > 0``: one pass over the grid)."""
         if self._rows is not None:
-            return self.sem_index, self._rows[0], self._rows[2], self._slots()
+            return Touched(self.sem_index, self._rows[0], self._rows[1], self._rows[2], self._slots())
         lf = self.log_free.reshape(-1)
         with torch.no_grad():
             index = torch.nonzero((lf < 0) | (self.weight.reshape(-1) > 0)).reshape(-1)
         slot = reference.slot_map(index, lf.numel(), torch.int32)
-        return index, lf.index_select(0, index), self.occupancy.reshape(-1).index_select(0, index), slot
+        pick = lambda t: t.reshape(-1).index_select(0, index)  # noqa: E731
+        return Touched(index, pick(lf), pick(self.weight), pick(self.occupancy), slot)
 
     def occupancy_at(self, flat: torch.Tensor) -> torch.Tensor:
         """``(K,)`` p_occ at the flat voxel indices ``flat`` (``b * N + n``), differentiable."""
