@@ -20,6 +20,7 @@ ALLOWED = {
     "metrics": {"core"},
     "io": {"core", "(top)"},
     "parallel": {"core", "ops"},
+    "memory": set(),
     "data": {"core", "io", "ops"},
     "export": {"core", "io", "ops"},
     "fit": {"core", "data", "io", "losses", "metrics", "ops", "parallel"},
