@@ -200,6 +200,18 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
             r = x * (1.0 + x * (0.5 + x * (1.0 / 6.0 + x * (1.0 / 24.0 + x * (1.0 / 120.0)))))
         return r
 
+    @ti.func
+    def finish(lf, pr):
+        """A voxel's ``log_free`` and occupancy from its folded logarithm and running product of
+        ``1 - q`` (a voxel no primitive reached costs no logarithm or exponential)."""
+        L = lf
+        if pr < 1.0:
+            L += ti.log(pr)
+        o = ti.cast(0.0, dt)
+        if L < 0.0:
+            o = -expm1_(L)
+        return L, o
+
     def make_fwd(compact: bool):
         @ti.kernel
         def fwd(
@@ -287,12 +299,7 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
                         n_listed = 0
                         for k in range(zt - bz + 1):
                             n = (ix * Y + iy) * Z + bz + k
-                            L = lf[k]
-                            if pr[k] < 1.0:  # a voxel no primitive reached costs no logarithm
-                                L += ti.log(pr[k])
-                            o = ti.cast(0.0, dt)
-                            if L < 0.0:
-                                o = -expm1_(L)
+                            L, o = finish(lf[k], pr[k])
                             log_free[b, n] = L
                             weight[b, n] = wt[k]
                             occ[b, n] = o
@@ -319,12 +326,7 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
                             s = ti.atomic_add(count[0], n_hit)
                             for k in range(zt - bz + 1):
                                 if hit[k] > 0:
-                                    L = lf[k]
-                                    if pr[k] < 1.0:
-                                        L += ti.log(pr[k])
-                                    o = ti.cast(0.0, dt)
-                                    if L < 0.0:
-                                        o = -expm1_(L)
+                                    L, o = finish(lf[k], pr[k])
                                     W = wt[k]
                                     sem_idx[s] = ti.cast(b, ti.i64) * (X * Y * Z) + (ix * Y + iy) * Z + bz + k
                                     vals[s, 0] = L
