@@ -330,7 +330,6 @@ def fit_loss(out, target, mask=None, weights=None, active_above: float = 1e-3, s
         rest_nll = rest.sum()
     else:
         rest_nll = 0.0
-    occ = occ_t  # for the zero-gradient terms below
     ta = t.index_select(0, idx)
     occ_a = torch.cat([occ_t.index_select(0, act), zeros])
     ratio, free = _sharpening(occ_a, torch.cat([lf_t.index_select(0, act), zeros]), sharpness)
@@ -354,11 +353,11 @@ def fit_loss(out, target, mask=None, weights=None, active_above: float = 1e-3, s
     picked = sharpened(torch.cat([everyone, mm]), torch.cat([ta, c]))
     nll, _ = _nll(picked[:n_active], ta, rest_nll, tg.n_valid, w)
     if mm.numel() == 0:
-        return nll + occ.sum() * 0
-    f = (ta.index_select(0, mm) == c).to(occ.dtype)
+        return nll + occ_t.sum() * 0
+    f = (ta.index_select(0, mm) == c).to(dtype)
     e = (f - picked[n_active:]).abs()
-    total = torch.bincount(ta, minlength=NUM_CLASSES).index_select(0, cls).to(occ.dtype)
-    total = total + (cls == EMPTY).to(occ.dtype) * float(n_rest)
+    total = torch.bincount(ta, minlength=NUM_CLASSES).index_select(0, cls).to(dtype)
+    total = total + (cls == EMPTY).to(dtype) * float(n_rest)
     return nll + _lovasz_items(e, f, kk, total)
 
 

@@ -110,31 +110,29 @@ class MixtureOutput:
         """``(B, X, Y, Z)``."""
         return self._shape
 
-    def _dense(self, j: int) -> torch.Tensor:
-        rows = self._rows[j]
-        flat = torch.zeros(math.prod(self._shape), dtype=rows.dtype, device=rows.device)
-        return flat.index_copy(0, self.sem_index, rows).reshape(self._shape)
+    def _laid_out(self, name: str, j: int) -> torch.Tensor:
+        """Dense attribute ``name``: in the compact form laid out from rows ``j`` on first access
+        (differentiable; every untouched voxel 0)."""
+        if getattr(self, name) is None and self._rows is not None:
+            rows = self._rows[j]
+            flat = torch.zeros(math.prod(self._shape), dtype=rows.dtype, device=rows.device)
+            setattr(self, name, flat.index_copy(0, self.sem_index, rows).reshape(self._shape))
+        return getattr(self, name)
 
     @property
     def occupancy(self) -> torch.Tensor:
         """``(B, X, Y, Z)`` p_occ (laid out on first access in the compact form)."""
-        if self._occupancy is None and self._rows is not None:
-            self._occupancy = self._dense(2)
-        return self._occupancy
+        return self._laid_out("_occupancy", 2)
 
     @property
     def log_free(self) -> torch.Tensor:
         """``(B, X, Y, Z)`` log(1 - p_occ) (laid out on first access in the compact form)."""
-        if self._log_free is None and self._rows is not None:
-            self._log_free = self._dense(0)
-        return self._log_free
+        return self._laid_out("_log_free", 0)
 
     @property
     def weight(self) -> torch.Tensor:
         """``(B, X, Y, Z)`` sum_i a_i q_i (laid out on first access in the compact form)."""
-        if self._weight is None and self._rows is not None:
-            self._weight = self._dense(1)
-        return self._weight
+        return self._laid_out("_weight", 1)
 
     def touched(self) -> "Touched":
         """The voxels some primitive reaches (:class:`Touched`: their flat indices, log_free,
