@@ -245,3 +245,47 @@ def test_opening_on_the_bounding_box_equals_the_whole_grid():
         whole = torch.nn.functional.max_pool3d(eroded, 3, stride=1, padding=1)[0, 0] > 0.5
         assert torch.equal(opening(mask), whole) and whole.any()
     assert not opening(torch.zeros(4, 4, 4, dtype=torch.bool)).any()
+
+
+def test_cluster_primitives_are_each_clusters_principal_box():
+    from quadtk.core import ParamRanges
+    from quadtk.fit.init import cluster_primitives, kmeans
+
+    gen = torch.Generator().manual_seed(3)
+    pts = torch.rand(400, 3, generator=gen, dtype=torch.float64) * torch.tensor([8.0, 3.0, 1.0], dtype=torch.float64)
+    assign = kmeans(pts, 6, gen)
+    assign[:2] = 7  # a cluster of two points (world axes), cluster 6 empty, some points in no cluster
+    assign[2:9] = -1
+    ranges = ParamRanges(scale_min=0.01, scale_max=50.0)
+    means, scales, rots = cluster_primitives(pts, assign, 0.5, 0.5, ranges)
+    level = (2.0 * math.log(2.0)) ** 0.25
+    assert means.shape == (7, 3) and scales.shape == (7, 3) and rots.shape == (7, 3, 3)
+    for row, j in enumerate([0, 1, 2, 3, 4, 5, 7]):
+        sel = pts[assign == j]
+        assert torch.allclose(means[row], sel.mean(0), atol=1e-12)
+        if sel.shape[0] < 3:
+            assert torch.equal(rots[row], torch.eye(3, dtype=torch.float64))
+            assert torch.allclose(scales[row], torch.full((3,), 0.25 / level, dtype=torch.float64))
+            continue
+        evals, evecs = torch.linalg.eigh(torch.cov(sel.T))
+        assert torch.allclose(scales[row], (torch.sqrt(3.0 * evals) + 0.25) / level, atol=1e-9)
+        # the same axes (up to sign), a proper rotation
+        assert torch.allclose((rots[row].T @ evecs).abs(), torch.eye(3, dtype=torch.float64), atol=1e-6)
+        assert torch.linalg.det(rots[row]) > 0
+    none = cluster_primitives(pts, torch.full((400,), -1), 0.5, 0.5, ranges)
+    assert [t.shape[0] for t in none] == [0, 0, 0]
+
+
+def test_kmeans_is_reproducible_and_stops_when_settled():
+    from quadtk.fit.init import kmeans
+
+    gen = torch.Generator().manual_seed(0)
+    blobs = torch.cat([torch.randn(300, 3, generator=gen, dtype=torch.float64) * 0.3 + torch.tensor(c, dtype=torch.float64)
+                       for c in ([0.0, 0.0, 0.0], [5.0, 0.0, 0.0], [0.0, 5.0, 1.0])])
+    a = kmeans(blobs, 3, torch.Generator().manual_seed(1))
+    b = kmeans(blobs, 3, torch.Generator().manual_seed(1), iters=50)  # settled long before: the same
+    assert torch.equal(a, b)
+    # the three blobs are the three clusters
+    for k in range(3):
+        assert torch.unique(a[300 * k: 300 * (k + 1)]).numel() == 1
+    assert torch.unique(a).numel() == 3

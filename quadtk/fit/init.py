@@ -128,14 +128,24 @@ def kmeans(points: torch.Tensor, k: int, gen: torch.Generator, iters: int = 10) 
         d2 = torch.minimum(d2, ((points - centres[j]) ** 2).sum(-1))
     assign = torch.zeros(M, dtype=torch.long)
     chunk = max(1, (1 << 21) // max(k, 1))  # distance blocks of 2M entries (16 MB in float64)
+    reseeded = True
     for _ in range(iters):
+        before = None if reseeded else assign.clone()
+        # the nearest centre minimises |c|^2 - 2 p.c (|p|^2 is the same for every centre): one
+        # matrix product, no square roots (in float64, far from any tie that would matter)
+        c2 = (centres * centres).sum(1)
         for s in range(0, M, chunk):
-            assign[s : s + chunk] = torch.cdist(points[s : s + chunk], centres).argmin(1)
+            assign[s : s + chunk] = torch.addmm(c2, points[s : s + chunk], centres.T, alpha=-2.0).argmin(1)
+        if before is not None and torch.equal(assign, before):
+            # converged: the centres are the means of these same assignments and none was
+            # re-seeded, so every remaining round would compute exactly this again
+            break
         counts = torch.bincount(assign, minlength=k)
         sums = torch.zeros(k, 3, dtype=points.dtype).index_add_(0, assign, points)
         empty = counts == 0
         centres = torch.where(empty[:, None], centres, sums / counts.clamp_min(1)[:, None])
-        if empty.any():  # re-seed empty clusters at random points
+        reseeded = bool(empty.any())
+        if reseeded:  # re-seed empty clusters at random points
             centres[empty] = points[torch.randint(M, (int(empty.sum()),), generator=gen)]
     return assign
 
@@ -196,9 +206,26 @@ def opening(mask: torch.Tensor) -> torch.Tensor:
     lo = (idx.min(0).values - 2).clamp_min(0).tolist()
     hi = (idx.max(0).values + 3).tolist()
     box = tuple(slice(a, b) for a, b in zip(lo, hi))
-    x = mask[box][None, None].float()
-    eroded = -torch.nn.functional.max_pool3d(-x, 3, stride=1, padding=1)
-    out[box] = torch.nn.functional.max_pool3d(eroded, 3, stride=1, padding=1)[0, 0] > 0.5
+    # the cube is the product of three 3-voxel segments: erode, then dilate, axis by axis, on
+    # bool arrays (a quarter of max_pool3d's float memory and a ninth of its comparisons)
+    x = mask[box].clone()
+    for d in range(3):
+        x = _along(x, d, torch.logical_and)
+    for d in range(3):
+        x = _along(x, d, torch.logical_or)
+    out[box] = x
+    return out
+
+
+def _along(x: torch.Tensor, dim: int, op) -> torch.Tensor:
+    """``x`` combined by ``op`` with both its neighbours along ``dim``; a neighbour outside the
+    array is left out (erosion's border does not erode, dilation adds nothing from outside)."""
+    out = x.clone()
+    n = x.shape[dim]
+    if n > 1:
+        hi, lo = out.narrow(dim, 1, n - 1), out.narrow(dim, 0, n - 1)
+        op(hi, x.narrow(dim, 0, n - 1), out=hi)
+        op(lo, x.narrow(dim, 1, n - 1), out=lo)
     return out
 
 
@@ -457,21 +484,38 @@ def cover_pieces(points: torch.Tensor, piece: torch.Tensor, n: int, gen: torch.G
     return out
 
 
-def cluster_primitive(points: torch.Tensor, voxel: float, eps1: float, ranges: ParamRanges):
-    """Mean, scales (3,), rotation matrix (3, 3) (a proper rotation: its columns are the local
-    axes) of a primitive covering ``points`` ``(M, 3)``."""
-    mean = points.mean(0)
-    if points.shape[0] >= 3:
-        cov = torch.cov(points.T.double()) + 1e-9 * torch.eye(3, dtype=torch.float64)
-        evals, evecs = torch.linalg.eigh(cov)
-    else:
-        evals, evecs = torch.zeros(3, dtype=torch.float64), torch.eye(3, dtype=torch.float64)
-    if torch.det(evecs) < 0:
-        evecs[:, 0] = -evecs[:, 0]
-    half = torch.sqrt(3.0 * evals.clamp_min(0)) + 0.5 * voxel  # half-widths of the cluster's box
+def cluster_primitives(points: torch.Tensor, assign: torch.Tensor, voxel: float, eps1: float, ranges: ParamRanges):
+    """Means ``(K, 3)``, scales ``(K, 3)`` and rotation matrices ``(K, 3, 3)`` (proper rotations:
+    their columns are the local axes) of primitives covering the clusters of ``points``
+    ``(M, 3)``: the non-empty ones among ``assign`` ``(M,)`` = 0, 1, ..., in that order. Each
+    primitive's box is its cluster's principal-axes box (a cluster of fewer than 3 points: the
+    world axes, half a voxel). Points labelled -1 belong to no cluster."""
+    if bool((assign < 0).any()):
+        inside = torch.nonzero(assign >= 0).reshape(-1)
+        points, assign = points.index_select(0, inside), assign.index_select(0, inside)
+    if assign.numel() == 0:
+        empty = points.new_zeros(0, 3)
+        return empty, empty.double(), points.new_zeros(0, 3, 3)
+    k = int(assign.max()) + 1
+    n = torch.bincount(assign, minlength=k)
+    keep = torch.nonzero(n).reshape(-1)
+    pts = points.double()
+    n64 = n.clamp_min(1).double()[:, None]
+    mean = torch.zeros(k, 3, dtype=torch.float64).index_add_(0, assign, pts) / n64
+    d = pts - mean.index_select(0, assign)
+    cov = torch.zeros(k, 3, 3, dtype=torch.float64).index_add_(0, assign, d[:, :, None] * d[:, None, :])
+    cov = cov / (n64[:, :, None] - 1).clamp_min(1) + 1e-9 * torch.eye(3, dtype=torch.float64)
+    mean, cov, n = mean[keep], cov[keep], n[keep]
+    evals, evecs = torch.linalg.eigh(cov)
+    small = n < 3
+    evals = torch.where(small[:, None], torch.zeros_like(evals), evals)
+    evecs = torch.where(small[:, None, None], torch.eye(3, dtype=torch.float64), evecs)
+    flip = torch.linalg.det(evecs) < 0
+    evecs[:, :, 0] = torch.where(flip[:, None], -evecs[:, :, 0], evecs[:, :, 0])
+    half = torch.sqrt(3.0 * evals.clamp_min(0)) + 0.5 * voxel  # half-widths of each cluster's box
     level = (2.0 * math.log(2.0)) ** (eps1 / 2.0)  # q = 0.5 where |t/s| = level on an axis
     scales = (half / level).clamp(ranges.scale_min, ranges.scale_max)
-    return mean, scales, evecs.to(points.dtype)
+    return mean.to(points.dtype), scales, evecs.to(points.dtype)
 
 
 def initialize(
@@ -529,15 +573,11 @@ def initialize(
                 assign = cover_pieces(opts, parts[o], int(per_object[o]), gen)
             else:
                 assign = kmeans(opts, int(per_object[o]), gen)
-            for j in range(int(assign.max()) + 1):
-                sel = opts[assign == j]
-                if sel.numel() == 0:
-                    continue
-                m, s, rot = cluster_primitive(sel, voxel, eps, ranges)
-                means.append(m)
-                scales.append(s)
-                quats.append(rot)
-                classes.append(c)
+            m, s, rot = cluster_primitives(opts, assign, voxel, eps, ranges)
+            means += list(m)
+            scales += list(s)
+            quats += list(rot)
+            classes += [c] * m.shape[0]
     n = len(means)
     quats = list(matrix_to_quat(torch.stack(quats))) if quats else []  # all rotations at once
     if n < num_primitives:  # too few voxels: the rest start small and faint at random voxels
