@@ -155,8 +155,11 @@ def test_compact_output_equals_dense(backend, dtype):
         s = requires_grad(sq)
         out = superquadric_mixture(s, SMALL, backend=backend, compact=compact)
         gen = torch.Generator().manual_seed(2)
+        # cotangents on part of the voxels only: rows with a gradient of both kinds, of one, of none
         w_occ = torch.randn(out.occupancy.shape, generator=gen, dtype=dtype)
+        w_occ = w_occ * (torch.rand(w_occ.shape, generator=gen) < 0.6)
         w_cls = torch.randn(out.probs.shape, generator=gen, dtype=dtype)
+        w_cls = w_cls * (torch.rand(w_occ.shape, generator=gen) < 0.6)[:, None]
         ((out.log_free * w_occ).sum() + (out.weight * w_occ).sum() + (out.probs * w_cls).sum()).backward()
         outs[compact], grads[compact] = out, {k: v.grad for k, v in s.tensors().items()}
     dense, comp = outs[False], outs[True]

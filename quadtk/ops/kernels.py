@@ -26,7 +26,10 @@ Backward: the wrapper turns the upstream gradients of the outputs into per-voxel
 the sums (:func:`quadtk.ops.taichi_backend.assembly_backward`, vectorised PyTorch): ``G``
 ``(B, N, 2)`` = ``d/d log_free``, ``d/d weight`` on the whole grid, and ``Gs`` ``(M, C)`` =
 ``d/d votes`` on the M listed voxels only (``slot`` maps a voxel to its row, -1 for the
-others, whose uniform distribution has no gradient); ``bwd`` runs one thread per *work
+others, whose uniform distribution has no gradient). The compact backward (``bwd[sem_grad,
+True]``) has no grid at all: ``G`` ``(M, 2)`` holds the touched voxels' rows, read through
+``slot``, and ``live`` ``(M,)`` says which rows have a gradient (bit 1: ``G``, bit 2: the
+class row); a voxel no primitive touches has no pair to differentiate. ``bwd`` runs one thread per *work
 item*, a block of x rows and y columns of one primitive's hull (``items``: ``b, p, x0, x1, y0,
 y1``; :func:`quadtk.ops.taichi_backend.work_items` cuts large hulls into items of similar size,
 so one large primitive is not one long serial thread). A thread re-evaluates its pairs column by
@@ -85,7 +88,8 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
     with ``block_fwd`` / ``block_bwd`` threads per block (:func:`launch_shape`).
 
     ``fwd`` is a dict keyed by ``compact`` (whether the outputs are the touched voxels' rows
-    instead of dense arrays), ``bwd`` one keyed by ``sem_grad`` (whether ``probs`` has a gradient).
+    instead of dense arrays), ``bwd`` one keyed by ``(sem_grad, compact)`` (whether ``probs`` has
+    a gradient; whether the upstream gradients are the touched voxels' rows).
     """
     import taichi as ti
 
@@ -343,7 +347,7 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
 
         return fwd
 
-    def make_bwd(sem_grad: bool):
+    def make_bwd(sem_grad: bool, compact: bool):
         CG = C if sem_grad else 0
 
         @ti.kernel
@@ -352,8 +356,9 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
             sem: nd(3),
             ranges: nd(3, ti.i32),
             items: nd(2, ti.i32),
-            G: nd(3),
+            G: nd(2),
             slot: nd(2, ti.i32),
+            live: nd(1, ti.i32),
             Gs: nd(2),
             g_tab: nd(2),
             g_sem: nd(2),
@@ -365,6 +370,7 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
             # accumulate in registers, store once into the item's row.
             W = items.shape[0]
             inv = 1.0 / (1.0 - tau)
+            NB = G.shape[0] // tab.shape[0]  # dense: the voxels of a scene (G's rows are b * N + n)
             ti.loop_config(block_dim=block_bwd)
             for wi in range(W):
                 b = items[wi, 0]
@@ -389,20 +395,33 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
                             zc = oz + (iz + 0.5) * vz
                             t = av + r * zc
                             n = (ix * Y + iy) * Z + iz
-                            # a voxel without upstream gradient (G = 0, no class row) adds nothing
-                            live = (G[b, n, 0] != 0.0) | (G[b, n, 1] != 0.0)
-                            if ti.static(CG > 0):
-                                live = live | (slot[b, n] >= 0)
-                            if live and inside(t, e, w):
+                            # a voxel without upstream gradient (G = 0, no class row with one) adds
+                            # nothing. Dense: G's row is the voxel's, slot >= 0 marks a class row
+                            # with a gradient. Compact: G's rows are the touched voxels' (slot; an
+                            # untouched voxel has no pair with q_cut > 0), ``live`` says which have
+                            # a gradient (1: G, 2: the class row)
+                            row = b * NB + n
+                            on = 0
+                            if ti.static(compact):
+                                row = slot[b, n]
+                                if row >= 0:
+                                    on = live[row]
+                            else:
+                                if (G[row, 0] != 0.0) | (G[row, 1] != 0.0):
+                                    on = 1
+                                if ti.static(CG > 0):
+                                    if slot[b, n] >= 0:
+                                        on = on | 2
+                            if on != 0 and inside(t, e, w):
                                 u, A, Bv, ex, lse, g, h = shape_terms(t, ls, e1, e2, floor, level)
                                 q = ti.exp(-0.5 * (g + h))
                                 qc = (q - tau) * inv
                                 if g + h < level and qc > 0:
                                     d = ti.Vector([x - m[0], y - m[1], zc - m[2]], dt)
-                                    gw = G[b, n, 1]
+                                    gw = G[row, 1]
                                     if ti.static(CG > 0):
                                         sl = slot[b, n]
-                                        if sl >= 0:  # a voxel with a class distribution of its own
+                                        if on & 2:  # a voxel with a class distribution (and gradient) of its own
                                             for k in ti.static(range(CG)):
                                                 gv = Gs[sl, k]
                                                 gw += gv * c[k]
@@ -411,7 +430,7 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
                                     dlog = ti.cast(0.0, dt)
                                     if qc < cap:
                                         dlog = -1.0 / (1.0 - qc)
-                                    g_q = G[b, n, 0] * dlog + a * gw  # dL/dq_cut
+                                    g_q = G[row, 0] * dlog + a * gw  # dL/dq_cut
                                     g_f = g_q * inv * (-0.5 * q)  # dL/df
                                     # softmax weights of the x-y log-sum-exp
                                     s_big = 1.0 / (1.0 + ex)
@@ -449,5 +468,5 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
 
     modes = (False, True) if C else (False,)
     fwd = {compact: make_fwd(compact) for compact in (False, True)}
-    bwd = {sg: make_bwd(sg) for sg in modes}
+    bwd = {(sg, compact): make_bwd(sg, compact) for sg in modes for compact in (False, True)}
     return fwd, bwd

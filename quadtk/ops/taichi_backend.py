@@ -93,9 +93,11 @@ def listed_voxels(flat: torch.Tensor, count: torch.Tensor, shape: tuple[int, int
     with a class distribution of their own (``weight > SEM_EPS``; elsewhere it is uniform),
     compact ones every touched voxel."""
     M = int(count[0])
-    order = torch.argsort(flat[:M])
-    index = flat[:M].index_select(0, order)
     B, N = shape
+    # the indices are distinct, so any sort gives the same order; int32 keys sort faster
+    keys = flat[:M].to(torch.int32) if B * N < 2**31 else flat[:M]
+    order = torch.argsort(keys)
+    index = flat[:M].index_select(0, order)
     return index, order, slot_map(index, B * N, torch.int32).reshape(B, N)
 
 
@@ -234,16 +236,26 @@ class _MixtureFunction(torch.autograd.Function):
         M = index.shape[0]
         sem_grad = bool(C) and g_sem_rows is not None and M > 0
         g_sem = torch.zeros(B * P, C, **kw) if C else None
-        if P and (g_log_free is not None or g_weight is not None or g_occ is not None or sem_grad):
+        # (compact without rows: no voxel is touched, so no pair has a gradient)
+        if P and (M or not ctx.compact) and (g_log_free is not None or g_weight is not None or g_occ is not None
+                                           or sem_grad):
             _, bwd = build(_DTYPES[table.dtype], C, *launch_shape(ctx.arch))
             args = (log_free.detach(), weight.detach(), sem_rows.detach() if sem_grad else None, index,
                     g_log_free, g_weight, g_occ, g_sem_rows if sem_grad else None)
+            no_slot = torch.zeros(1, 1, dtype=torch.int32, device=table.device)
             if ctx.compact:
-                G_rows, Gs = compact_assembly_backward(*args)
-                G = torch.zeros(B, N, 2, **kw)
-                G.view(B * N, 2).index_copy_(0, index, G_rows)
+                # the rows' gradients, read through the slot map (no (B, N, 2) grid): ``live`` marks
+                # the rows with a gradient of G (1) or of their class row (2)
+                G, Gs = compact_assembly_backward(*args)
+                live = (G != 0).any(1).to(torch.int32)
+                if sem_grad:
+                    live |= (Gs != 0).any(1).to(torch.int32) << 1
+                slot_k = slot
             else:
                 G, Gs = assembly_backward(*args)
+                G = G.view(B * N, 2)
+                live = torch.zeros(1, dtype=torch.int32, device=table.device)
+                slot_k = _live_slots(slot, index, Gs) if sem_grad else no_slot
             Gs = Gs if sem_grad else _dummy(**kw)[0]
             X, Y, Z = plan.grid.shape
             items = work_items(plan.ranges, ITEM_VOXELS[ctx.arch])
@@ -251,10 +263,8 @@ class _MixtureFunction(torch.autograd.Function):
                 W = items.shape[0]
                 part = torch.empty(W, GRAD_WIDTH, **kw)
                 part_sem = torch.empty(W, C, **kw) if sem_grad else _dummy(**kw)[0]
-                slot_k = _live_slots(slot, index, Gs) if sem_grad else torch.zeros(1, 1, dtype=torch.int32,
-                                                                                 device=table.device)
-                bwd[sem_grad](
-                    table, sem, plan.ranges, items, G, slot_k, Gs, part, part_sem,
+                bwd[sem_grad, ctx.compact](
+                    table, sem, plan.ranges, items, G, slot_k, live, Gs, part, part_sem,
                     *_grid_args(plan), Y, Z, plan.threshold, T_FLOOR, Q_CAP, _level(plan),
                 )
                 owner = items[:, 0].long() * P + items[:, 1].long()
