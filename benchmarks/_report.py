@@ -11,6 +11,22 @@ def markers(name: str) -> tuple[str, str]:
     return f"<!-- {name}:start -->", f"<!-- {name}:end -->"
 
 
+def section_notes(path: Path, name: str) -> list[str]:
+    """The note lines (``- ...``, without the dash) of section ``name`` of ``path``, each once, in
+    order ([] when the file or the section is missing): what a report-only call re-passes so that
+    rewriting a section keeps how its rows were made."""
+    start, end = markers(name)
+    text = path.read_text() if path.exists() else ""
+    if start not in text or end not in text:
+        return []
+    body = text.split(start, 1)[1].split(end, 1)[0]
+    notes: list[str] = []
+    for line in body.splitlines():
+        if line.startswith("- ") and line[2:] not in notes:
+            notes.append(line[2:])
+    return notes
+
+
 def write_section(path: Path, name: str, section: str) -> None:
     """Replace (or append) section ``name`` of ``path``, re-reading the file just before writing
     (other scripts own the other sections) and writing atomically."""

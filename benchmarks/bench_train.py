@@ -52,6 +52,8 @@ runs of the paper's recipe are section ``bench_train_2h``, their results in
 ``benchmarks/results/bench_train_2h/``). Below the table, the periodic validations (``--val-every`` steps, the first
 ``--val-frames`` held-out frames) of every variant side by side. The table goes between ``<!-- bench_train:start -->`` and
 ``<!-- bench_train:end -->`` of BENCHMARKS.md, the learning curves to ``docs/train_curves.png``.
+``--note`` lines follow the table (how each row was made); a report-only call (``--variants ''``)
+that adds a row passes ``--keep-notes`` to keep the section's notes (each once) before its own.
 """
 
 from __future__ import annotations
@@ -67,7 +69,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script: make the project importable
     sys.path.insert(0, str(ROOT))
 import benchmarks._env  # noqa: E402,F401  (thread defaults before torch)
-from benchmarks._report import command_line, machine, machine_line, markers, write_section  # noqa: E402
+from benchmarks._report import command_line, machine, machine_line, markers, section_notes, write_section  # noqa: E402
 from quadtk.io.settings import nested_settings  # noqa: E402
 
 #: The paper's recipe on the tiny network (the ``tiny-paper`` preset): the base of every variant,
@@ -568,6 +570,8 @@ def main(argv=None) -> dict:
                     help="the BENCHMARKS.md section the table goes to (default bench_train; its curves go to "
                          "docs/train_curves.png, another section's to docs/<section>_curves.png)")
     ap.add_argument("--note", action="append", default=[], help="a line added to the section (how the run went)")
+    ap.add_argument("--keep-notes", action="store_true",
+                    help="keep the section's notes already in BENCHMARKS.md (each once), then add the --note lines")
     ap.add_argument("--bev", default="", help="variants whose prediction of held-out frame 0 docs/train_bev.png shows "
                                               "beside its ground truth (bird's-eye view), e.g. superquadric,rays-placed")
     ap.add_argument("--bev-split", choices=("val", "shift"), default="val",
@@ -603,6 +607,9 @@ def main(argv=None) -> dict:
         if r and r.get("eval"):
             evals[n] = r["eval"]
     info = machine()
+    if args.keep_notes:
+        kept = section_notes(args.output, args.section)
+        args.note = kept + [n for n in args.note if n not in kept]
     args_shown, skip = [], False  # the command without its --note lines (they follow the table)
     for a in (argv if argv is not None else sys.argv[1:]):
         if skip or a == "--note":

@@ -19,3 +19,13 @@ def test_write_section_creates_the_file(tmp_path):
     start, end = markers("mine")
     write_section(path, "mine", f"{start}\nx\n{end}")
     assert path.read_text().startswith("# Benchmarks") and "x" in path.read_text()
+
+
+def test_section_notes_are_read_back_once_each(tmp_path):
+    from benchmarks._report import section_notes
+
+    path = tmp_path / "B.md"
+    start, end = markers("mine")
+    path.write_text(f"# B\n\n- outside\n{start}\n| a | b |\n- one: how\n- two\n- one: how\n{end}\n- after\n")
+    assert section_notes(path, "mine") == ["one: how", "two"]
+    assert section_notes(path, "other") == [] and section_notes(tmp_path / "none.md", "mine") == []
