@@ -26,16 +26,16 @@ Backward: the wrapper turns the upstream gradients of the outputs into per-voxel
 the sums (:func:`quadtk.ops.taichi_backend.assembly_backward`, vectorised PyTorch): ``G``
 ``(B, N, 2)`` = ``d/d log_free``, ``d/d weight`` on the whole grid, and ``Gs`` ``(M, C)`` =
 ``d/d votes`` on the M listed voxels only (``slot`` maps a voxel to its row, -1 for the
-others, whose uniform distribution has no gradient). The compact backward (``bwd[sem_grad,
+others, whose uniform distribution has no gradient; ``live`` ``(M,)`` flags the rows with a
+gradient: bit 1 of ``G``, bit 2 of the class row). The compact backward (``bwd[sem_grad,
 True]``) has no grid at all: ``G`` ``(M, 2)`` holds the touched voxels' rows, read through
-``slot``, and ``live`` ``(M,)`` says which rows have a gradient (bit 1: ``G``, bit 2: the
-class row); a voxel no primitive touches has no pair to differentiate. ``bwd`` runs one thread per *work
+``slot``; a voxel no primitive touches has no pair to differentiate. ``bwd`` runs one thread per *work
 item*, a block of x rows and y columns of one primitive's hull (``items``: ``b, p, x0, x1, y0,
 y1``; :func:`quadtk.ops.taichi_backend.work_items` cuts large hulls into items of similar size,
 so one large primitive is not one long serial thread). A thread re-evaluates its pairs column by
 column, accumulates the gradients of the primitive's attributes in registers and stores them once
 into the item's row (voxels without upstream gradient are skipped before any logarithm: a fit's
-loss leaves the faint empty voxels out, and the wrapper unlists the class rows whose gradient is
+loss leaves the faint empty voxels out, and ``live`` leaves out the class rows whose gradient is
 zero); the rows of a primitive are summed afterwards (``index_add_``: in a fixed
 order on the CPU, deterministic; with atomics on CUDA). Without an upstream
 gradient on the class distributions the class part is compiled out (no 17 reads per pair).
@@ -396,10 +396,10 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
                             t = av + r * zc
                             n = (ix * Y + iy) * Z + iz
                             # a voxel without upstream gradient (G = 0, no class row with one) adds
-                            # nothing. Dense: G's row is the voxel's, slot >= 0 marks a class row
-                            # with a gradient. Compact: G's rows are the touched voxels' (slot; an
-                            # untouched voxel has no pair with q_cut > 0), ``live`` says which have
-                            # a gradient (1: G, 2: the class row)
+                            # nothing. ``live`` flags the listed rows (bit 1: G, bit 2: the class row
+                            # has a gradient). Dense: G's row is the voxel's (bit 1 read from G).
+                            # Compact: G's rows are the touched voxels' (slot; an untouched voxel has
+                            # no pair with q_cut > 0)
                             row = b * NB + n
                             on = 0
                             if ti.static(compact):
@@ -410,8 +410,9 @@ def build(dtype_name: str, num_classes: int, block_fwd: int = 16, block_bwd: int
                                 if (G[row, 0] != 0.0) | (G[row, 1] != 0.0):
                                     on = 1
                                 if ti.static(CG > 0):
-                                    if slot[b, n] >= 0:
-                                        on = on | 2
+                                    sl = slot[b, n]
+                                    if sl >= 0:
+                                        on = on | (live[sl] & 2)
                             if on != 0 and inside(t, e, w):
                                 u, A, Bv, ex, lse, g, h = shape_terms(t, ls, e1, e2, floor, level)
                                 q = ti.exp(-0.5 * (g + h))

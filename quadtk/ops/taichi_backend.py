@@ -149,17 +149,6 @@ def compact_assembly_backward(log_free, weight, sem_rows, index, g_log_free, g_w
     return G, Gs
 
 
-def _live_slots(slot: torch.Tensor, index: torch.Tensor, Gs: torch.Tensor) -> torch.Tensor:
-    """``slot`` with the listed voxels whose class-row gradient ``Gs`` is zero unlisted (-1), so
-    that the backward skips the pairs of voxels without any upstream gradient."""
-    dead = torch.nonzero(~(Gs != 0).any(1)).reshape(-1)
-    if dead.numel() == 0:
-        return slot
-    out = slot.clone()
-    out.view(-1).index_fill_(0, index.long().index_select(0, dead), -1)
-    return out
-
-
 class _MixtureFunction(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means, rot, log_scales, eps1, eps2, opacity, semantics, plan, tile, arch, compact):
@@ -242,20 +231,18 @@ class _MixtureFunction(torch.autograd.Function):
             _, bwd = build(_DTYPES[table.dtype], C, *launch_shape(ctx.arch))
             args = (log_free.detach(), weight.detach(), sem_rows.detach() if sem_grad else None, index,
                     g_log_free, g_weight, g_occ, g_sem_rows if sem_grad else None)
-            no_slot = torch.zeros(1, 1, dtype=torch.int32, device=table.device)
-            if ctx.compact:
-                # the rows' gradients, read through the slot map (no (B, N, 2) grid): ``live`` marks
-                # the rows with a gradient of G (1) or of their class row (2)
+            # ``live`` flags the listed rows with a gradient (bit 1: of G, compact only — the dense
+            # kernel reads G's grid —; bit 2: of the class row), so the kernel skips the others
+            if ctx.compact:  # the rows' gradients, read through the slot map: no (B, N, 2) grid
                 G, Gs = compact_assembly_backward(*args)
                 live = (G != 0).any(1).to(torch.int32)
-                if sem_grad:
-                    live |= (Gs != 0).any(1).to(torch.int32) << 1
-                slot_k = slot
             else:
                 G, Gs = assembly_backward(*args)
                 G = G.view(B * N, 2)
-                live = torch.zeros(1, dtype=torch.int32, device=table.device)
-                slot_k = _live_slots(slot, index, Gs) if sem_grad else no_slot
+                live = torch.zeros(max(M, 1), dtype=torch.int32, device=table.device)
+            if sem_grad:
+                live[:M] |= (Gs != 0).any(1).to(torch.int32) << 1
+            slot_k = slot if (ctx.compact or sem_grad) else torch.zeros(1, 1, dtype=torch.int32, device=table.device)
             Gs = Gs if sem_grad else _dummy(**kw)[0]
             X, Y, Z = plan.grid.shape
             items = work_items(plan.ranges, ITEM_VOXELS[ctx.arch])
